@@ -1,0 +1,816 @@
+"""Scenario files: TOML -> frozen, validated dataclasses.
+
+This is the only module that parses configuration. A scenario names the plant, the
+nominal model, the optimal control problem, the solver, the controller mode(s), the
+disturbances, the initial state, the duration and the seeds. Any defect is reported
+as one :class:`ScenarioError` whose message names the file, the field path
+(``ocp.Q``), what was found and what is expected.
+
+Layout of a file (see ``docs/scenarios.md`` for the full reference)::
+
+    name = "thesis_ch4_delay_v1"          # versioned: must end in _vN
+    description = "..."
+    [plant]       kind = "ode", then the plant's own Params fields (dt, ...)
+    [model]       name = "double_integrator_2d", then the model constructor's arguments
+    [ocp]         horizon, Q, R, terminal, P, alpha, kappa, terminal_set, u_min, u_max
+    [solver]      name = "bspline_flat", then the solver's settings fields
+    [controller]  modes, period, then ControllerSettings fields (delay_source, correction, ...)
+    [[disturbance]]  kind = "...", then that disturbance's params fields (zero or more tables)
+    [run]         x0, duration, seeds
+    [robustness]  optional: b, region_radius, n_samples
+    [goldens]     optional: rel, abs
+
+Parameters of plants, solvers, controllers and disturbances are validated generically
+against the owning module's frozen dataclass from its type hints (unknown key, wrong
+type, wrong number of entries), so the scenario format follows those modules without
+being edited when they gain a field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+import inspect
+import json
+import math
+import re
+import tomllib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness.typed_toml import (
+    FieldError,
+    build_dataclass,
+    check_keys,
+    coerce,
+    coerce_array,
+    describe,
+    drop_none,
+    join_path,
+    plain,
+    require,
+)
+from harness.typed_toml import to_toml as _to_toml
+
+LIBRARY_DIR = Path(__file__).resolve().parent / "scenarios"
+"""Folder of the versioned scenario library (``<name>.toml``)."""
+
+NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]*_v[0-9]+$")
+"""Scenario names are lower-case identifiers ending in a version suffix ``_vN``."""
+
+TERMINAL_KINDS = ("lyapunov", "explicit", "none")
+"""``lyapunov``: quasi-infinite ``P`` (and ``alpha``) from ``rhc.terminal``;
+``explicit``: ``P`` (and ``alpha``) given in the file; ``none``: ``P = 0``."""
+
+_REL_TIME_TOL = 1e-9
+"""Relative tolerance for "whole multiple" timing checks (floating-point input)."""
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed or inconsistent; the message names file and field."""
+
+
+# --------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------
+
+Matrix = tuple[tuple[float, ...], ...]
+
+
+def _as_matrix(a: np.ndarray) -> Matrix:
+    return tuple(tuple(float(v) for v in row) for row in a)
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """The "real" system: a kind from :data:`harness.plants.PLANTS` and its ``Params``."""
+
+    kind: str
+    params: Any
+    """Instance of the plant module's frozen ``Params`` dataclass."""
+
+    @property
+    def dt(self) -> float:
+        """Physics step in s."""
+        return float(self.params.dt)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """The nominal model: a name from :data:`rhc.models.MODELS` and constructor arguments."""
+
+    name: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "params", types.MappingProxyType(dict(self.params)))
+
+    def __hash__(self) -> int:
+        return hash((self.name, tuple(sorted(self.params.items()))))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, ModelSpec):
+            return NotImplemented
+        return self.name == other.name and dict(self.params) == dict(other.params)
+
+
+@dataclass(frozen=True)
+class OCPSpec:
+    """The optimal control problem, as stored in the file.
+
+    Attributes:
+        horizon: Prediction horizon ``T`` in s.
+        Q: State weight ``(nx, nx)`` (symmetric PSD).
+        R: Input weight ``(nu, nu)`` (symmetric PD).
+        terminal: One of :data:`TERMINAL_KINDS`.
+        P: Explicit terminal weight ``(nx, nx)`` (only with ``terminal = "explicit"``).
+        alpha: Explicit terminal-set level (only with ``terminal = "explicit"``).
+        kappa: Quasi-infinite ``kappa`` (``lyapunov`` only); None lets rhc.terminal choose.
+        terminal_set: Impose ``x(T)'Px <= alpha``.
+        u_min: Lower input bound ``(nu,)`` or None (unbounded).
+        u_max: Upper input bound ``(nu,)`` or None (unbounded).
+    """
+
+    horizon: float
+    Q: Matrix
+    R: Matrix
+    terminal: str = "lyapunov"
+    P: Matrix | None = None
+    alpha: float | None = None
+    kappa: float | None = None
+    terminal_set: bool = False
+    u_min: tuple[float, ...] | None = None
+    u_max: tuple[float, ...] | None = None
+
+    @property
+    def Q_array(self) -> np.ndarray:  # noqa: N802 - matrix name from the thesis
+        """``Q`` as a ``(nx, nx)`` array."""
+        return np.array(self.Q, dtype=float)
+
+    @property
+    def R_array(self) -> np.ndarray:  # noqa: N802
+        """``R`` as a ``(nu, nu)`` array."""
+        return np.array(self.R, dtype=float)
+
+    @property
+    def P_array(self) -> np.ndarray | None:  # noqa: N802
+        """Explicit ``P`` as ``(nx, nx)`` array, or None."""
+        return None if self.P is None else np.array(self.P, dtype=float)
+
+    @property
+    def u_lb(self) -> np.ndarray | None:
+        """Lower input bound ``(nu,)`` or None."""
+        return None if self.u_min is None else np.array(self.u_min, dtype=float)
+
+    @property
+    def u_ub(self) -> np.ndarray | None:
+        """Upper input bound ``(nu,)`` or None."""
+        return None if self.u_max is None else np.array(self.u_max, dtype=float)
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """A solver name from :data:`rhc.solvers.SOLVERS` and an instance of its settings class."""
+
+    name: str
+    settings: Any
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Controller modes to run, the period ``h`` in s and further ControllerSettings fields."""
+
+    modes: tuple[str, ...]
+    period: float
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Validated ``ControllerSettings`` fields other than ``mode`` and ``period``."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "options", types.MappingProxyType(dict(self.options)))
+
+    def __hash__(self) -> int:
+        return hash((self.modes, self.period, json.dumps(plain(self.options), sort_keys=True)))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, ControllerSpec):
+            return NotImplemented
+        return (self.modes, self.period, dict(self.options)) == (
+            other.modes,
+            other.period,
+            dict(other.options),
+        )
+
+    def settings(self, mode: str) -> Any:
+        """The ``rhc.controller.ControllerSettings`` for one mode."""
+        from rhc.controller import ControllerSettings
+
+        return ControllerSettings(mode=mode, period=self.period, **dict(self.options))
+
+
+@dataclass(frozen=True)
+class DisturbanceSpec:
+    """A disturbance kind from :data:`harness.disturbances.DISTURBANCES` and its params."""
+
+    kind: str
+    params: Any
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Initial state ``x0`` ``(nx,)``, duration in s, seeds (the first is the default)."""
+
+    x0: tuple[float, ...]
+    duration: float
+    seeds: tuple[int, ...] = (0,)
+
+
+@dataclass(frozen=True)
+class RobustnessSpec:
+    """Chapter-3 certificate settings.
+
+    Attributes:
+        b: Perturbation bound ``|g| <= b`` (units of the state derivative).
+        region_radius: Radius of the ball on which the Lipschitz constant ``K_J`` of
+            ``J*`` is estimated (state units).
+        n_samples: Number of sampled states for the ``K_J`` estimate.
+    """
+
+    b: float
+    region_radius: float
+    n_samples: int = 200
+
+
+@dataclass(frozen=True)
+class GoldenSpec:
+    """Tolerance band of the regression goldens: ``|got - want| <= abs + rel |want|``."""
+
+    rel: float = 1e-2
+    abs: float = 1e-3
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A fully validated scenario. Build with :func:`load_scenario` / :func:`parse_scenario`."""
+
+    name: str
+    description: str
+    plant: PlantSpec
+    model: ModelSpec
+    ocp: OCPSpec
+    solver: SolverSpec
+    controller: ControllerSpec
+    disturbances: tuple[DisturbanceSpec, ...]
+    run: RunSpec
+    robustness: RobustnessSpec | None = None
+    goldens: GoldenSpec = GoldenSpec()
+    source: str = field(default="<string>", compare=False)
+    """Where the scenario was read from (file path or ``<string>``)."""
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """Controller modes the scenario runs."""
+        return self.controller.modes
+
+    @property
+    def seed(self) -> int:
+        """Default seed (the first of ``run.seeds``)."""
+        return self.run.seeds[0]
+
+    @property
+    def steps_per_period(self) -> int:
+        """Physics steps per control period, ``h / dt``."""
+        return round(self.controller.period / self.plant.dt)
+
+    @property
+    def n_periods(self) -> int:
+        """Control periods in a run, ``duration / h``."""
+        return round(self.run.duration / self.controller.period)
+
+    def resolved(self) -> dict[str, Any]:
+        """Everything, defaults filled in, as a JSON/TOML-serialisable dict.
+
+        Parsing the result again (:func:`parse_scenario`) gives an equal scenario.
+        """
+        ocp = drop_none(plain(self.ocp))
+        out: dict[str, Any] = {
+            "name": self.name,
+            "description": self.description,
+            "plant": {"kind": self.plant.kind, **drop_none(plain(self.plant.params))},
+            "model": {"name": self.model.name, **drop_none(plain(dict(self.model.params)))},
+            "ocp": ocp,
+            "solver": {"name": self.solver.name, **drop_none(plain(self.solver.settings))},
+            "controller": {
+                "modes": list(self.controller.modes),
+                "period": self.controller.period,
+                **drop_none(plain(dict(self.controller.options))),
+            },
+            "disturbance": [
+                {"kind": d.kind, **drop_none(plain(d.params))} for d in self.disturbances
+            ],
+            "run": plain(self.run),
+            "goldens": plain(self.goldens),
+        }
+        if self.robustness is not None:
+            out["robustness"] = plain(self.robustness)
+        return out
+
+    def to_toml(self) -> str:
+        """The resolved scenario as TOML text (what ``rhc-harness show`` prints)."""
+        return _to_toml(self.resolved())
+
+    def with_overrides(
+        self,
+        *,
+        modes: Sequence[str] | None = None,
+        seed: int | None = None,
+        duration: float | None = None,
+    ) -> Scenario:
+        """A copy with other modes, a single seed and/or another duration, re-validated."""
+        data = self.resolved()
+        if modes is not None:
+            data["controller"]["modes"] = list(modes)
+        if seed is not None:
+            data["run"]["seeds"] = [seed]
+        if duration is not None:
+            data["run"]["duration"] = duration
+        return parse_scenario(data, source=f"{self.source} (overridden)")
+
+
+# --------------------------------------------------------------------------------------
+# Registries (looked up lazily so that parsing needs only what a scenario names)
+# --------------------------------------------------------------------------------------
+
+
+def _choice(kind: str, path: str, known: Sequence[str], what: str) -> None:
+    if kind not in known:
+        close = difflib.get_close_matches(kind, list(known), n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise FieldError(path, f"unknown {what} {kind!r}{hint} (known: {', '.join(sorted(known))})")
+
+
+def _plant_params_type(kind: str, path: str) -> type:
+    from harness import plants
+
+    _choice(kind, path, list(plants.PLANTS), "plant kind")
+    return plants.params_type(kind)
+
+
+def _solver_settings_type(name: str, path: str) -> type:
+    solvers = importlib.import_module("rhc.solvers")
+    _choice(name, path, list(solvers.SOLVERS), "solver")
+    return solvers.SOLVERS[name][0]
+
+
+def _disturbance_params_type(kind: str, path: str) -> type:
+    disturbances = importlib.import_module("harness.disturbances")
+    _choice(kind, path, list(disturbances.DISTURBANCES), "disturbance kind")
+    return disturbances.DISTURBANCES[kind][0]
+
+
+# --------------------------------------------------------------------------------------
+# Section parsers
+# --------------------------------------------------------------------------------------
+
+
+def _table(data: Mapping[str, Any], key: str, required: bool = True) -> dict[str, Any] | None:
+    if key not in data:
+        if required:
+            raise FieldError(key, "missing required table; expected a [" + key + "] section")
+        return None
+    value = data[key]
+    if not isinstance(value, dict):
+        raise FieldError(key, f"found {describe(value)}; expected a table [{key}]")
+    return value
+
+
+def _required_table(data: Mapping[str, Any], key: str) -> dict[str, Any]:
+    table = _table(data, key)
+    if table is None:  # unreachable: _table raises for a missing required table
+        raise FieldError(key, "missing required table")
+    return table
+
+
+def _string(table: Mapping[str, Any], key: str, path: str, expected: str) -> str:
+    value = require(table, key, path, expected)
+    if not isinstance(value, str):
+        raise FieldError(join_path(path, key), f"found {describe(value)}; expected {expected}")
+    return value
+
+
+def _number(value: Any, path: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise FieldError(path, f"found {describe(value)}; expected a number")
+    out = float(value)
+    if not math.isfinite(out):
+        raise FieldError(path, f"found {out}; expected a finite number")
+    if positive and out <= 0:
+        raise FieldError(path, f"found {out}; expected a number > 0")
+    return out
+
+
+def _parse_plant(data: Mapping[str, Any]) -> PlantSpec:
+    table = _required_table(data, "plant")
+    kind = _string(table, "kind", "plant", "a plant kind string, e.g. 'ode'")
+    params_cls = _plant_params_type(kind, "plant.kind")
+    params = build_dataclass(params_cls, {k: v for k, v in table.items() if k != "kind"}, "plant")
+    dt = getattr(params, "dt", None)
+    if not isinstance(dt, float | int) or not dt > 0:
+        raise FieldError("plant.dt", f"found {dt!r}; expected a physics step > 0 s")
+    return PlantSpec(kind=kind, params=params)
+
+
+def _parse_model(data: Mapping[str, Any]) -> tuple[ModelSpec, Any]:
+    from rhc.models import MODELS
+
+    table = _required_table(data, "model")
+    name = _string(table, "name", "model", "a nominal model name")
+    _choice(name, "model.name", list(MODELS), "nominal model")
+    ctor = MODELS[name]
+    signature = inspect.signature(ctor)
+    hints = typing.get_type_hints(ctor)
+    known = list(signature.parameters)
+    raw = {k: v for k, v in table.items() if k != "name"}
+    check_keys(raw, "model", known)
+    params = {k: coerce(v, hints.get(k, Any), join_path("model", k)) for k, v in raw.items()}
+    try:
+        model = ctor(**params)
+    except (ValueError, TypeError) as err:
+        raise FieldError("model", f"rejected by {name}: {err}") from None
+    return ModelSpec(name=name, params=params), model
+
+
+def _weight(value: Any, n: int, path: str, *, definite: bool) -> np.ndarray:
+    """A weight matrix from a scalar (times I), a diagonal list, or a full matrix."""
+    if isinstance(value, bool):
+        raise FieldError(path, f"found {describe(value)}; expected a number or array")
+    if isinstance(value, int | float):
+        mat = float(value) * np.eye(n)
+    else:
+        arr = coerce_array(value, path, None)
+        if arr.shape == (n,):
+            mat = np.diag(arr)
+        elif arr.shape == (n, n):
+            mat = arr
+        else:
+            raise FieldError(
+                path,
+                f"found shape {arr.shape}; expected a diagonal of {n} entries or a {n}x{n} matrix",
+            )
+    if not np.all(np.isfinite(mat)):
+        raise FieldError(path, "found non-finite entries; expected finite numbers")
+    if not np.allclose(mat, mat.T, rtol=0.0, atol=1e-12):
+        raise FieldError(path, f"found a non-symmetric matrix {mat.tolist()}; expected symmetric")
+    eig_min = float(np.linalg.eigvalsh(mat).min())
+    if definite and eig_min <= 0:
+        raise FieldError(
+            path, f"found smallest eigenvalue {eig_min:.6g}; expected positive definite"
+        )
+    if not definite and eig_min < -1e-12:
+        raise FieldError(
+            path, f"found smallest eigenvalue {eig_min:.6g}; expected positive semidefinite"
+        )
+    return mat
+
+
+def _bound(value: Any, nu: int, path: str) -> tuple[float, ...]:
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return (float(value),) * nu
+    arr = coerce_array(value, path, None)
+    if arr.shape != (nu,):
+        raise FieldError(path, f"found shape {arr.shape}; expected a number or {nu} entries")
+    return tuple(float(v) for v in arr)
+
+
+_OCP_KEYS = (
+    "horizon",
+    "Q",
+    "R",
+    "terminal",
+    "P",
+    "alpha",
+    "kappa",
+    "terminal_set",
+    "u_min",
+    "u_max",
+)
+
+
+def _parse_ocp(data: Mapping[str, Any], nx: int, nu: int) -> OCPSpec:
+    table = _required_table(data, "ocp")
+    check_keys(table, "ocp", _OCP_KEYS)
+    horizon = _number(require(table, "horizon", "ocp", "T in s"), "ocp.horizon", positive=True)
+    q = _weight(require(table, "Q", "ocp", "a weight"), nx, "ocp.Q", definite=False)
+    r = _weight(require(table, "R", "ocp", "a weight"), nu, "ocp.R", definite=True)
+    terminal = table.get("terminal", "lyapunov")
+    if terminal not in TERMINAL_KINDS:
+        raise FieldError(
+            "ocp.terminal",
+            f"found {describe(terminal)}; expected one of {', '.join(TERMINAL_KINDS)}",
+        )
+    p = None
+    alpha = None
+    if terminal == "explicit":
+        p = _as_matrix(
+            _weight(require(table, "P", "ocp", "a terminal weight"), nx, "ocp.P", definite=True)
+        )
+        if "alpha" in table:
+            alpha = _number(table["alpha"], "ocp.alpha", positive=True)
+    else:
+        for key in ("P", "alpha"):
+            if key in table:
+                raise FieldError(
+                    f"ocp.{key}",
+                    f"given with terminal = {terminal!r}; expected only with terminal = 'explicit'",
+                )
+    kappa = None
+    if "kappa" in table:
+        if terminal != "lyapunov":
+            raise FieldError("ocp.kappa", "expected only with terminal = 'lyapunov'")
+        kappa = _number(table["kappa"], "ocp.kappa")
+        if kappa < 0:
+            raise FieldError("ocp.kappa", f"found {kappa}; expected kappa >= 0")
+    terminal_set = table.get("terminal_set", False)
+    if not isinstance(terminal_set, bool):
+        raise FieldError("ocp.terminal_set", f"found {describe(terminal_set)}; expected a boolean")
+    if terminal_set and terminal == "none":
+        raise FieldError("ocp.terminal_set", "true needs terminal = 'lyapunov' or 'explicit'")
+    if terminal_set and terminal == "explicit" and alpha is None:
+        raise FieldError("ocp.alpha", "missing; expected a level > 0 with terminal_set = true")
+    u_min = _bound(table["u_min"], nu, "ocp.u_min") if "u_min" in table else None
+    u_max = _bound(table["u_max"], nu, "ocp.u_max") if "u_max" in table else None
+    if (
+        u_min is not None
+        and u_max is not None
+        and any(a >= b for a, b in zip(u_min, u_max, strict=True))
+    ):
+        raise FieldError(
+            "ocp.u_max", f"found u_min={list(u_min)}, u_max={list(u_max)}; expected u_min < u_max"
+        )
+    return OCPSpec(
+        horizon=horizon,
+        Q=_as_matrix(q),
+        R=_as_matrix(r),
+        terminal=terminal,
+        P=p,
+        alpha=alpha,
+        kappa=kappa,
+        terminal_set=terminal_set,
+        u_min=u_min,
+        u_max=u_max,
+    )
+
+
+def _parse_solver(data: Mapping[str, Any]) -> SolverSpec:
+    table = _required_table(data, "solver")
+    name = _string(table, "name", "solver", "a solver name, e.g. 'bspline_flat'")
+    settings_cls = _solver_settings_type(name, "solver.name")
+    settings = build_dataclass(
+        settings_cls, {k: v for k, v in table.items() if k != "name"}, "solver"
+    )
+    return SolverSpec(name=name, settings=settings)
+
+
+def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
+    from rhc import controller as ctl
+
+    table = _required_table(data, "controller")
+    modes_raw = require(table, "modes", "controller", "an array of mode names")
+    if (
+        not isinstance(modes_raw, list)
+        or not modes_raw
+        or not all(isinstance(m, str) for m in modes_raw)
+    ):
+        raise FieldError(
+            "controller.modes",
+            f"found {describe(modes_raw)}; expected a non-empty array of mode names",
+        )
+    for i, mode in enumerate(modes_raw):
+        _choice(mode, f"controller.modes[{i}]", list(ctl.MODES), "controller mode")
+    if len(set(modes_raw)) != len(modes_raw):
+        raise FieldError("controller.modes", f"found duplicates in {modes_raw}; expected each once")
+    period = _number(
+        require(table, "period", "controller", "the period h in s"),
+        "controller.period",
+        positive=True,
+    )
+    rest = {k: v for k, v in table.items() if k not in ("modes", "period")}
+    hints = typing.get_type_hints(ctl.ControllerSettings)
+    fields = {
+        f.name: f
+        for f in dataclasses.fields(ctl.ControllerSettings)
+        if f.init and f.name not in ("mode", "period")
+    }
+    check_keys(rest, "controller", ["modes", "period", *fields])
+    options = {
+        k: coerce(v, hints.get(k, Any), join_path("controller", k), None) for k, v in rest.items()
+    }
+    for mode in modes_raw:
+        try:
+            ctl.ControllerSettings(mode=mode, period=period, **options)
+        except (ValueError, TypeError) as err:
+            raise FieldError("controller", f"rejected for mode {mode!r}: {err}") from None
+    return ControllerSpec(modes=tuple(modes_raw), period=period, options=options)
+
+
+def _parse_disturbances(data: Mapping[str, Any]) -> tuple[DisturbanceSpec, ...]:
+    raw = data.get("disturbance", [])
+    if isinstance(raw, dict):
+        raw = [raw]
+    if not isinstance(raw, list):
+        raise FieldError("disturbance", f"found {describe(raw)}; expected [[disturbance]] tables")
+    out = []
+    for i, table in enumerate(raw):
+        path = f"disturbance[{i}]"
+        if not isinstance(table, dict):
+            raise FieldError(path, f"found {describe(table)}; expected a table")
+        kind = _string(table, "kind", path, "a disturbance kind string")
+        params_cls = _disturbance_params_type(kind, f"{path}.kind")
+        params = build_dataclass(params_cls, {k: v for k, v in table.items() if k != "kind"}, path)
+        out.append(DisturbanceSpec(kind=kind, params=params))
+    return tuple(out)
+
+
+def _parse_run(data: Mapping[str, Any], nx: int) -> RunSpec:
+    table = _required_table(data, "run")
+    check_keys(table, "run", ("x0", "duration", "seeds"))
+    x0 = coerce_array(require(table, "x0", "run", f"{nx} numbers"), "run.x0", None)
+    if x0.shape != (nx,):
+        raise FieldError("run.x0", f"found shape {x0.shape}; expected ({nx},) for the model")
+    duration = _number(require(table, "duration", "run", "s"), "run.duration", positive=True)
+    seeds_raw = table.get("seeds", [0])
+    if (
+        not isinstance(seeds_raw, list)
+        or not seeds_raw
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds_raw)
+    ):
+        raise FieldError(
+            "run.seeds",
+            f"found {describe(seeds_raw)}; expected a non-empty array of integers >= 0",
+        )
+    return RunSpec(
+        x0=tuple(float(v) for v in x0), duration=duration, seeds=tuple(int(s) for s in seeds_raw)
+    )
+
+
+def _parse_robustness(data: Mapping[str, Any]) -> RobustnessSpec | None:
+    table = _table(data, "robustness", required=False)
+    if table is None:
+        return None
+    spec = build_dataclass(RobustnessSpec, table, "robustness")
+    if spec.b <= 0:
+        raise FieldError("robustness.b", f"found {spec.b}; expected a bound > 0")
+    if spec.region_radius <= 0:
+        raise FieldError(
+            "robustness.region_radius", f"found {spec.region_radius}; expected a radius > 0"
+        )
+    if spec.n_samples < 1:
+        raise FieldError("robustness.n_samples", f"found {spec.n_samples}; expected >= 1")
+    return spec
+
+
+def _parse_goldens(data: Mapping[str, Any]) -> GoldenSpec:
+    table = _table(data, "goldens", required=False)
+    if table is None:
+        return GoldenSpec()
+    spec = build_dataclass(GoldenSpec, table, "goldens")
+    for key in ("rel", "abs"):
+        if getattr(spec, key) < 0:
+            raise FieldError(f"goldens.{key}", f"found {getattr(spec, key)}; expected >= 0")
+    return spec
+
+
+def _whole_multiple(value: float, step: float) -> bool:
+    n = round(value / step)
+    return n >= 1 and abs(n * step - value) <= _REL_TIME_TOL * max(abs(value), 1.0)
+
+
+_TOP_KEYS = (
+    "name",
+    "description",
+    "plant",
+    "model",
+    "ocp",
+    "solver",
+    "controller",
+    "disturbance",
+    "run",
+    "robustness",
+    "goldens",
+)
+
+
+def _parse(data: Mapping[str, Any], source: str) -> Scenario:
+    check_keys(data, "", _TOP_KEYS)
+    name = _string(data, "name", "", "a versioned name like 'my_case_v1'")
+    if not NAME_PATTERN.match(name):
+        raise FieldError(
+            "name",
+            f"found {name!r}; expected lower-case letters, digits and '_' ending in a version "
+            "suffix _vN (e.g. 'thesis_ch4_delay_v1')",
+        )
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise FieldError("description", f"found {describe(description)}; expected a string")
+    plant = _parse_plant(data)
+    model_spec, model = _parse_model(data)
+    ocp = _parse_ocp(data, model.nx, model.nu)
+    solver = _parse_solver(data)
+    controller = _parse_controller(data)
+    disturbances = _parse_disturbances(data)
+    run = _parse_run(data, model.nx)
+    robustness = _parse_robustness(data)
+    goldens = _parse_goldens(data)
+    h = controller.period
+    if not _whole_multiple(h, plant.dt):
+        raise FieldError(
+            "controller.period",
+            f"found h = {h} s with plant.dt = {plant.dt} s; expected a whole multiple of dt",
+        )
+    if not _whole_multiple(run.duration, h):
+        raise FieldError(
+            "run.duration",
+            f"found {run.duration} s with controller.period = {h} s; expected a whole multiple "
+            "of the period",
+        )
+    if ocp.horizon < h - _REL_TIME_TOL:
+        raise FieldError("ocp.horizon", f"found T = {ocp.horizon} s < h = {h} s; expected T >= h")
+    return Scenario(
+        name=name,
+        description=description,
+        plant=plant,
+        model=model_spec,
+        ocp=ocp,
+        solver=solver,
+        controller=controller,
+        disturbances=disturbances,
+        run=run,
+        robustness=robustness,
+        goldens=goldens,
+        source=source,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Public entry points
+# --------------------------------------------------------------------------------------
+
+
+def parse_scenario(data: Mapping[str, Any] | str, source: str = "<string>") -> Scenario:
+    """Validate a scenario given as TOML text or as an already parsed mapping.
+
+    Raises:
+        ScenarioError: one message naming ``source``, the field path, what was found and
+            what is expected.
+    """
+    if isinstance(data, str):
+        try:
+            data = tomllib.loads(data)
+        except tomllib.TOMLDecodeError as err:
+            raise ScenarioError(f"{source}: malformed TOML: {err}") from None
+    if not isinstance(data, Mapping):
+        raise TypeError(f"parse_scenario needs TOML text or a mapping, got {type(data).__name__}")
+    try:
+        return _parse(data, source)
+    except FieldError as err:
+        raise ScenarioError(f"{source}: {err}") from None
+
+
+def list_scenarios() -> list[str]:
+    """Names of the scenarios in the library, sorted."""
+    return sorted(p.stem for p in LIBRARY_DIR.glob("*.toml"))
+
+
+def scenario_path(path_or_name: str | Path) -> Path:
+    """Resolve a file path, or a bare library name (``thesis_ch4_delay_v1``), to a path."""
+    candidate = Path(path_or_name)
+    if candidate.suffix == ".toml" or candidate.exists() or len(candidate.parts) > 1:
+        return candidate
+    return LIBRARY_DIR / f"{path_or_name}.toml"
+
+
+def load_scenario(path_or_name: str | Path) -> Scenario:
+    """Load and validate a scenario file or a library scenario by bare name.
+
+    Raises:
+        ScenarioError: the file is missing, malformed or fails validation.
+    """
+    path = scenario_path(path_or_name)
+    if not path.is_file():
+        known = list_scenarios()
+        close = difflib.get_close_matches(str(path_or_name), known, n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ScenarioError(
+            f"{path}: no such scenario file{hint} (library: {', '.join(known) or 'empty'})"
+        )
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScenarioError(f"{path}: cannot read: {err}") from None
+    return parse_scenario(text, source=str(path))
