@@ -611,15 +611,18 @@ def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
     options = {
         k: coerce(v, hints.get(k, Any), join_path("controller", k), None) for k, v in rest.items()
     }
+    built = None
     for mode in modes_raw:
         try:
-            ctl.ControllerSettings(mode=mode, period=period, **options)
+            built = ctl.ControllerSettings(mode=mode, period=period, **options)
         except (ValueError, TypeError) as err:
             raise FieldError("controller", f"rejected for mode {mode!r}: {err}") from None
+    # every ControllerSettings field, defaults filled in, so resolved() is complete
+    options = {name: getattr(built, name) for name in fields}
     return ControllerSpec(modes=tuple(modes_raw), period=period, options=options)
 
 
-def _parse_disturbances(data: Mapping[str, Any]) -> tuple[DisturbanceSpec, ...]:
+def _parse_disturbances(data: Mapping[str, Any], nx: int) -> tuple[DisturbanceSpec, ...]:
     raw = data.get("disturbance", [])
     if isinstance(raw, dict):
         raw = [raw]
@@ -633,8 +636,21 @@ def _parse_disturbances(data: Mapping[str, Any]) -> tuple[DisturbanceSpec, ...]:
         kind = _string(table, "kind", path, "a disturbance kind string")
         params_cls = _disturbance_params_type(kind, f"{path}.kind")
         params = build_dataclass(params_cls, {k: v for k, v in table.items() if k != "kind"}, path)
+        _check_disturbance_dimension(kind, params, nx, path)
         out.append(DisturbanceSpec(kind=kind, params=params))
     return tuple(out)
+
+
+def _check_disturbance_dimension(kind: str, params: Any, nx: int, path: str) -> None:
+    """Build the disturbance once to let it reject a state dimension it cannot act on."""
+    disturbances = importlib.import_module("harness.disturbances")
+    try:
+        instance = disturbances.make_disturbance(kind, params)
+        check = getattr(instance, "check_dimension", None)
+        if check is not None:
+            check(nx)
+    except (ValueError, TypeError) as err:
+        raise FieldError(path, f"rejected for the model's nx = {nx}: {err}") from None
 
 
 def _parse_run(data: Mapping[str, Any], nx: int) -> RunSpec:
@@ -723,7 +739,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     ocp = _parse_ocp(data, model.nx, model.nu)
     solver = _parse_solver(data)
     controller = _parse_controller(data)
-    disturbances = _parse_disturbances(data)
+    disturbances = _parse_disturbances(data, model.nx)
     run = _parse_run(data, model.nx)
     robustness = _parse_robustness(data)
     goldens = _parse_goldens(data)

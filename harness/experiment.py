@@ -1,0 +1,207 @@
+"""From a validated scenario to closed-loop runs.
+
+:func:`build_setup` turns a :class:`~harness.scenario.Scenario` into the nominal model,
+the terminal ingredients, the OCP and the solver (built once). :func:`run_scenario`
+runs one controller mode; :func:`compare_scenario` runs several on identical
+disturbance realisations: every mode gets its own fresh plant and controller and a
+fresh ``numpy.random.Generator`` from the same seed, so every random draw of the
+plant and of the disturbances is the same in every mode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from harness.plants import build_plant
+from harness.plants.base import Disturbance, Plant
+from harness.scenario import Scenario
+from rhc.models import NominalModel, make_model
+from rhc.ocp import OCP
+from rhc.solvers.base import OCPSolver
+
+ProgressCallback = Callable[[float, float], None]
+"""``progress(t, duration)``: simulated time reached and total, both in s."""
+
+
+@dataclass(frozen=True)
+class Setup:
+    """Everything a scenario builds once, shared by its modes.
+
+    Attributes:
+        scenario: The scenario it was built from.
+        model: Nominal model the controller designs on.
+        ocp: The optimal control problem (terminal weight filled in).
+        solver: The OCP solver, built once (solvers keep no state between solves).
+        terminal: ``rhc.terminal.TerminalIngredients`` when ``ocp.terminal = "lyapunov"``,
+            else None.
+    """
+
+    scenario: Scenario
+    model: NominalModel
+    ocp: OCP
+    solver: OCPSolver
+    terminal: object | None = None
+
+
+def build_model(scenario: Scenario) -> NominalModel:
+    """The scenario's nominal model."""
+    return make_model(scenario.model.name, **dict(scenario.model.params))
+
+
+def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | None]:
+    """The OCP of a scenario and, for ``terminal = "lyapunov"``, its terminal ingredients.
+
+    ``lyapunov``: ``P`` and (with ``terminal_set``) ``alpha`` from
+    ``rhc.terminal.terminal_ingredients``; ``explicit``: the file's ``P`` / ``alpha``;
+    ``none``: ``P = 0`` and no terminal set.
+    """
+    spec = scenario.ocp
+    q, r = spec.Q_array, spec.R_array
+    ingredients = None
+    alpha: float | None = None
+    if spec.terminal == "lyapunov":
+        from rhc.terminal import terminal_ingredients
+
+        ingredients = terminal_ingredients(
+            model, q, r, u_lb=spec.u_lb, u_ub=spec.u_ub, kappa=spec.kappa
+        )
+        p = np.asarray(ingredients.P, dtype=float)
+        if spec.terminal_set:
+            alpha = float(ingredients.alpha)
+    elif spec.terminal == "explicit":
+        p = spec.P_array
+        if spec.terminal_set:
+            alpha = spec.alpha
+    else:
+        p = np.zeros((model.nx, model.nx))
+    if alpha is not None and not np.isfinite(alpha):
+        alpha = None  # the whole space: no constraint to impose
+    ocp = OCP(
+        model=model,
+        horizon=spec.horizon,
+        Q=q,
+        R=r,
+        P=p,
+        u_lb=spec.u_lb,
+        u_ub=spec.u_ub,
+        terminal_alpha=alpha,
+    )
+    return ocp, ingredients
+
+
+def build_setup(scenario: Scenario) -> Setup:
+    """Model, OCP (with terminal ingredients) and solver of a scenario."""
+    from rhc.solvers import make_solver
+
+    model = build_model(scenario)
+    ocp, ingredients = build_ocp(scenario, model)
+    solver = make_solver(scenario.solver.name, ocp, scenario.solver.settings)
+    return Setup(scenario=scenario, model=model, ocp=ocp, solver=solver, terminal=ingredients)
+
+
+def build_disturbance(scenario: Scenario) -> Disturbance | None:
+    """The scenario's disturbances as one Disturbance (a sum when several), or None."""
+    if not scenario.disturbances:
+        return None
+    from harness.disturbances import DisturbanceSum, make_disturbance
+
+    parts = [make_disturbance(d.kind, d.params) for d in scenario.disturbances]
+    if len(parts) == 1:
+        return parts[0]
+    return DisturbanceSum(parts)
+
+
+def build_plant_for(scenario: Scenario, model: NominalModel) -> Plant:
+    """A fresh plant (with fresh disturbance objects) for one run."""
+    return build_plant(
+        scenario.plant.kind, scenario.plant.params, model, build_disturbance(scenario)
+    )
+
+
+def _check_mode(scenario: Scenario, mode: str) -> None:
+    from rhc.controller import MODES
+
+    if mode not in MODES:
+        raise ValueError(f"unknown controller mode {mode!r}; known modes: {', '.join(MODES)}")
+
+
+def run_mode(
+    setup: Setup,
+    mode: str,
+    seed: int,
+    progress: ProgressCallback | None = None,
+):
+    """One closed-loop run of ``mode`` with a fresh plant, controller and Generator(seed).
+
+    Returns:
+        ``harness.runner.RunLog``.
+    """
+    from harness.runner import run_closed_loop
+    from rhc.controller import make_controller
+
+    scenario = setup.scenario
+    _check_mode(scenario, mode)
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    plant = build_plant_for(scenario, setup.model)
+    controller = make_controller(scenario.controller.settings(mode), setup.solver)
+    rng = np.random.default_rng(int(seed))
+    return run_closed_loop(
+        plant,
+        controller,
+        np.array(scenario.run.x0, dtype=float),
+        scenario.run.duration,
+        rng,
+        progress=progress,
+    )
+
+
+def run_scenario(
+    scenario: Scenario,
+    mode: str | None = None,
+    seed: int | None = None,
+    progress: ProgressCallback | None = None,
+):
+    """Run one mode (default: the scenario's first) with one seed (default: its first).
+
+    Returns:
+        ``harness.runner.RunLog``.
+    """
+    mode = scenario.modes[0] if mode is None else mode
+    seed = scenario.seed if seed is None else seed
+    return run_mode(build_setup(scenario), mode, seed, progress)
+
+
+def compare_scenario(
+    scenario: Scenario,
+    modes: Sequence[str] | None = None,
+    seed: int | None = None,
+    progress: Callable[[str], ProgressCallback | None] | None = None,
+) -> dict:
+    """Run several modes on identical disturbance realisations.
+
+    Args:
+        scenario: The scenario.
+        modes: Modes to run (default: the scenario's ``controller.modes``).
+        seed: Seed of every mode's Generator (default: the scenario's first seed).
+        progress: Optional factory ``progress(mode) -> callback`` for per-mode progress.
+
+    Returns:
+        ``{mode: RunLog}`` in the order of ``modes``.
+    """
+    modes = tuple(scenario.modes if modes is None else modes)
+    if not modes:
+        raise ValueError("compare_scenario needs at least one mode")
+    if len(set(modes)) != len(modes):
+        raise ValueError(f"modes must be distinct, got {list(modes)}")
+    for mode in modes:
+        _check_mode(scenario, mode)
+    seed = scenario.seed if seed is None else seed
+    setup = build_setup(scenario)
+    return {
+        mode: run_mode(setup, mode, seed, None if progress is None else progress(mode))
+        for mode in modes
+    }
