@@ -1,0 +1,150 @@
+"""Costates along a given trajectory by backward integration of the adjoint equation.
+
+Convention (the one :class:`~rhc.plan.Plan` uses): ``H = x'Qx + u'Ru + lam'f(x, u)`` with
+no factor 1/2, so along an optimum ``lam = dJ*/dx`` and
+
+    lam' = -H_x = -(2 Q x + f_x(x, u)' lam),     lam(T) = 2 P x(T) + psi_x(x(T))' nu,
+
+where ``psi(x(T)) = 0`` is the optional terminal equality with multiplier ``nu`` (the cost is
+augmented by ``nu' psi``). ``f_x`` comes from the model's automatic-differentiation Jacobian.
+
+Solvers whose method yields no costates (B-spline parametrisation, the LQ oracle checks)
+and the neighbouring-extremal correction use this function.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.interpolate import CubicSpline
+
+from rhc.ocp import OCP
+
+ADJOINT_RTOL = 1e-10
+"""Relative tolerance of the backward adjoint integration."""
+ADJOINT_ATOL = 1e-12
+"""Absolute tolerance of the backward adjoint integration."""
+
+
+def terminal_costate(ocp: OCP, x_end: np.ndarray, nu: np.ndarray | None = None) -> np.ndarray:
+    """``lam(T) = 2 P x(T) + psi_x(x(T))' nu`` ``(nx,)`` (second term only when ``nu`` given)."""
+    x_end = np.asarray(x_end, dtype=float).reshape(-1)
+    lam_t = 2.0 * ocp.P @ x_end
+    if nu is not None:
+        if ocp.terminal_constraint is None:
+            raise ValueError(
+                "a terminal multiplier nu was given but the OCP has no terminal_constraint"
+            )
+        psi = ocp.terminal_constraint
+        xs = ca.SX.sym("x", ocp.model.nx)
+        jac = ca.Function("psi_x", [xs], [ca.jacobian(psi(xs), xs)])
+        psi_x = np.asarray(jac(x_end), dtype=float)
+        nu = np.asarray(nu, dtype=float).reshape(-1)
+        if nu.shape != (psi_x.shape[0],):
+            raise ValueError(
+                f"terminal multiplier nu must have shape ({psi_x.shape[0]},), got {nu.shape}"
+            )
+        lam_t = lam_t + psi_x.T @ nu
+    return lam_t
+
+
+def costates_by_adjoint(
+    ocp: OCP,
+    t: np.ndarray,
+    x: np.ndarray,
+    u: np.ndarray,
+    u_interp: str,
+    nu: np.ndarray | None = None,
+) -> np.ndarray:
+    """Integrate the adjoint equation backward along a trajectory.
+
+    Args:
+        ocp: The problem (gives ``Q``, ``P``, the model's ``f_x`` and ``psi``).
+        t: Strictly increasing times ``(K,)`` in s, ``t[0] = 0``, ``t[-1]`` the horizon end.
+        x: States ``(K, nx)`` on ``t``; interpolated by a cubic spline in between (a linear
+            interpolant when ``K < 4``).
+        u: Inputs ``(K, nu)`` on ``t``; interpolated as ``u_interp`` says.
+        u_interp: ``"linear"`` or ``"zoh"`` (``u[i]`` held on ``[t[i], t[i+1])``).
+        nu: Terminal-equality multiplier ``(m,)`` or None.
+
+    Returns:
+        Costates ``lam`` ``(K, nx)`` on ``t`` (units: cost per state unit).
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    nx, nu_dim = ocp.model.nx, ocp.model.nu
+    if t.ndim != 1 or t.size < 2 or np.any(np.diff(t) <= 0):
+        raise ValueError(f"t must be strictly increasing with at least 2 entries, got {t}")
+    if x.shape != (t.size, nx):
+        raise ValueError(f"x must have shape ({t.size}, {nx}), got {x.shape}")
+    if u.shape != (t.size, nu_dim):
+        raise ValueError(f"u must have shape ({t.size}, {nu_dim}), got {u.shape}")
+    if u_interp not in ("linear", "zoh"):
+        raise ValueError(f"u_interp must be 'linear' or 'zoh', got {u_interp!r}")
+
+    if t.size >= 4:
+        x_spline = CubicSpline(t, x, axis=0)
+
+        def x_of(s: float) -> np.ndarray:
+            return x_spline(s)
+    else:
+
+        def x_of(s: float) -> np.ndarray:
+            return np.array([np.interp(s, t, col) for col in x.T])
+
+    def u_of(s: float) -> np.ndarray:
+        if u_interp == "zoh":
+            i = int(np.searchsorted(t, s, side="right")) - 1
+            return u[min(max(i, 0), t.size - 1)]
+        return np.array([np.interp(s, t, col) for col in u.T])
+
+    q2 = 2.0 * ocp.Q
+    model = ocp.model
+    a_const = model.linearize_origin()[0] if model.is_linear else None
+
+    def rhs(s: float, lam: np.ndarray) -> np.ndarray:
+        xs = x_of(s)
+        a = a_const if a_const is not None else model.linearize(xs, u_of(s))[0]
+        return -(q2 @ xs + a.T @ lam)
+
+    lam_end = terminal_costate(ocp, x[-1], nu)
+    # Piecewise-constant inputs make f_x discontinuous at the grid points for input-dependent
+    # Jacobians; integrating interval by interval keeps the tolerance honest there.
+    if u_interp == "zoh" and not model.is_linear:
+        lam = np.empty((t.size, nx))
+        lam[-1] = lam_end
+        for i in range(t.size - 1, 0, -1):
+            u_i = u[i - 1]
+
+            def rhs_i(s: float, lam: np.ndarray, u_i: np.ndarray = u_i) -> np.ndarray:
+                xs = x_of(s)
+                return -(q2 @ xs + model.linearize(xs, u_i)[0].T @ lam)
+
+            sol = solve_ivp(
+                rhs_i,
+                (t[i], t[i - 1]),
+                lam[i],
+                method="DOP853",
+                rtol=ADJOINT_RTOL,
+                atol=ADJOINT_ATOL,
+            )
+            if not sol.success:
+                raise RuntimeError(
+                    f"adjoint integration failed on [{t[i - 1]}, {t[i]}]: {sol.message}"
+                )
+            lam[i - 1] = sol.y[:, -1]
+        return lam
+    sol = solve_ivp(
+        rhs,
+        (t[-1], t[0]),
+        lam_end,
+        method="DOP853",
+        t_eval=t[::-1],
+        rtol=ADJOINT_RTOL,
+        atol=ADJOINT_ATOL,
+    )
+    if not sol.success:
+        raise RuntimeError(f"adjoint integration failed: {sol.message}")
+    return sol.y.T[::-1].copy()

@@ -1,0 +1,161 @@
+"""Finite-horizon LQ oracle: the exact solution of the unconstrained linear problem.
+
+For ``x' = A x + B u`` and ``J = int_0^T (x'Qx + u'Ru) dt + x(T)'P x(T)`` (no factor 1/2) the
+optimum is ``u = -R^-1 B' S(t) x`` with the Riccati differential equation
+
+    -S' = Q + A'S + S A - S B R^-1 B' S,      S(T) = P,
+
+``J* = x0' S(0) x0`` and the costate ``lam = 2 S x`` (convention ``H = L + lam'f``).
+The Riccati equation is integrated once backward at construction (DOP853, rtol 1e-11,
+atol 1e-13) and kept as a dense solution; the closed-loop state-transition matrix
+``Phi(t)`` (``x(t) = Phi(t) x0``) is integrated once forward on the plan grid, so a solve is
+a matrix-vector product.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from rhc.ocp import OCP
+from rhc.plan import Plan, SolveStatus, failed_plan
+
+RICCATI_RTOL = 1e-11
+"""Relative tolerance of the Riccati and closed-loop integrations."""
+RICCATI_ATOL = 1e-13
+"""Absolute tolerance of the Riccati and closed-loop integrations."""
+
+
+class FiniteHorizonLQ:
+    """Exact (to integration tolerance) solver of the unconstrained linear-quadratic OCP.
+
+    Args:
+        ocp: Problem with a *linear* model, no input bounds, no terminal set and no terminal
+            equality (ValueError otherwise).
+        n_grid: Number of plan grid points on ``[0, T]`` (>= 2).
+    """
+
+    name = "lq_exact"
+
+    def __init__(self, ocp: OCP, n_grid: int = 501) -> None:
+        if not ocp.model.is_linear:
+            raise ValueError(
+                f"lq_exact needs a linear model; {ocp.model.name!r} is nonlinear "
+                "(use 'transcription' or 'bspline_flat')"
+            )
+        if ocp.has_input_bounds:
+            raise ValueError(
+                "lq_exact solves the unconstrained problem only; the OCP has input bounds "
+                f"u_lb={ocp.u_lb}, u_ub={ocp.u_ub}"
+            )
+        if ocp.terminal_alpha is not None:
+            raise ValueError(
+                f"lq_exact cannot impose the terminal set x'Px <= {ocp.terminal_alpha}"
+            )
+        if ocp.terminal_constraint is not None:
+            raise ValueError("lq_exact cannot impose a terminal equality constraint")
+        if not isinstance(n_grid, int) or n_grid < 2:
+            raise ValueError(f"n_grid must be an int >= 2, got {n_grid!r}")
+        self.ocp = ocp
+        self.n_grid = n_grid
+        nx = ocp.model.nx
+        a, b = ocp.model.linearize_origin()
+        self._a, self._b = a, b
+        q, r, p = np.array(ocp.Q), np.array(ocp.R), np.array(ocp.P)
+        r_inv_bt = np.linalg.solve(r, b.T)
+        self._r_inv_bt = r_inv_bt
+        horizon = ocp.horizon
+
+        def riccati_rhs(_t: float, s_flat: np.ndarray) -> np.ndarray:
+            s = s_flat.reshape(nx, nx)
+            ds = -(q + a.T @ s + s @ a - s @ b @ r_inv_bt @ s)
+            return ds.reshape(-1)
+
+        sol = solve_ivp(
+            riccati_rhs,
+            (horizon, 0.0),
+            p.reshape(-1),
+            method="DOP853",
+            rtol=RICCATI_RTOL,
+            atol=RICCATI_ATOL,
+            dense_output=True,
+        )
+        if not sol.success:
+            raise ValueError(f"Riccati integration failed: {sol.message}")
+        self._riccati = sol.sol
+
+        self.t_grid = np.linspace(0.0, horizon, n_grid)
+        s_grid = np.stack([self.riccati_at(ti) for ti in self.t_grid])
+        self._s_grid = s_grid
+        self._k_grid = -np.einsum("ij,kjl->kil", r_inv_bt, s_grid)  # (K, nu, nx)
+
+        def transition_rhs(t: float, phi_flat: np.ndarray) -> np.ndarray:
+            a_cl = a - b @ r_inv_bt @ self.riccati_at(t)
+            return (a_cl @ phi_flat.reshape(nx, nx)).reshape(-1)
+
+        sol_phi = solve_ivp(
+            transition_rhs,
+            (0.0, horizon),
+            np.eye(nx).reshape(-1),
+            method="DOP853",
+            t_eval=self.t_grid,
+            rtol=RICCATI_RTOL,
+            atol=RICCATI_ATOL,
+        )
+        if not sol_phi.success:
+            raise ValueError(f"closed-loop transition integration failed: {sol_phi.message}")
+        self._phi_grid = sol_phi.y.T.reshape(n_grid, nx, nx)
+
+    def riccati_at(self, t: float) -> np.ndarray:
+        """Riccati solution ``S(t)`` ``(nx, nx)`` at plan time ``t`` in s, ``0 <= t <= T``."""
+        if not -1e-12 <= t <= self.ocp.horizon + 1e-12:
+            raise ValueError(f"t must lie in [0, {self.ocp.horizon}] s, got {t}")
+        nx = self.ocp.model.nx
+        s = np.asarray(self._riccati(float(t)), dtype=float).reshape(nx, nx)
+        return 0.5 * (s + s.T)
+
+    def riccati_gain_at(self, t: float) -> np.ndarray:
+        """Optimal feedback gain ``K(t) = -R^-1 B' S(t)`` ``(nu, nx)``, so ``u = K(t) x``."""
+        return -self._r_inv_bt @ self.riccati_at(t)
+
+    def value(self, x0: np.ndarray) -> float:
+        """Optimal cost ``J* = x0' S(0) x0``."""
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        return float(x0 @ self._s_grid[0] @ x0)
+
+    def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
+        """Optimal plan from ``x0`` ``(nx,)`` on the fixed grid (``warm_start`` is unused)."""
+        del warm_start  # the solution is closed-form; nothing to warm-start
+        nx, nu = self.ocp.model.nx, self.ocp.model.nu
+        start = time.perf_counter()
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (nx,):
+            raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            return failed_plan(
+                nx,
+                nu,
+                self.ocp.horizon,
+                self.name,
+                f"non-finite initial state {x0}",
+                time.perf_counter() - start,
+            )
+        x = self._phi_grid @ x0
+        u = np.einsum("kij,kj->ki", self._k_grid, x)
+        lam = 2.0 * np.einsum("kij,kj->ki", self._s_grid, x)
+        cost = float(x0 @ self._s_grid[0] @ x0)
+        elapsed = time.perf_counter() - start
+        return Plan(
+            t=self.t_grid,
+            x=x,
+            u=u,
+            lam=lam,
+            cost=cost,
+            status=SolveStatus.OPTIMAL,
+            message="Riccati closed form",
+            solve_time=elapsed,
+            solver=self.name,
+            u_interp="linear",
+        )
