@@ -5,15 +5,45 @@ The runner calls :meth:`Controller.decide` once per control period ``h`` at
 schedule on ``[t_k, t_k + h)``. Everything about *when* a plan is computed and
 from which state lives inside the controller (see the mode classes below);
 the runner owns only time.
+
+Modes (thesis ch. 4, Algorithm 1; ``docs/methods.md`` has the timing diagram):
+
+* ``ideal``: zero computation time. At ``t_k`` solve from ``x_k``, apply ``u*(0..h)`` at once.
+* ``delayed``: solve from ``x_k`` during ``[t_k, t_{k+1}]``; the answer is applied on
+  ``[t_{k+1}, t_{k+2})``. With ``delayed_alignment = "start"`` (default) the plan is applied
+  from its beginning, ``u*(tau; x_k)`` for ``tau`` in ``[0, h)``: the input computed for a state
+  one period old -- the naive implementation that ignores the delay. With ``"time_aligned"``
+  the part meant for that time, ``u*(h + tau; x_k)``, is applied. First period: ``u = 0``.
+* ``unmodified`` (predict-ahead): at ``t_k`` predict ``x(t_{k+1})`` with the nominal model under
+  the input being applied on ``[t_k, t_{k+1})``, solve from the prediction, apply ``u*(0..h)``
+  on ``[t_{k+1}, t_{k+2})``. First period: ``u = 0``.
+* ``corrected``: as ``unmodified``; right after the solve the neighbouring-extremal sweep is
+  computed (:func:`rhc.extremal.prepare`); at ``t_{k+1}`` only the forward part runs with
+  ``dx0 = x_{k+1} - x_predicted`` (:func:`rhc.extremal.correct`) and ``u* + du`` is applied.
+  ``correction_enabled = False`` applies ``u*`` itself: exactly ``unmodified``.
+
+Delay source: ``"simulated"`` -- the answer is ready exactly at the deadline; ``"measured"`` --
+the wall time of the solve (plus the sweep for ``corrected``) is compared with ``h``; an
+overrun is a missed deadline: the late plan is abandoned, the previous plan's tail is applied,
+and the decision at the period the plan was meant for reports ``deadline_missed``. A failed
+solve likewise falls back to the previous plan's tail (``u = 0`` when there is none). ``ideal``
+has no deadline by definition.
 """
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import casadi as ca
 import numpy as np
+
+from rhc import extremal
+from rhc.plan import Plan
+from rhc.solvers.base import OCPSolver
 
 InputSchedule = Callable[[float], np.ndarray]
 """``u(tau)`` ``(nu,)`` for ``tau`` in s since the period start, ``0 <= tau < h``."""
@@ -57,3 +87,359 @@ class Controller(Protocol):
     def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
         """Decide the input for ``[t, t + h)`` given the state ``x`` ``(nx,)`` measured at ``t``."""
         ...
+
+
+MODES = ("ideal", "delayed", "unmodified", "corrected")
+"""Controller modes, see the module docstring."""
+DELAY_SOURCES = ("simulated", "measured")
+"""Where the computation delay comes from."""
+CORRECTIONS = extremal.VARIANTS
+"""Neighbouring-extremal correction variants (``corrected`` mode)."""
+DELAYED_ALIGNMENTS = ("start", "time_aligned")
+"""Which part of a one-period-old plan the ``delayed`` mode applies."""
+INFO_KEYS = ("dx0_norm", "sweep_time", "correction_time", "prediction_time", "du_max")
+"""Per-period diagnostics every mode reports (``nan`` where a mode has no such step)."""
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Configuration of one controller.
+
+    Attributes:
+        mode: One of :data:`MODES`.
+        period: Control / execution period ``h`` in s (> 0, shorter than the OCP horizon).
+        delay_source: ``"simulated"`` (answer ready exactly at the deadline) or ``"measured"``
+            (real wall-clock solve time; an overrun of ``h`` is a missed deadline).
+        correction: Variant of the ``corrected`` mode: ``"unconstrained"`` (the thesis),
+            ``"saturate"`` or ``"active_set"`` (see :mod:`rhc.extremal`).
+        correction_enabled: ``False`` computes the sweep but applies the nominal ``u*``:
+            ``corrected`` then reduces exactly to ``unmodified``.
+        prediction_steps: RK4 steps over ``[0, h]`` of the nominal prediction; the input is
+            sampled at each step start and held over the step, like the runner's plants do
+            (choose ``h / dt`` to match a plant's physics step ``dt``).
+        sweep_max_step: Longest substep in s of the sweep and of the on-line forward part.
+        active_tol: Distance to a bound (input units) under which a nominal input counts as
+            active (``"active_set"``).
+        delayed_alignment: ``"start"`` or ``"time_aligned"`` (``delayed`` mode only).
+        warm_start: Pass the previous plan to the solver as a warm start.
+    """
+
+    mode: str
+    period: float
+    delay_source: str = "simulated"
+    correction: str = "unconstrained"
+    correction_enabled: bool = True
+    prediction_steps: int = 50
+    sweep_max_step: float = 0.02
+    active_tol: float = 1e-6
+    delayed_alignment: str = "start"
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (
+            ("mode", self.mode, MODES),
+            ("delay_source", self.delay_source, DELAY_SOURCES),
+            ("correction", self.correction, CORRECTIONS),
+            ("delayed_alignment", self.delayed_alignment, DELAYED_ALIGNMENTS),
+        ):
+            if value not in allowed:
+                raise ValueError(
+                    f"ControllerSettings.{name} must be one of {allowed}, got {value!r}"
+                )
+        if not (isinstance(self.period, int | float) and math.isfinite(self.period)):
+            raise TypeError(
+                f"ControllerSettings.period must be a finite number, got {self.period!r}"
+            )
+        if not self.period > 0:
+            raise ValueError(f"ControllerSettings.period must be > 0 s, got {self.period}")
+        if (
+            not isinstance(self.prediction_steps, int)
+            or isinstance(self.prediction_steps, bool)
+            or self.prediction_steps < 1
+        ):
+            raise ValueError(
+                f"ControllerSettings.prediction_steps must be an int >= 1, "
+                f"got {self.prediction_steps!r}"
+            )
+        for name in ("correction_enabled", "warm_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(
+                    f"ControllerSettings.{name} must be a bool, got {getattr(self, name)!r}"
+                )
+        # Validates sweep_max_step and active_tol with their own messages.
+        self.sweep_settings()
+
+    def sweep_settings(self) -> extremal.SweepSettings:
+        """The :class:`rhc.extremal.SweepSettings` these settings imply."""
+        return extremal.SweepSettings(
+            variant=self.correction, max_step=self.sweep_max_step, active_tol=self.active_tol
+        )
+
+
+# ----------------------------------------------------------------------------- schedules
+class ZeroInput:
+    """``u(tau) = 0`` ``(nu,)``."""
+
+    def __init__(self, nu: int) -> None:
+        self._u = np.zeros(nu)
+
+    def __call__(self, tau: float) -> np.ndarray:
+        return self._u.copy()
+
+
+class PlanInput:
+    """``u(tau) = u*(offset + tau)`` of a stored plan (the cheap ``act`` of a nominal plan)."""
+
+    def __init__(self, plan: Plan, offset: float = 0.0) -> None:
+        self.plan = plan
+        self.offset = float(offset)
+
+    def __call__(self, tau: float) -> np.ndarray:
+        return self.plan.u_at(self.offset + tau)
+
+
+class CorrectedInput:
+    """``u(tau) = u*(tau) + du(tau)`` (clipped for the bound-aware variants)."""
+
+    def __init__(self, correction: extremal.Correction) -> None:
+        self.correction = correction
+
+    def __call__(self, tau: float) -> np.ndarray:
+        return self.correction.u_at(tau)
+
+
+# ----------------------------------------------------------------------------- helpers
+@dataclass(frozen=True)
+class _Applied:
+    """The plan whose input is on the plant, and the absolute time of its ``tau = 0``."""
+
+    plan: Plan
+    t_start: float
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A plan computed during the last period, meant for the current one."""
+
+    plan: Plan
+    x_pred: np.ndarray | None
+    data: extremal.CorrectionData | None
+    missed: bool
+    sweep_error: str | None = None
+
+
+def _nan_info() -> dict[str, float]:
+    return dict.fromkeys(INFO_KEYS, float("nan"))
+
+
+class NominalPredictor:
+    """RK4 prediction of the nominal model over one period, the input held per step.
+
+    One CasADi function ``(x0, U) -> x(h)`` built once (``mapaccum`` of an RK4 step).
+    """
+
+    def __init__(self, model_f: ca.Function, period: float, steps: int) -> None:
+        nx, nu = int(model_f.size1_in(0)), int(model_f.size1_in(1))
+        x = ca.SX.sym("x", nx)
+        u = ca.SX.sym("u", nu)
+        dt = period / steps
+        k1 = model_f(x, u)
+        k2 = model_f(x + 0.5 * dt * k1, u)
+        k3 = model_f(x + 0.5 * dt * k2, u)
+        k4 = model_f(x + dt * k3, u)
+        step = ca.Function("rk4_step", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+        self._run = step.mapaccum("rk4_period", steps)
+        self.taus = np.arange(steps) * dt
+        self.nx = nx
+
+    def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray:
+        """Predicted ``x(h)`` ``(nx,)`` from ``x0 (nx,)`` under ``schedule``."""
+        u = np.column_stack([schedule(tau) for tau in self.taus])
+        xs = np.asarray(self._run(x0, u), dtype=float)
+        return xs[:, -1].reshape(self.nx)
+
+
+class _BaseController:
+    """Shared machinery: solving with timing, the fallback tail, the settings."""
+
+    def __init__(self, settings: ControllerSettings, solver: OCPSolver) -> None:
+        self.settings = settings
+        self.solver = solver
+        self.mode = settings.mode
+        self.period = float(settings.period)
+        self.nx = solver.ocp.model.nx
+        self.nu = solver.ocp.model.nu
+        self._applied: _Applied | None = None
+        self._last_plan: Plan | None = None
+
+    def reset(self) -> None:
+        """Forget all plans (start of a run)."""
+        self._applied = None
+        self._last_plan = None
+
+    def _solve(self, x0: np.ndarray) -> tuple[Plan, float]:
+        warm = self._last_plan if self.settings.warm_start else None
+        start = time.perf_counter()
+        plan = self.solver.solve(np.asarray(x0, dtype=float), warm_start=warm)
+        elapsed = time.perf_counter() - start
+        if plan.success:
+            self._last_plan = plan
+        return plan, elapsed
+
+    def _fallback(self, t: float) -> InputSchedule:
+        """The previous applied plan's tail from ``t`` on, or zero input when there is none."""
+        if self._applied is None:
+            return ZeroInput(self.nu)
+        offset = t - self._applied.t_start
+        return PlanInput(self._applied.plan.tail(offset))
+
+
+def _failure_reason(plan: Plan) -> str:
+    return f"solve failed: {plan.status.value}: {plan.message}"
+
+
+class IdealController(_BaseController):
+    """``ideal``: solve from ``x_k`` at ``t_k`` and apply at once (zero computation time)."""
+
+    def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
+        """Solve from the measured ``x (nx,)`` and apply ``u*(0..h)``."""
+        plan, elapsed = self._solve(x)
+        if plan.success:
+            self._applied = _Applied(plan, t)
+            return ControlDecision(
+                PlanInput(plan), plan.status.value, elapsed, None, False, _nan_info()
+            )
+        return ControlDecision(
+            self._fallback(t), plan.status.value, elapsed, _failure_reason(plan), False, _nan_info()
+        )
+
+
+class _DeferredController(_BaseController):
+    """A plan computed during one period is applied on the next one."""
+
+    def __init__(self, settings: ControllerSettings, solver: OCPSolver) -> None:
+        super().__init__(settings, solver)
+        self._pending: _Pending | None = None
+
+    def reset(self) -> None:
+        """Forget all plans (start of a run)."""
+        super().reset()
+        self._pending = None
+
+    def _take_pending(self, t: float) -> tuple[_Pending | None, InputSchedule | None, str | None]:
+        """Check the plan meant for this period: ``(pending, fallback schedule, reason)``.
+
+        A usable pending plan is returned with a ``None`` schedule; otherwise the fallback.
+        """
+        pending = self._pending
+        if pending is None:
+            return None, ZeroInput(self.nu), "first period: u = 0"
+        if pending.missed:
+            return None, self._fallback(t), "deadline missed"
+        if not pending.plan.success:
+            return None, self._fallback(t), _failure_reason(pending.plan)
+        return pending, None, None
+
+    def _missed(self, busy_time: float) -> bool:
+        return self.settings.delay_source == "measured" and busy_time > self.period
+
+
+class DelayedController(_DeferredController):
+    """``delayed``: the plan solved from ``x_k`` is only applied on ``[t_{k+1}, t_{k+2})``."""
+
+    def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
+        """Apply last period's answer, then solve from the measured ``x (nx,)``."""
+        pending, schedule, reason = self._take_pending(t)
+        missed = reason == "deadline missed"
+        if pending is not None:
+            if self.settings.delayed_alignment == "start":
+                self._applied = _Applied(pending.plan, t)
+                schedule = PlanInput(pending.plan)
+            else:
+                self._applied = _Applied(pending.plan, t - self.period)
+                schedule = PlanInput(pending.plan, self.period)
+        plan, elapsed = self._solve(x)
+        self._pending = _Pending(plan, None, None, self._missed(elapsed))
+        return ControlDecision(schedule, plan.status.value, elapsed, reason, missed, _nan_info())
+
+
+class PredictAheadController(_DeferredController):
+    """``unmodified`` and ``corrected``: predict ``x_{k+1}``, solve from it, (correct,) apply."""
+
+    def __init__(self, settings: ControllerSettings, solver: OCPSolver) -> None:
+        super().__init__(settings, solver)
+        self.predictor = NominalPredictor(
+            solver.ocp.model.f, self.period, settings.prediction_steps
+        )
+        self.corrects = settings.mode == "corrected"
+        self.hamiltonian = extremal.Hamiltonian(solver.ocp) if self.corrects else None
+        self._sweep_settings = settings.sweep_settings()
+
+    def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
+        """Apply (and correct) last period's plan, predict ``x(t + h)``, solve from it."""
+        x = np.asarray(x, dtype=float).reshape(self.nx)
+        info = _nan_info()
+        pending, schedule, reason = self._take_pending(t)
+        missed = reason == "deadline missed"
+        if self._pending is not None and self._pending.x_pred is not None:
+            info["dx0_norm"] = float(np.linalg.norm(x - self._pending.x_pred))
+        if pending is not None:
+            self._applied = _Applied(pending.plan, t)
+            schedule = PlanInput(pending.plan)
+            if self.corrects and pending.data is None:
+                reason = f"sweep failed, nominal input applied: {pending.sweep_error}"
+            elif self.corrects:
+                start = time.perf_counter()
+                corr = extremal.correct(pending.data, x - pending.x_pred, self.period)
+                info["correction_time"] = time.perf_counter() - start
+                info["du_max"] = corr.du_max
+                if self.settings.correction_enabled:
+                    schedule = CorrectedInput(corr)
+
+        start = time.perf_counter()
+        x_pred = self.predictor(x, schedule)
+        info["prediction_time"] = time.perf_counter() - start
+
+        plan, elapsed = self._solve(x_pred)
+        busy = elapsed
+        data, sweep_error = None, None
+        if self.corrects and plan.success:
+            start = time.perf_counter()
+            try:
+                data = extremal.prepare(plan, self.hamiltonian, self._sweep_settings)
+            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+                sweep_error = f"{type(exc).__name__}: {exc}"
+            info["sweep_time"] = time.perf_counter() - start
+            busy += info["sweep_time"]
+        self._pending = _Pending(plan, x_pred, data, self._missed(busy), sweep_error)
+        return ControlDecision(schedule, plan.status.value, elapsed, reason, missed, info)
+
+
+def make_controller(settings: ControllerSettings, solver: OCPSolver) -> Controller:
+    """Build the controller of ``settings.mode`` around a built ``solver``.
+
+    Raises:
+        TypeError: ``settings`` is not a :class:`ControllerSettings` or ``solver`` lacks
+            ``ocp`` / ``solve``.
+        ValueError: the period is not shorter than the OCP horizon (twice for a
+            time-aligned ``delayed`` controller).
+    """
+    if not isinstance(settings, ControllerSettings):
+        raise TypeError(f"settings must be ControllerSettings, got {type(settings).__name__}")
+    if not (hasattr(solver, "ocp") and callable(getattr(solver, "solve", None))):
+        raise TypeError(
+            f"solver must implement OCPSolver (attributes ocp, solve), got {type(solver).__name__}"
+        )
+    horizon = float(solver.ocp.horizon)
+    aligned = settings.mode == "delayed" and settings.delayed_alignment == "time_aligned"
+    need = 2 * settings.period if aligned else settings.period
+    if need >= horizon:
+        raise ValueError(
+            f"period h = {settings.period} s is too long for the OCP horizon T = {horizon} s "
+            f"(mode {settings.mode!r} needs {'2h' if aligned else 'h'} < T)"
+        )
+    if settings.mode == "ideal":
+        return IdealController(settings, solver)
+    if settings.mode == "delayed":
+        return DelayedController(settings, solver)
+    return PredictAheadController(settings, solver)
