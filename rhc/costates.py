@@ -17,7 +17,6 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
-from scipy.interpolate import CubicSpline
 
 from rhc.ocp import OCP
 
@@ -62,8 +61,9 @@ def costates_by_adjoint(
     Args:
         ocp: The problem (gives ``Q``, ``P``, the model's ``f_x`` and ``psi``).
         t: Strictly increasing times ``(K,)`` in s, ``t[0] = 0``, ``t[-1]`` the horizon end.
-        x: States ``(K, nx)`` on ``t``; interpolated by a cubic spline in between (a linear
-            interpolant when ``K < 4``).
+        x: States ``(K, nx)`` on ``t``; in between, the piecewise cubic Hermite interpolant
+            whose end slopes are ``f(x, u)`` (one-sided at the grid points for ``"zoh"``), so
+            the interpolation error is fourth order in the grid spacing.
         u: Inputs ``(K, nu)`` on ``t``; interpolated as ``u_interp`` says.
         u_interp: ``"linear"`` or ``"zoh"`` (``u[i]`` held on ``[t[i], t[i+1])``).
         nu: Terminal-equality multiplier ``(m,)`` or None.
@@ -84,15 +84,7 @@ def costates_by_adjoint(
     if u_interp not in ("linear", "zoh"):
         raise ValueError(f"u_interp must be 'linear' or 'zoh', got {u_interp!r}")
 
-    if t.size >= 4:
-        x_spline = CubicSpline(t, x, axis=0)
-
-        def x_of(s: float) -> np.ndarray:
-            return x_spline(s)
-    else:
-
-        def x_of(s: float) -> np.ndarray:
-            return np.array([np.interp(s, t, col) for col in x.T])
+    x_of = _hermite_states(ocp, t, x, u, u_interp)
 
     def u_of(s: float) -> np.ndarray:
         if u_interp == "zoh":
@@ -148,3 +140,26 @@ def costates_by_adjoint(
     if not sol.success:
         raise RuntimeError(f"adjoint integration failed: {sol.message}")
     return sol.y.T[::-1].copy()
+
+
+def _hermite_states(ocp: OCP, t: np.ndarray, x: np.ndarray, u: np.ndarray, u_interp: str):
+    """State interpolant ``s -> x(s)`` ``(nx,)``: cubic Hermite with model slopes."""
+    k = t.size
+    f_map = ocp.model.f.map(k - 1)
+    u_right = u[:-1] if u_interp == "zoh" else u[1:]
+    d0 = np.asarray(f_map(x[:-1].T, u[:-1].T), dtype=float).T  # slope at t_i+ (K-1, nx)
+    d1 = np.asarray(f_map(x[1:].T, u_right.T), dtype=float).T  # slope at t_{i+1}-
+    h = np.diff(t)
+
+    def x_of(s: float) -> np.ndarray:
+        i = min(max(int(np.searchsorted(t, s, side="right")) - 1, 0), k - 2)
+        r = (s - t[i]) / h[i]
+        r2, r3 = r * r, r * r * r
+        return (
+            (2 * r3 - 3 * r2 + 1) * x[i]
+            + (r3 - 2 * r2 + r) * h[i] * d0[i]
+            + (-2 * r3 + 3 * r2) * x[i + 1]
+            + (r3 - r2) * h[i] * d1[i]
+        )
+
+    return x_of
