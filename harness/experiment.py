@@ -17,7 +17,7 @@ import numpy as np
 
 from harness.plants import build_plant
 from harness.plants.base import Disturbance, Plant
-from harness.scenario import Scenario
+from harness.scenario import Scenario, ScenarioError
 from rhc.models import NominalModel, make_model
 from rhc.ocp import OCP
 from rhc.solvers.base import OCPSolver
@@ -93,12 +93,25 @@ def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | No
 
 
 def build_setup(scenario: Scenario) -> Setup:
-    """Model, OCP (with terminal ingredients) and solver of a scenario."""
+    """Model, OCP (with terminal ingredients) and solver of a scenario.
+
+    Raises:
+        ScenarioError: the OCP or the solver rejects the scenario's combination (e.g. an
+            input box with the unconstrained ``lq_exact`` solver).
+    """
     from rhc.solvers import make_solver
 
     model = build_model(scenario)
-    ocp, ingredients = build_ocp(scenario, model)
-    solver = make_solver(scenario.solver.name, ocp, scenario.solver.settings)
+    try:
+        ocp, ingredients = build_ocp(scenario, model)
+    except ValueError as err:
+        raise ScenarioError(f"{scenario.source}: ocp: rejected for this model: {err}") from None
+    try:
+        solver = make_solver(scenario.solver.name, ocp, scenario.solver.settings)
+    except ValueError as err:
+        raise ScenarioError(
+            f"{scenario.source}: solver: {scenario.solver.name!r} rejects this OCP: {err}"
+        ) from None
     return Setup(scenario=scenario, model=model, ocp=ocp, solver=solver, terminal=ingredients)
 
 
@@ -156,6 +169,8 @@ def run_mode(
         scenario.run.duration,
         rng,
         progress=progress,
+        state_names=setup.model.state_names,
+        input_names=setup.model.input_names,
     )
 
 

@@ -1,0 +1,416 @@
+"""The ``rhc-harness`` command line (also ``python -m harness``).
+
+Subcommands: ``list``, ``show``, ``run``, ``compare``, ``regress``; further ones are
+registered from other modules (see :data:`EXTENSION_MODULES`).
+
+Exit codes: :data:`EXIT_OK` 0 success; :data:`EXIT_FAILED` 1 a run failed or a
+regression mismatched; :data:`EXIT_USAGE` 2 bad usage or a bad scenario (one message on
+stderr, no traceback); :data:`EXIT_INTERRUPTED` 130 on Ctrl-C (run folders are written
+atomically, so nothing is left half-written).
+
+Extending: a module listed in :data:`EXTENSION_MODULES` defines
+``register_cli(subparsers, parsers)``; ``subparsers`` is argparse's subparsers object
+(add a command with ``subparsers.add_parser(...)`` and ``set_defaults(handler=fn)``, where
+``fn(args) -> int``), ``parsers`` maps ``"run"`` and ``"compare"`` to their parsers so
+options such as ``--video`` can be added to them, with :func:`add_post_run_hook` to act
+on the finished runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from harness.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+PROG = "rhc-harness"
+
+EXTENSION_MODULES = ("harness.sweep", "harness.bench", "harness.video", "harness.snapshot")
+"""Modules that may add subcommands/options through ``register_cli(subparsers, parsers)``;
+a module that does not exist is skipped."""
+
+DEFAULT_RUNS_DIR = Path("runs")
+"""Default root of run folders: ``runs/<scenario>/<mode>_seed<S>`` or ``compare_seed<S>``."""
+
+TABLE_KEYS = (
+    "final_state_error",
+    "integrated_cost",
+    "iae",
+    "ise",
+    "peak_deviation_tail",
+    "time_inside_br",
+    "solve_time_median",
+    "solve_time_p95",
+    "solve_time_max",
+    "deadline_misses",
+    "correction_norm_max",
+)
+"""Metrics shown in the printed table when present (all are written to the run folder)."""
+
+PostRunHook = Callable[[argparse.Namespace, Scenario, Mapping[str, Any], Path], int | None]
+"""``hook(args, scenario, logs, out_dir) -> exit code or None``, after a run folder is written."""
+
+CommandRegistrar = Callable[[Any], None]
+
+
+class UsageError(Exception):
+    """Bad command-line usage detected after parsing (exit code 2)."""
+
+
+# --------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------
+
+
+def _err(message: str) -> None:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+
+
+def add_post_run_hook(parser: argparse.ArgumentParser, hook: PostRunHook) -> None:
+    """Call ``hook`` after ``run`` / ``compare`` (whichever ``parser`` is) wrote its folder."""
+    hooks = list(parser.get_default("post_run_hooks") or [])
+    hooks.append(hook)
+    parser.set_defaults(post_run_hooks=hooks)
+
+
+def _load(name: str) -> Scenario:
+    return load_scenario(name)
+
+
+def _parse_modes(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    modes = tuple(m.strip() for m in text.split(",") if m.strip())
+    if not modes:
+        raise UsageError(f"--modes needs a comma-separated list of modes, got {text!r}")
+    return modes
+
+
+def _progress_factory(quiet: bool, duration: float) -> Callable[[str], Any]:
+    """``factory(label) -> progress(t, duration)`` drawing a tqdm bar on stderr (TTY only)."""
+    disabled = quiet or not sys.stderr.isatty()
+    bars: list[Any] = []
+
+    def factory(label: str):
+        if disabled:
+            return None
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=duration,
+            desc=label,
+            unit="s",
+            file=sys.stderr,
+            leave=True,
+            bar_format="{desc:>11}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s "
+            "[{elapsed}<{remaining}]",
+        )
+        bars.append(bar)
+
+        def progress(t: float, total: float) -> None:
+            bar.n = min(float(t), float(total))
+            bar.refresh()
+            if t >= total - 1e-12:
+                bar.close()
+
+        return progress
+
+    factory.close_all = lambda: [b.close() for b in bars]  # type: ignore[attr-defined]
+    return factory
+
+
+def format_table(metrics: Mapping[str, Mapping[str, float]], keys: Sequence[str] = ()) -> str:
+    """A fixed-width table: one row per run (mode), one column per metric."""
+    if not metrics:
+        return "(no runs)"
+    present = [k for k in (keys or TABLE_KEYS) if any(k in m for m in metrics.values())]
+    if not present:
+        present = sorted({k for m in metrics.values() for k in m})
+    width = max(12, *(len(k) for k in present))
+    head = f"{'mode':<12}" + "".join(f" {k:>{width}}" for k in present)
+    lines = [head, "-" * len(head)]
+    for mode, row in metrics.items():
+        cells = []
+        for k in present:
+            v = row.get(k, math.nan)
+            cells.append(f" {_fmt(v):>{width}}")
+        lines.append(f"{mode:<12}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, int):
+        return str(value)
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return "nan" if math.isnan(v) else f"{v:.6g}"
+
+
+def run_metrics(scenario: Scenario, log: Any) -> dict[str, float]:
+    """The metrics of one run: ``harness.metrics.summarize`` plus the regression quantities."""
+    from harness import metrics
+    from harness.regress import measure_log
+
+    out = dict(measure_log(log, scenario))
+    out.update(metrics.summarize(log, **_summary_kwargs(scenario)))
+    return out
+
+
+def _summary_kwargs(scenario: Scenario) -> dict[str, Any]:
+    """Scenario facts ``harness.metrics.summarize`` accepts (weights, radius of B_r, ...)."""
+    import inspect
+
+    from harness import metrics
+
+    accepted = inspect.signature(metrics.summarize).parameters
+    candidates: dict[str, Any] = {
+        "Q": scenario.ocp.Q_array,
+        "R": scenario.ocp.R_array,
+        "period": scenario.controller.period,
+    }
+    return {k: v for k, v in candidates.items() if k in accepted}
+
+
+def _figures(scenario: Scenario, logs: Mapping[str, Any]) -> dict[str, Any]:
+    """PNG figures for the run folder from ``harness.plots`` (name -> matplotlib Figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from harness import plots
+
+    return dict(plots.run_figures(logs, scenario=scenario))
+
+
+def _out_dir(args: argparse.Namespace, scenario: Scenario, leaf: str) -> Path:
+    out = Path(args.out) if args.out else DEFAULT_RUNS_DIR / scenario.name / leaf
+    if out.exists() and not args.force:
+        raise UsageError(f"output folder {out} exists; pass --force to replace it")
+    return out
+
+
+def _finish(
+    args: argparse.Namespace, scenario: Scenario, logs: Mapping[str, Any], out: Path
+) -> int:
+    """Metrics table, run folder, post-run hooks; exit 1 when a run failed."""
+    from harness.artifacts import write_run_folder
+
+    metrics = {mode: run_metrics(scenario, log) for mode, log in logs.items()}
+    print(f"{scenario.name}  seed {args.seed if args.seed is not None else scenario.seed}")
+    print(format_table(metrics))
+    figures = _figures(scenario, logs)
+    try:
+        path = write_run_folder(
+            out, scenario.resolved(), logs, metrics, figures, force=bool(args.force)
+        )
+    finally:
+        import matplotlib.pyplot as plt
+
+        for fig in figures.values():
+            plt.close(fig)
+    out = Path(path) if path is not None else out
+    print(f"wrote {out}")
+    code = EXIT_OK
+    for mode, log in logs.items():
+        if log.failure is not None:
+            _err(f"run {mode!r} failed at t = {log.failure.time:.3f} s: {log.failure.cause}")
+            code = EXIT_FAILED
+    for hook in getattr(args, "post_run_hooks", None) or []:
+        result = hook(args, scenario, logs, out)
+        if result:
+            code = max(code, int(result))
+    return code
+
+
+# --------------------------------------------------------------------------------------
+# Commands
+# --------------------------------------------------------------------------------------
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from harness.regress import scenarios_with_goldens
+
+    goldens = set(scenarios_with_goldens())
+    names = list_scenarios()
+    width = max((len(n) for n in names), default=0)
+    for name in names:
+        try:
+            scenario = _load(name)
+            summary = scenario.description.strip().splitlines()[0] if scenario.description else ""
+            kind = scenario.plant.kind
+        except ScenarioError as err:
+            summary, kind = f"INVALID: {err}", "?"
+        mark = "golden" if name in goldens else ""
+        print(f"{name:<{width}}  {kind:<12} {mark:<6}  {summary}")
+    return EXIT_OK
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    scenario = _load(args.scenario)
+    sys.stdout.write(scenario.to_toml())
+    return EXIT_OK
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from harness.experiment import run_scenario
+
+    scenario = _load(args.scenario)
+    mode = args.mode or scenario.modes[0]
+    seed = scenario.seed if args.seed is None else args.seed
+    scenario = scenario.with_overrides(modes=[mode], seed=seed)
+    out = _out_dir(args, scenario, f"{mode}_seed{seed}")
+    factory = _progress_factory(args.quiet, scenario.run.duration)
+    log = run_scenario(scenario, mode, seed, progress=factory(mode))
+    return _finish(args, scenario, {mode: log}, out)
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from harness.experiment import compare_scenario
+
+    scenario = _load(args.scenario)
+    modes = _parse_modes(args.modes) or scenario.modes
+    seed = scenario.seed if args.seed is None else args.seed
+    scenario = scenario.with_overrides(modes=modes, seed=seed)
+    out = _out_dir(args, scenario, f"compare_seed{seed}")
+    factory = _progress_factory(args.quiet, scenario.run.duration)
+    logs = compare_scenario(scenario, modes, seed, progress=factory)
+    return _finish(args, scenario, logs, out)
+
+
+def _cmd_regress(args: argparse.Namespace) -> int:
+    from harness import regress
+
+    names = list(args.scenarios) or regress.scenarios_with_goldens()
+    if not names:
+        _err("no scenarios with goldens; name scenarios to bless with --bless SCENARIO")
+        return EXIT_USAGE
+    code = EXIT_OK
+    for name in names:
+        scenario = _load(name)
+        if args.bless:
+            golden = regress.bless(scenario)
+            print(f"blessed {regress.golden_path(scenario.name)} (seed {golden.seed})")
+            for mode, values in golden.values.items():
+                shown = "  ".join(f"{q} {v:.6g}" for q, v in sorted(values.items()))
+                print(f"  {mode:<11} {shown}")
+            continue
+        try:
+            report = regress.check(scenario.name)
+        except FileNotFoundError:
+            _err(f"scenario {name!r} has no golden; create it with: {PROG} regress --bless {name}")
+            code = max(code, EXIT_FAILED)
+            continue
+        status = "ok" if report.ok else "MISMATCH"
+        print(f"{scenario.name}: {status}")
+        for problem in report.problems:
+            print(f"  FAIL {problem}")
+        for comparison in report.comparisons:
+            print(f"  {comparison.describe()}")
+        if not report.ok:
+            code = EXIT_FAILED
+    return code
+
+
+def _register_list(subparsers: Any) -> None:
+    p = subparsers.add_parser("list", help="list the scenario library")
+    p.set_defaults(handler=_cmd_list)
+
+
+def _register_show(subparsers: Any) -> None:
+    p = subparsers.add_parser("show", help="print a scenario resolved (defaults filled in) as TOML")
+    p.add_argument("scenario", help="library name or path to a .toml file")
+    p.set_defaults(handler=_cmd_show)
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="library name or path to a .toml file")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's first)")
+    p.add_argument("--out", default=None, help="run folder (default: runs/<scenario>/...)")
+    p.add_argument("--force", action="store_true", help="replace an existing run folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _register_run(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("run", help="run one controller mode and write a run folder")
+    _add_run_options(p)
+    p.add_argument("--mode", default=None, help="controller mode (default: the scenario's first)")
+    p.set_defaults(handler=_cmd_run, post_run_hooks=[])
+    return p
+
+
+def _register_compare(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "compare", help="run several modes on identical disturbances and write one folder"
+    )
+    _add_run_options(p)
+    p.add_argument(
+        "--modes", default=None, help="comma-separated modes (default: the scenario's modes)"
+    )
+    p.set_defaults(handler=_cmd_compare, post_run_hooks=[])
+    return p
+
+
+def _register_regress(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "regress", help="check (or --bless) the final-state-error / cost goldens"
+    )
+    p.add_argument("scenarios", nargs="*", help="scenarios (default: every one with a golden)")
+    p.add_argument("--bless", action="store_true", help="rewrite the goldens from fresh runs")
+    p.set_defaults(handler=_cmd_regress)
+
+
+def build_parser(extensions: Sequence[str] = EXTENSION_MODULES) -> argparse.ArgumentParser:
+    """The argument parser with the core commands and those of the extension modules."""
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Receding horizon control testbed: scenarios, runs, goldens."
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers.required = True
+    _register_list(subparsers)
+    _register_show(subparsers)
+    parsers = {"run": _register_run(subparsers), "compare": _register_compare(subparsers)}
+    _register_regress(subparsers)
+    for module_name in extensions:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name == module_name:
+                continue
+            raise
+        register = getattr(module, "register_cli", None)
+        if register is not None:
+            register(subparsers, parsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (see the module docstring)."""
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        return int(args.handler(args))
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted; no partial run folder was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except ScenarioError as err:
+        _err(str(err))
+        return EXIT_USAGE
+    except UsageError as err:
+        _err(str(err))
+        return EXIT_USAGE
+    except FileExistsError as err:
+        _err(f"{err}; pass --force to replace it")
+        return EXIT_USAGE
