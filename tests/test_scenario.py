@@ -73,7 +73,7 @@ BAD_CASES = [
     (
         "malformed_toml",
         _replace("horizon = 5.0", "horizon = = 5.0"),
-        r"malformed TOML: .*line 14, column",
+        r"malformed TOML: Invalid value \(at line 12, column 11\)",
     ),
     (
         "missing_table",
