@@ -20,6 +20,7 @@ from rhc.solvers.tpbvp import (
     ShootingTPBVPSolver,
     van_der_pol_problem,
 )
+from rhc.solvers.transcription import DirectTranscriptionSolver
 
 X0 = np.array([1.0, 0.0])
 OCP_VDP = van_der_pol_problem()
@@ -103,6 +104,23 @@ def test_direct_method_agrees(shooting: Plan, direct: dict[str, object]) -> None
     assert direct["nu"] == pytest.approx(float(shooting.multipliers["nu"][0]), abs=1e-4)
     assert direct["u0"] == pytest.approx(float(shooting.u[0, 0]), abs=1.5e-3)
     np.testing.assert_allclose(direct["xT"], shooting.x[-1], atol=1e-5)
+
+
+def test_project_direct_transcription_agrees(collocation: Plan) -> None:
+    plan = DirectTranscriptionSolver(OCP_VDP, n_intervals=200, method="collocation").solve(X0)
+    assert plan.status is SolveStatus.OPTIMAL, plan.message
+    # Piecewise-constant inputs on h = 0.025 s: the gaps shrink as O(h^2) (halving h
+    # quarters them; observed at N = 200: cost 4.5e-5 rel., nu 1.6e-5, x(5) 4e-6,
+    # lam(0) 1e-4, first input 1e-4). Tolerances are about 4x those.
+    assert plan.cost == pytest.approx(collocation.cost, rel=2e-4)
+    np.testing.assert_allclose(plan.multipliers["nu"], collocation.multipliers["nu"], atol=1e-4)
+    np.testing.assert_allclose(plan.x[-1], collocation.x[-1], atol=2e-5)
+    np.testing.assert_allclose(plan.lam[0], collocation.lam[0], atol=5e-4)
+    # The held first input against the indirect input averaged over the first interval.
+    h = OCP_VDP.horizon / 200
+    tt = np.linspace(0.0, h, 51)
+    u_avg = simpson([collocation.u_at(t)[0] for t in tt], x=tt) / h
+    assert plan.u[0, 0] == pytest.approx(u_avg, abs=5e-4)
 
 
 @pytest.mark.parametrize("which", ["shooting", "collocation"])
