@@ -1,0 +1,304 @@
+"""Closed-loop performance metrics: pure functions on arrays, and :func:`summarize` for a RunLog.
+
+Conventions (shapes and quadrature):
+
+* ``t`` ``(N+1,)`` physics-step times in s, ``x`` ``(N+1, nx)`` states on ``t``, ``u``
+  ``(N, nu)`` inputs held (zero-order hold) on ``[t[i], t[i+1])``.
+* State integrals use the trapezoid rule on the physics grid; input integrals are exact for the
+  held input (``sum u_i' R u_i (t[i+1] - t[i])``).
+* Norms are Euclidean.
+* "The last part" of a run is ``t >= t_end - L`` with ``L = fraction * (t_end - t[0])`` or
+  ``L = seconds``.
+* Ball metrics interpolate ``|x(t)|`` linearly between grid points, so crossing times are not
+  quantised to the grid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "as_json_ready",
+    "channel_norm_stats",
+    "deadline_misses",
+    "fallback_count",
+    "final_state_error",
+    "fraction_inside_ball",
+    "iae",
+    "integrated_cost",
+    "ise",
+    "last_part",
+    "peak_abs",
+    "rms",
+    "solve_time_stats",
+    "summarize",
+    "time_to_enter_ball",
+]
+
+
+def _grid(t: Any, x: Any) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t, dtype=float).reshape(-1)
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.shape[0] != t.shape[0] or t.shape[0] < 1:
+        raise ValueError(f"t {t.shape} and x {x.shape} must have the same (non-zero) length")
+    if np.any(np.diff(t) < 0):
+        raise ValueError("t must be non-decreasing")
+    return t, x
+
+
+def _trapz(y: np.ndarray, t: np.ndarray) -> np.ndarray:
+    if len(t) < 2:
+        return np.zeros(y.shape[1:])
+    return np.trapezoid(y, t, axis=0)
+
+
+def final_state_error(x: Any, target: Any = None) -> float:
+    """``|x[-1] - target|``; ``x`` ``(N+1, nx)``, target ``(nx,)`` (default the origin)."""
+    x = np.asarray(x, dtype=float)
+    last = x[-1] if x.ndim == 2 else x
+    ref = np.zeros_like(last) if target is None else np.asarray(target, dtype=float)
+    return float(np.linalg.norm(last - ref))
+
+
+def integrated_cost(t: Any, x: Any, u: Any, Q: Any, R: Any) -> float:
+    """``int (x'Qx + u'Ru) dt``: trapezoid for the state term, exact zoh for the input term.
+
+    Args:
+        t: ``(N+1,)`` s. x: ``(N+1, nx)``. u: ``(N, nu)`` held on each step.
+        Q: ``(nx, nx)``. R: ``(nu, nu)``.
+    """
+    t, x = _grid(t, x)
+    u = np.asarray(u, dtype=float).reshape(len(t) - 1, -1)
+    Q, R = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
+    if Q.shape != (x.shape[1],) * 2 or R.shape != (u.shape[1],) * 2:
+        raise ValueError(
+            f"Q {Q.shape} / R {R.shape} do not match nx = {x.shape[1]}, nu = {u.shape[1]}"
+        )
+    xq = np.einsum("ni,ij,nj->n", x, Q, x)
+    ur = np.einsum("ni,ij,nj->n", u, R, u)
+    return float(_trapz(xq, t) + np.sum(ur * np.diff(t)))
+
+
+def iae(t: Any, x: Any) -> np.ndarray:
+    """Integral of absolute error per state, ``int |x_i| dt`` ``(nx,)`` (trapezoid)."""
+    t, x = _grid(t, x)
+    return _trapz(np.abs(x), t)
+
+
+def ise(t: Any, x: Any) -> np.ndarray:
+    """Integral of squared error per state, ``int x_i^2 dt`` ``(nx,)`` (trapezoid)."""
+    t, x = _grid(t, x)
+    return _trapz(x**2, t)
+
+
+def last_part(t: Any, *, fraction: float | None = None, seconds: float | None = None) -> np.ndarray:
+    """Boolean mask ``(N+1,)`` of ``t >= t_end - L``; give exactly one of fraction / seconds."""
+    t = np.asarray(t, dtype=float).reshape(-1)
+    if (fraction is None) == (seconds is None):
+        raise ValueError(
+            f"give exactly one of fraction or seconds, got fraction={fraction}, seconds={seconds}"
+        )
+    if fraction is not None:
+        if not 0 < fraction <= 1:
+            raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+        length = fraction * (t[-1] - t[0])
+    else:
+        if not seconds > 0:
+            raise ValueError(f"seconds must be > 0, got {seconds}")
+        length = seconds
+    return t >= t[-1] - length - 1e-12 * max(1.0, abs(t[-1]))
+
+
+def peak_abs(
+    t: Any, x: Any, *, fraction: float | None = None, seconds: float | None = None
+) -> np.ndarray:
+    """``max |x_i|`` over the last part of the run, ``(nx,)``."""
+    t, x = _grid(t, x)
+    return np.max(np.abs(x[last_part(t, fraction=fraction, seconds=seconds)]), axis=0)
+
+
+def rms(
+    t: Any, x: Any, *, fraction: float | None = None, seconds: float | None = None
+) -> np.ndarray:
+    """Time-weighted RMS ``sqrt((1/L) int x_i^2 dt)`` over the last part, ``(nx,)``.
+
+    With a single sample in the part, that sample's ``|x_i|``.
+    """
+    t, x = _grid(t, x)
+    m = last_part(t, fraction=fraction, seconds=seconds)
+    tm, xm = t[m], x[m]
+    span = tm[-1] - tm[0]
+    if span <= 0:
+        return np.abs(xm[-1])
+    return np.sqrt(_trapz(xm**2, tm) / span)
+
+
+def _norms(x: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(x, axis=1)
+
+
+def time_to_enter_ball(t: Any, x: Any, r: float) -> float:
+    """First time from which ``|x(t)| <= r`` holds to the end of the run, in s; nan if never.
+
+    ``|x|`` is interpolated linearly between samples, so the time is the last outward-to-inward
+    crossing of the radius. Returns ``t[0]`` when the run never leaves the ball, nan when it
+    ends outside.
+    """
+    t, x = _grid(t, x)
+    if not r > 0:
+        raise ValueError(f"ball radius r must be > 0, got {r}")
+    n = _norms(x)
+    if n[-1] > r:
+        return float("nan")
+    outside = np.nonzero(n > r)[0]
+    if len(outside) == 0:
+        return float(t[0])
+    i = int(outside[-1])  # n[i] > r >= n[i+1]
+    s = (n[i] - r) / (n[i] - n[i + 1])
+    return float(t[i] + s * (t[i + 1] - t[i]))
+
+
+def fraction_inside_ball(t: Any, x: Any, r: float) -> float:
+    """Fraction of ``[t[0], t_end]`` with ``|x(t)| <= r`` (``|x|`` linear between samples)."""
+    t, x = _grid(t, x)
+    if not r > 0:
+        raise ValueError(f"ball radius r must be > 0, got {r}")
+    n = _norms(x)
+    if len(t) < 2 or t[-1] == t[0]:
+        return float(n[-1] <= r)
+    n0, n1, dt = n[:-1], n[1:], np.diff(t)
+    inside = np.zeros_like(dt)
+    both = (n0 <= r) & (n1 <= r)
+    inside[both] = dt[both]
+    cross = (n0 <= r) != (n1 <= r)
+    s = (r - n0[cross]) / (n1[cross] - n0[cross])  # where |x| = r along the interval
+    inside[cross] = np.where(n0[cross] <= r, s, 1.0 - s) * dt[cross]
+    return float(np.sum(inside) / (t[-1] - t[0]))
+
+
+def solve_time_stats(solve_time: Any) -> dict[str, float]:
+    """``median``, ``p95``, ``max`` of the solve times in s, ignoring nan (all nan -> nan)."""
+    st = np.asarray(solve_time, dtype=float).reshape(-1)
+    st = st[np.isfinite(st)]
+    if len(st) == 0:
+        return {"median": float("nan"), "p95": float("nan"), "max": float("nan")}
+    return {
+        "median": float(np.median(st)),
+        "p95": float(np.percentile(st, 95)),
+        "max": float(np.max(st)),
+    }
+
+
+def deadline_misses(deadline_missed: Any) -> int:
+    """Number of periods whose measured solve overran its deadline."""
+    return int(np.count_nonzero(np.asarray(deadline_missed, dtype=bool)))
+
+
+def fallback_count(fallback: Any) -> int:
+    """Number of periods that applied a fallback (non-empty reason string)."""
+    return int(sum(1 for f in np.asarray(fallback).reshape(-1) if f not in ("", None)))
+
+
+def channel_norm_stats(values: Any) -> dict[str, float]:
+    """``mean``, ``p95``, ``max`` of the per-row Euclidean norms of a channel ``(n, ...)``.
+
+    Non-finite rows are ignored; an empty channel gives nan.
+    """
+    v = np.asarray(values, dtype=float)
+    if v.ndim == 0 or v.shape[0] == 0:
+        return {"mean": float("nan"), "p95": float("nan"), "max": float("nan")}
+    norms = np.linalg.norm(v.reshape(v.shape[0], -1), axis=1)
+    norms = norms[np.isfinite(norms)]
+    if len(norms) == 0:
+        return {"mean": float("nan"), "p95": float("nan"), "max": float("nan")}
+    return {
+        "mean": float(np.mean(norms)),
+        "p95": float(np.percentile(norms, 95)),
+        "max": float(np.max(norms)),
+    }
+
+
+def summarize(
+    log: Any,
+    Q: Any,
+    R: Any,
+    *,
+    r: float | None = None,
+    tail_fraction: float | None = 0.2,
+    tail_seconds: float | None = None,
+    channels: tuple[str, ...] | None = None,
+) -> dict[str, float]:
+    """All metrics of one :class:`~harness.runner.RunLog` as a flat ``name -> float`` dict.
+
+    Args:
+        log: The run.
+        Q, R: Weights of the integrated cost ``(nx, nx)``, ``(nu, nu)``.
+        r: Radius of the ball ``B_r`` (e.g. the chapter-3 ultimate bound); ball metrics are
+            included only when given.
+        tail_fraction, tail_seconds: The "last part" for peak / RMS (``tail_seconds`` wins
+            when given).
+        channels: Per-step extra channels to summarise by norm (default: all of the log's).
+
+    Keys: ``final_state_error``, ``integrated_cost``, ``iae_total``, ``ise_total``,
+    ``iae_<x>``, ``ise_<x>``, ``peak_<x>``, ``rms_<x>`` per state name, ``peak_norm_tail``,
+    ``time_to_ball``, ``fraction_in_ball``, ``ball_radius`` (with ``r``),
+    ``solve_time_median/p95/max``, ``deadline_misses``, ``fallback_count``, ``n_periods``,
+    ``<channel>_norm_mean/p95/max``, ``<info>_mean/max`` per info column (e.g. correction
+    norms), ``t_end``, ``failed`` (0/1), ``wall_time``, ``real_time_factor`` (simulated s per
+    wall s).
+    """
+    tail = {"seconds": tail_seconds} if tail_seconds is not None else {"fraction": tail_fraction}
+    t, x, u = log.t, log.x, log.u
+    out: dict[str, float] = {
+        "final_state_error": final_state_error(x),
+        "integrated_cost": integrated_cost(t, x, u, Q, R),
+    }
+    iae_v, ise_v = iae(t, x), ise(t, x)
+    out["iae_total"] = float(np.sum(iae_v))
+    out["ise_total"] = float(np.sum(ise_v))
+    peak_v, rms_v = peak_abs(t, x, **tail), rms(t, x, **tail)
+    for i, name in enumerate(log.state_names):
+        out[f"iae_{name}"] = float(iae_v[i])
+        out[f"ise_{name}"] = float(ise_v[i])
+        out[f"peak_{name}"] = float(peak_v[i])
+        out[f"rms_{name}"] = float(rms_v[i])
+    out["peak_norm_tail"] = float(np.max(_norms(x[last_part(t, **tail)])))
+    if r is not None:
+        out["ball_radius"] = float(r)
+        out["time_to_ball"] = time_to_enter_ball(t, x, r)
+        out["fraction_in_ball"] = fraction_inside_ball(t, x, r)
+    for key, value in solve_time_stats(log.solve_time).items():
+        out[f"solve_time_{key}"] = value
+    out["deadline_misses"] = float(deadline_misses(log.deadline_missed))
+    out["fallback_count"] = float(fallback_count(log.fallback))
+    out["n_periods"] = float(log.n_periods)
+    names = tuple(log.extra) if channels is None else channels
+    for name in names:
+        if name not in log.extra:
+            raise ValueError(f"log has no extra channel {name!r}; it has {sorted(log.extra)}")
+        for key, value in channel_norm_stats(log.extra[name]).items():
+            out[f"{name}_norm_{key}"] = value
+    for name, col in log.info.items():
+        finite = np.asarray(col, dtype=float)
+        finite = finite[np.isfinite(finite)]
+        out[f"{name}_mean"] = float(np.mean(finite)) if len(finite) else float("nan")
+        out[f"{name}_max"] = float(np.max(finite)) if len(finite) else float("nan")
+    out["t_end"] = float(t[-1])
+    out["failed"] = float(log.failure is not None)
+    out["wall_time"] = float(log.wall_time)
+    wall = float(log.wall_time)
+    out["real_time_factor"] = (
+        float((t[-1] - t[0]) / wall) if math.isfinite(wall) and wall > 0 else float("nan")
+    )
+    return out
+
+
+def as_json_ready(metrics: Mapping[str, float]) -> dict[str, float | None]:
+    """Metrics with non-finite values replaced by None (strict JSON has no NaN / Infinity)."""
+    return {k: (float(v) if math.isfinite(float(v)) else None) for k, v in metrics.items()}
