@@ -132,11 +132,11 @@ def test_casadi_functions_match_numpy() -> None:
         u = rng.normal(size=2)
         z = unicycle_to_flat(s, PARAMS)
         # Same formulas evaluated by two engines: rounding-level agreement.
-        np.testing.assert_allclose(np.ravel(fns.state_to_flat(s)), z, atol=1e-13)
-        np.testing.assert_allclose(np.ravel(fns.flat_to_state(z, s[2])), s, atol=1e-13)
+        np.testing.assert_allclose(fns.state_to_flat(s).full().ravel(), z, atol=1e-13)
+        np.testing.assert_allclose(fns.flat_to_state(z, s[2]).full().ravel(), s, atol=1e-13)
         w = flat_input_to_wrench(u, s, PARAMS)
-        np.testing.assert_allclose(np.ravel(fns.input_to_wrench(u, s)), w, atol=1e-13)
-        np.testing.assert_allclose(np.ravel(fns.wrench_to_input(w, s)), u, atol=1e-13)
+        np.testing.assert_allclose(fns.input_to_wrench(u, s).full().ravel(), w, atol=1e-13)
+        np.testing.assert_allclose(fns.wrench_to_input(w, s).full().ravel(), u, atol=1e-13)
 
 
 def test_params_from_model_and_validation() -> None:
