@@ -64,13 +64,13 @@
       <site name="axle_center" pos="0 0 0" size="0.01" rgba="1 1 1 1"/>
       <camera name="tracking" mode="trackcom" pos="-1.2 0 0.8" xyaxes="0 -1 0 0.6 0 0.8"/>
       <body name="right_wheel" pos="0 -0.17 0">
-        <inertial pos="0 0 0" mass="0.25" diaginertia="0.0002280 0.00045 0.0002280"/>
+        <inertial pos="0 0 0" mass="0.25" diaginertia="0.000237 0.00045 0.000237"/>
         <joint name="right_wheel" class="wheel_joint"/>
         <geom name="right_wheel_geom" class="wheel_collision"/>
         <geom name="right_wheel_visual" class="wheel_visual"/>
       </body>
       <body name="left_wheel" pos="0 0.17 0">
-        <inertial pos="0 0 0" mass="0.25" diaginertia="0.0002280 0.00045 0.0002280"/>
+        <inertial pos="0 0 0" mass="0.25" diaginertia="0.000237 0.00045 0.000237"/>
         <joint name="left_wheel" class="wheel_joint"/>
         <geom name="left_wheel_geom" class="wheel_collision"/>
         <geom name="left_wheel_visual" class="wheel_visual"/>
