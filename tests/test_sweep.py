@@ -1,0 +1,256 @@
+"""Sweeps: expansion, identical results on every executor, resume, crashes, killed workers."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from harness import sweep as sw
+
+BASE = """
+name = "tiny_sweep_base_v1"
+[plant]
+kind = "ode"
+dt = 0.05
+[model]
+name = "double_integrator_2d"
+[ocp]
+horizon = 2.0
+Q = [1.0, 1.0, 1.0, 1.0]
+R = [1.0, 1.0]
+terminal = "lyapunov"
+[solver]
+name = "lq_exact"
+[controller]
+modes = ["unmodified", "corrected"]
+period = 0.25
+delay_source = "simulated"
+correction = "unconstrained"
+[[disturbance]]
+kind = "uniform_random"
+amp = 0.5
+period = 0.25
+[run]
+x0 = [1.0, 0.0, -1.0, 0.5]
+duration = 2.0
+seeds = [0]
+"""
+
+SWEEP = """
+[sweep]
+seeds = 3
+[sweep.grid]
+"disturbance.0.amp" = [0.2, 0.6]
+"""
+
+DETERMINISTIC = ("final_error", "ultimate_bound", "g_max", "bh", "t_end")
+"""Metrics that depend only on the simulation (not on wall-clock solve times)."""
+
+
+def calm(t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """A harmless user disturbance."""
+    return np.zeros(4)
+
+
+def exploding(t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """A user disturbance that raises after 1 s."""
+    if t > 1.0:
+        raise RuntimeError("boom: the user function failed")
+    return np.zeros(4)
+
+
+def _spec(extra: str = SWEEP) -> sw.SweepSpec:
+    return sw.parse_sweep(tomllib.loads(BASE + extra), source="tiny.toml")
+
+
+def _deterministic(records):
+    return {
+        rid: (rec["status"], tuple(rec["metrics"][k] for k in DETERMINISTIC))
+        for rid, rec in records.items()
+    }
+
+
+def test_expansion_ids_and_overrides():
+    spec = _spec()
+    tasks = spec.tasks()
+    assert len(tasks) == 2 * 3 * 2
+    assert len({t.run_id for t in tasks}) == 12
+    assert [t.run_id for t in _spec().tasks()] == [t.run_id for t in tasks]  # stable
+    amps = sorted({t.scenario["disturbance"][0]["amp"] for t in tasks})
+    assert amps == [0.2, 0.6]
+    assert {t.seed for t in tasks} == {0, 1, 2}
+    assert sw.run_id({"a": 1}, 0, "corrected") != sw.run_id({"a": 1}, 1, "corrected")
+    data = sw.apply_overrides({"plant": {"kind": "ode", "dt": 0.01}}, {"plant.params.dt": 0.02})
+    assert data["plant"]["dt"] == 0.02
+
+
+def test_random_draws_are_seeded_and_in_range():
+    extra = """
+[sweep]
+seeds = 1
+samples = 5
+random_seed = 4
+[sweep.random]
+"disturbance.0.amp" = { dist = "uniform", low = 0.1, high = 0.3 }
+"""
+    a, b = _spec(extra), _spec(extra)
+    amps = [p["disturbance.0.amp"] for p in a.points]
+    assert amps == [p["disturbance.0.amp"] for p in b.points]
+    rng = np.random.default_rng(4)
+    np.testing.assert_allclose(amps, rng.uniform(0.1, 0.3, size=5), rtol=0, atol=0)
+
+
+def test_bad_sweep_files_are_rejected_with_the_field():
+    with pytest.raises(sw.SweepError, match="no table 'plantt'"):
+        _spec('[sweep]\n[sweep.grid]\n"plantt.dt" = [0.1]\n')
+    with pytest.raises(sw.SweepError, match="controller.period"):
+        _spec('[sweep]\n[sweep.grid]\n"controller.period" = [0.33]\n')
+    with pytest.raises(sw.SweepError, match="sweep.seeds"):
+        _spec("[sweep]\nseeds = 0\n")
+    with pytest.raises(sw.SweepError, match="dist = 'gamma'|expected a table with dist"):
+        _spec('[sweep]\nsamples = 2\n[sweep.random]\n"run.duration" = { dist = "gamma" }\n')
+    with pytest.raises(sw.SweepError, match="unknown keys"):
+        _spec("[sweep]\nseed = 3\n")
+
+
+def test_local_and_dask_give_identical_results(tmp_path: Path):
+    from harness.experiment import run_scenario
+    from harness.scenario import parse_scenario
+
+    spec = _spec()
+    inline = sw.run_sweep(spec, tmp_path / "inline", workers=0)
+    assert inline.complete and inline.finished == 12 and inline.failed == 0
+    local = sw.run_sweep(spec, tmp_path / "local", workers=2)
+    assert local.complete and local.finished == 12
+    assert {r["worker_pid"] for r in local.records.values()} != {os.getpid()}
+
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
+        with Client(cluster) as client:
+            dask = sw.run_sweep(spec, tmp_path / "dask", scheduler=client)
+    assert dask.complete and dask.finished == 12
+    want = _deterministic(inline.records)
+    # Same seeds, same simulation on every executor: bit-identical floats.
+    assert _deterministic(local.records) == want
+    assert _deterministic(dask.records) == want
+
+    # Independent truth: the same run done directly in this process.
+    task = spec.tasks()[5]
+    log = run_scenario(parse_scenario(task.scenario), task.mode, task.seed)
+    assert inline.records[task.run_id]["metrics"]["final_error"] == float(np.linalg.norm(log.x[-1]))
+    # Summary table: one row per run, the grid parameter and the metrics as columns.
+    rows = (tmp_path / "local" / "summary.csv").read_text().splitlines()
+    assert len(rows) == 13
+    header = rows[0].split(",")
+    assert {"run_id", "mode", "seed", "disturbance.0.amp", "status", "final_error"} <= set(header)
+
+
+def test_resume_after_interruption_recomputes_nothing(tmp_path: Path):
+    spec = _spec()
+    out = tmp_path / "sweep"
+    seen: list[str] = []
+
+    def stop_after_four(record, finished, total):
+        seen.append(record["run_id"])
+        if len(seen) == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sw.run_sweep(spec, out, workers=0, progress=stop_after_four)
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.json")}
+    assert sorted(first) == sorted(f"{r}.json" for r in seen)
+    with pytest.raises(sw.SweepError, match="resume"):
+        sw.run_sweep(spec, out, workers=0)  # an existing sweep folder is not overwritten
+    again: list[str] = []
+    result = sw.run_sweep(
+        spec, out, workers=0, resume=True, progress=lambda r, f, t: again.append(r["run_id"])
+    )
+    assert result.complete and result.skipped == 4 and result.finished == 8
+    assert not set(again) & set(seen)  # nothing finished is recomputed
+    files = sorted((out / "runs").glob("*.json"))
+    assert len(files) == 12  # nothing duplicated
+    for name, mtime in first.items():
+        assert (out / "runs" / name).stat().st_mtime_ns == mtime
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert len(rows) == 13 and len({r.split(",")[0] for r in rows[1:]}) == 12
+    nothing = sw.run_sweep(spec, out, workers=0, resume=True)
+    assert nothing.finished == 0 and nothing.skipped == 12
+
+
+def test_a_crashing_run_is_recorded_and_the_sweep_goes_on(tmp_path: Path):
+    extra = """
+[[disturbance]]
+kind = "callable"
+target = "tests.test_sweep:calm"
+[sweep]
+seeds = 2
+modes = ["corrected"]
+[sweep.grid]
+"disturbance.1.target" = ["tests.test_sweep:calm", "tests.test_sweep:exploding"]
+"""
+    spec = _spec(extra)
+    result = sw.run_sweep(spec, tmp_path / "crash", workers=0)
+    assert result.complete and result.total == 4
+    by_target = {}
+    for rec in result.records.values():
+        by_target.setdefault(rec["params"]["disturbance.1.target"], []).append(rec)
+    assert all(r["status"] == "ok" for r in by_target["tests.test_sweep:calm"])
+    bad = by_target["tests.test_sweep:exploding"]
+    assert len(bad) == 2 and all(r["status"] in ("failed", "error") for r in bad)
+    assert all("boom" in r["cause"] for r in bad)
+    assert result.failed == 2
+    text = (tmp_path / "crash" / "summary.csv").read_text()
+    assert text.count("boom") == 2
+
+
+def test_killed_worker_loses_nothing_and_resume_completes(tmp_path: Path):
+    spec = _spec()
+    out = tmp_path / "killed"
+    before: dict[str, dict] = {}
+
+    def kill_one_worker(record, finished, total):
+        before[record["run_id"]] = record
+        if len(before) == 2:
+            os.kill(record["worker_pid"], signal.SIGKILL)
+
+    first = sw.run_sweep(spec, out, workers=2, progress=kill_one_worker)
+    assert not first.complete and first.pending > 0
+    assert "BrokenProcessPool" in first.interruption
+    on_disk = sw.load_records(out)
+    assert set(before) <= set(on_disk)  # every result that came back is kept, unchanged
+    for rid, rec in before.items():
+        assert json.loads((out / "runs" / f"{rid}.json").read_text()) == rec
+    second = sw.run_sweep(spec, out, workers=2, resume=True)
+    assert second.complete and second.skipped == len(on_disk)
+    assert second.finished == 12 - len(on_disk)
+    assert len(list((out / "runs").glob("*.json"))) == 12
+    inline = sw.run_sweep(spec, tmp_path / "inline", workers=0)
+    assert _deterministic(second.records) == _deterministic(inline.records)
+
+
+def test_plots_are_written(tmp_path: Path):
+    from harness.sweep_plots import correction_pairs, write_sweep_plots
+
+    spec = _spec('[sweep]\nseeds = 2\n[sweep.grid]\n"disturbance.0.amp" = [0.3]\n')
+    result = sw.run_sweep(spec, tmp_path / "p", workers=0)
+    pairs = correction_pairs(list(result.records.values()))
+    assert len(pairs) == 2  # one (unmodified, corrected) pair per seed
+    recs = {(r["mode"], r["seed"]): r for r in result.records.values()}
+    bh, ratio = pairs[0]
+    seed = 0 if bh == recs[("unmodified", 0)]["metrics"]["bh"] else 1
+    want = (
+        recs[("corrected", seed)]["metrics"]["final_error"]
+        / recs[("unmodified", seed)]["metrics"]["final_error"]
+    )
+    assert ratio == pytest.approx(want, rel=1e-12)
+    paths = write_sweep_plots(tmp_path / "p")
+    assert set(paths) == {"final_error_by_mode", "correction_ratio_vs_bh", "ultimate_bound_vs_r"}
+    for path in paths.values():
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
