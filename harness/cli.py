@@ -45,15 +45,17 @@ DEFAULT_RUNS_DIR = Path("runs")
 TABLE_KEYS = (
     "final_state_error",
     "integrated_cost",
-    "iae",
-    "ise",
-    "peak_deviation_tail",
-    "time_inside_br",
+    "iae_total",
+    "peak_norm_tail",
+    "time_to_ball",
+    "fraction_in_ball",
     "solve_time_median",
     "solve_time_p95",
     "solve_time_max",
     "deadline_misses",
-    "correction_norm_max",
+    "fallback_count",
+    "dx0_norm_max",
+    "du_max_max",
 )
 """Metrics shown in the printed table when present (all are written to the run folder)."""
 
@@ -161,28 +163,10 @@ def _fmt(value: Any) -> str:
 
 
 def run_metrics(scenario: Scenario, log: Any) -> dict[str, float]:
-    """The metrics of one run: ``harness.metrics.summarize`` plus the regression quantities."""
-    from harness import metrics
-    from harness.regress import measure_log
-
-    out = dict(measure_log(log, scenario))
-    out.update(metrics.summarize(log, **_summary_kwargs(scenario)))
-    return out
-
-
-def _summary_kwargs(scenario: Scenario) -> dict[str, Any]:
-    """Scenario facts ``harness.metrics.summarize`` accepts (weights, radius of B_r, ...)."""
-    import inspect
-
+    """All metrics of one run (:func:`harness.metrics.summarize` with the scenario's weights)."""
     from harness import metrics
 
-    accepted = inspect.signature(metrics.summarize).parameters
-    candidates: dict[str, Any] = {
-        "Q": scenario.ocp.Q_array,
-        "R": scenario.ocp.R_array,
-        "period": scenario.controller.period,
-    }
-    return {k: v for k, v in candidates.items() if k in accepted}
+    return dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array))
 
 
 def _figures(scenario: Scenario, logs: Mapping[str, Any]) -> dict[str, Any]:

@@ -18,8 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from harness import metrics
 from harness.scenario import Scenario, load_scenario
 
 GOLDENS_DIR = Path(__file__).resolve().parent / "goldens"
@@ -35,34 +34,17 @@ _SIGNIFICANT = 12
 """Significant digits written: far below any tolerance, stable across platforms' last bits."""
 
 
-def final_state_error(log: Any) -> float:
-    """``|x(t_end)|_2``: distance of the last recorded state from the origin (state units)."""
-    x = np.asarray(log.x, dtype=float)
-    return float(np.linalg.norm(x[-1]))
-
-
-def integrated_cost(log: Any, Q: np.ndarray, R: np.ndarray) -> float:  # noqa: N803
-    """``int (x'Qx + u'Ru) dt`` over the run from the per-physics-step arrays.
-
-    ``u[i]`` is held on ``[t[i], t[i+1])`` (exact for the input); the state term uses the
-    trapezoid rule on the recorded states.
-    """
-    t = np.asarray(log.t, dtype=float)
-    x = np.asarray(log.x, dtype=float)
-    u = np.asarray(log.u, dtype=float)
-    dt = np.diff(t)
-    n = min(len(dt), len(u))
-    xq = np.einsum("ij,jk,ik->i", x, Q, x)
-    uq = np.einsum("ij,jk,ik->i", u[:n], R, u[:n])
-    state_term = float(np.sum(0.5 * (xq[:-1] + xq[1:])[:n] * dt[:n]))
-    return state_term + float(np.sum(uq * dt[:n]))
-
-
 def measure_log(log: Any, scenario: Scenario) -> dict[str, float]:
-    """The golden quantities of one run log."""
+    """The golden quantities of one run log (definitions of :mod:`harness.metrics`).
+
+    ``final_state_error = |x(t_end)|_2``; ``integrated_cost = int (x'Qx + u'Ru) dt`` over
+    the physics steps (trapezoid for the state term, exact for the held input).
+    """
     return {
-        "final_state_error": final_state_error(log),
-        "integrated_cost": integrated_cost(log, scenario.ocp.Q_array, scenario.ocp.R_array),
+        "final_state_error": metrics.final_state_error(log.x),
+        "integrated_cost": metrics.integrated_cost(
+            log.t, log.x, log.u, scenario.ocp.Q_array, scenario.ocp.R_array
+        ),
     }
 
 
