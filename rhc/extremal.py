@@ -18,7 +18,10 @@ The work is split as the thesis's Algorithm 1 needs it:
   refined grid, the Riccati sweep, the closed-loop feedback gains and the one-step propagators
   of the variational equation.
 * :func:`correct` (on-line, at the application time): the forward integration of
-  ``dx`` over ``[0, h]`` from the measured ``dx0`` -- a few small matrix-vector products.
+  ``dx`` over ``[0, h]`` from the measured ``dx0``. The variational equation is linear, so
+  its RK4 steps are matrices ``M_j`` and their products ``Phi_j`` are formed off-line; on-line
+  the integration is one batched matrix-vector product per node, ``dx_j = Phi_j dx0``,
+  ``du_j = -(G_j Phi_j) dx0`` -- the same RK4 recursion, reassociated (equal to round-off).
 
 Numerics: every plan interval is split into substeps no longer than
 ``SweepSettings.max_step``. States and costates inside an interval are interpolated by cubic
@@ -28,7 +31,8 @@ the coefficient matrices evaluated at substep ends and midpoints, global error `
 for smooth coefficients (exact coefficients for linear models; for the double integrator with
 ``T = 5`` and ``max_step = 0.02`` the relative error of ``S(0)`` is below ``1e-9``). The forward
 part uses the same RK4 scheme; because the variational equation is linear, the RK4 step is a
-matrix ``M_j`` computed off-line, so on-line ``dx_{j+1} = M_j dx_j`` reproduces RK4 exactly.
+matrix ``M_j`` computed off-line, so on-line ``dx_j = Phi_j dx0`` reproduces RK4 (to
+round-off).
 
 Input bounds (beyond the thesis, whose Assumption 2 excludes them), ``SweepSettings.variant``:
 
@@ -134,7 +138,7 @@ class Hamiltonian:
         fn = self._mapped.get(n)
         if fn is None:
             fn = self.derivs.map(n)
-            self._mapped = {n: fn}
+            self._mapped[n] = fn
         res = fn(x.T, u.T, lam.T)
         nx, nu = self.ocp.model.nx, self.ocp.model.nu
         shapes = {
@@ -169,6 +173,8 @@ class CorrectionData:
         gain: Feedback gains ``(M+1, nu, nx)``, ``du = -gain @ dx``.
         propagator: RK4 step matrices ``(M, nx, nx)`` of ``dx' = (A - B S) dx``.
         free: Free-input masks ``(M+1, nu)`` at ``t`` (all True unless ``"active_set"``).
+        transition: ``Phi_j = M_{j-1} ... M_0`` ``(M+1, nx, nx)``: ``dx(t_j) = Phi_j dx0``.
+        gain_transition: ``gain_j @ Phi_j`` ``(M+1, nu, nx)``: ``du(t_j) = -(gain Phi)_j dx0``.
         u_lb: Lower input bound ``(nu,)`` (``-inf`` where none).
         u_ub: Upper input bound ``(nu,)``.
         sweep_time: Wall time of :func:`prepare` in s.
@@ -181,6 +187,8 @@ class CorrectionData:
     gain: np.ndarray
     propagator: np.ndarray
     free: np.ndarray
+    transition: np.ndarray
+    gain_transition: np.ndarray
     u_lb: np.ndarray
     u_ub: np.ndarray
     sweep_time: float
@@ -388,7 +396,15 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     free_n = np.concatenate([free[:m], free[3 * m - 1 : 3 * m]])
     t_nodes = np.concatenate([t[interval] + frac0 * dts[interval], [t[-1]]])
 
-    for arr in (t_nodes, s_nodes, gain, propagator, free_n):
+    # Products of the RK4 step matrices, Phi_j = M_{j-1} ... M_0, so the forward part is
+    # dx_j = Phi_j dx0 (the same RK4 integration, batched).
+    transition = np.empty((m + 1, nx, nx))
+    transition[0] = eye
+    for j in range(m):
+        transition[j + 1] = propagator[j] @ transition[j]
+    gain_transition = gain @ transition
+
+    for arr in (t_nodes, s_nodes, gain, propagator, free_n, transition, gain_transition):
         arr.setflags(write=False)
     return CorrectionData(
         plan=plan,
@@ -398,6 +414,8 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
         gain=gain,
         propagator=propagator,
         free=free_n,
+        transition=transition,
+        gain_transition=gain_transition,
         u_lb=lb,
         u_ub=ub,
         sweep_time=time.perf_counter() - start,
@@ -426,12 +444,8 @@ def correct(data: CorrectionData, dx0: np.ndarray, h: float) -> Correction:
     if not h >= 0:
         raise ValueError(f"correction span h must be >= 0 s, got {h}")
     m = data.nodes_until(h)
-    dx = np.empty((m + 1, nx))
-    dx[0] = dx0
-    prop = data.propagator
-    for j in range(m):
-        dx[j + 1] = prop[j] @ dx[j]
-    du = -np.einsum("kij,kj->ki", data.gain[: m + 1], dx)
+    dx = data.transition[: m + 1] @ dx0
+    du = -(data.gain_transition[: m + 1] @ dx0)
     zero = not np.any(dx0)
     if zero:
         du = np.zeros_like(du)
