@@ -226,8 +226,8 @@ def channel_norm_stats(values: Any) -> dict[str, float]:
 
 def summarize(
     log: Any,
-    Q: Any,
-    R: Any,
+    Q: Any = None,
+    R: Any = None,
     *,
     r: float | None = None,
     tail_fraction: float | None = 0.2,
@@ -238,7 +238,8 @@ def summarize(
 
     Args:
         log: The run.
-        Q, R: Weights of the integrated cost ``(nx, nx)``, ``(nu, nu)``.
+        Q, R: Weights of the integrated cost ``(nx, nx)``, ``(nu, nu)``; without them the
+            ``integrated_cost`` key is left out.
         r: Radius of the ball ``B_r`` (e.g. the chapter-3 ultimate bound); ball metrics are
             included only when given.
         tail_fraction, tail_seconds: The "last part" for peak / RMS (``tail_seconds`` wins
@@ -255,10 +256,11 @@ def summarize(
     """
     tail = {"seconds": tail_seconds} if tail_seconds is not None else {"fraction": tail_fraction}
     t, x, u = log.t, log.x, log.u
-    out: dict[str, float] = {
-        "final_state_error": final_state_error(x),
-        "integrated_cost": integrated_cost(t, x, u, Q, R),
-    }
+    out: dict[str, float] = {"final_state_error": final_state_error(x)}
+    if (Q is None) != (R is None):
+        raise ValueError("summarize needs both Q and R for the integrated cost, or neither")
+    if Q is not None:
+        out["integrated_cost"] = integrated_cost(t, x, u, Q, R)
     iae_v, ise_v = iae(t, x), ise(t, x)
     out["iae_total"] = float(np.sum(iae_v))
     out["ise_total"] = float(np.sum(ise_v))

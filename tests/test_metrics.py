@@ -134,6 +134,10 @@ def test_summarize_a_constructed_log() -> None:
     assert s["dx0_norm_mean"] == 0.25 and s["dx0_norm_max"] == 0.25
     assert s["failed"] == 1.0 and s["real_time_factor"] == pytest.approx(4.0)
     assert "time_to_ball" not in M.summarize(_constructed_log(), np.eye(2), np.eye(1))
+    no_weights = M.summarize(_constructed_log())
+    assert "integrated_cost" not in no_weights and no_weights["iae_p"] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="both Q and R"):
+        M.summarize(_constructed_log(), np.eye(2))
     with pytest.raises(ValueError, match="no extra channel 'qpos'"):
         M.summarize(_constructed_log(), np.eye(2), np.eye(1), channels=("qpos",))
 
