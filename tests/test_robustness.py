@@ -166,3 +166,23 @@ def test_validation_messages():
         rb.sample_region(1.0, 2, 4, 7)
     c = rb.certificate(np.eye(4), A_DI, B_DI, 2.5, 1.0, 1.0, (-np.ones(2), np.ones(2)))
     assert not c.lmi_ok and c.r == float("inf") and c.vacuous_for(1e9)
+
+
+def test_certificate_report_verdicts_and_entry_time():
+    from harness.certificate import certificate_report
+
+    t = np.linspace(0.0, 10.0, 101)
+    x = (3.0 * np.exp(-t))[:, None]  # |x| = 3 e^-t
+    rep = certificate_report(
+        t, x, Q=np.eye(1), A=np.zeros((1, 1)), B=np.eye(1), d=0.1, b=0.5,
+        u_lb=np.array([-1.0]), u_ub=np.array([1.0]), region_radii=[1.0, 5.0],
+        lipschitz=[2.0, 2.0],
+    )  # fmt: skip
+    r = 0.05 + np.sqrt(2.0)  # the hand-checked scalar case above
+    e1, e5 = rep.entries
+    assert e1.certificate.r == pytest.approx(r, abs=1e-14)
+    assert e1.vacuous and not e5.vacuous
+    assert "exceeds the K_J region radius 1: the certificate is vacuous here" in rep.text
+    # 3 e^-t <= r from t = ln(3 / r) on; the first grid time at or after it.
+    assert e1.enter_time == pytest.approx(np.ceil(np.log(3 / r) / 0.1) * 0.1, abs=1e-12)
+    assert set(rep.figures) == {"norm_vs_r", "r_vs_region"}
