@@ -171,12 +171,17 @@ def run_metrics(scenario: Scenario, log: Any) -> dict[str, float]:
 
 def _figures(scenario: Scenario, logs: Mapping[str, Any]) -> dict[str, Any]:
     """PNG figures for the run folder from ``harness.plots`` (name -> matplotlib Figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     from harness import plots
 
     return dict(plots.run_figures(logs, scenario=scenario))
+
+
+def _announce(scenario: Scenario, modes: Sequence[str], seed: int, out: Path) -> None:
+    print(
+        f"{PROG}: running {scenario.name} ({', '.join(modes)}) seed {seed} -> {out}",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _out_dir(args: argparse.Namespace, scenario: Scenario, leaf: str) -> Path:
@@ -196,15 +201,9 @@ def _finish(
     print(f"{scenario.name}  seed {args.seed if args.seed is not None else scenario.seed}")
     print(format_table(metrics))
     figures = _figures(scenario, logs)
-    try:
-        path = write_run_folder(
-            out, scenario.resolved(), logs, metrics, figures, force=bool(args.force)
-        )
-    finally:
-        import matplotlib.pyplot as plt
-
-        for fig in figures.values():
-            plt.close(fig)
+    path = write_run_folder(
+        out, scenario.resolved(), logs, metrics, figures, force=bool(args.force)
+    )
     out = Path(path) if path is not None else out
     print(f"wrote {out}")
     code = EXIT_OK
@@ -256,6 +255,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     seed = scenario.seed if args.seed is None else args.seed
     scenario = scenario.with_overrides(modes=[mode], seed=seed)
     out = _out_dir(args, scenario, f"{mode}_seed{seed}")
+    _announce(scenario, (mode,), seed, out)
     factory = _progress_factory(args.quiet, scenario.run.duration)
     log = run_scenario(scenario, mode, seed, progress=factory(mode))
     return _finish(args, scenario, {mode: log}, out)
@@ -269,6 +269,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     seed = scenario.seed if args.seed is None else args.seed
     scenario = scenario.with_overrides(modes=modes, seed=seed)
     out = _out_dir(args, scenario, f"compare_seed{seed}")
+    _announce(scenario, modes, seed, out)
     factory = _progress_factory(args.quiet, scenario.run.duration)
     logs = compare_scenario(scenario, modes, seed, progress=factory)
     return _finish(args, scenario, logs, out)
@@ -277,28 +278,31 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_regress(args: argparse.Namespace) -> int:
     from harness import regress
 
-    names = list(args.scenarios) or regress.scenarios_with_goldens()
+    goldens_dir = Path(args.goldens) if args.goldens else regress.GOLDENS_DIR
+    names = list(args.scenarios) or regress.scenarios_with_goldens(goldens_dir)
     if not names:
-        _err("no scenarios with goldens; name scenarios to bless with --bless SCENARIO")
+        _err(f"no goldens in {goldens_dir}; bless scenarios with: {PROG} regress --bless NAME")
         return EXIT_USAGE
+    scenarios = [_load(name) for name in names]  # every file validated before any run
     code = EXIT_OK
-    for name in names:
-        scenario = _load(name)
+    for scenario in scenarios:
         if args.bless:
-            golden = regress.bless(scenario)
-            print(f"blessed {regress.golden_path(scenario.name)} (seed {golden.seed})")
+            golden = regress.bless(scenario, goldens_dir=goldens_dir)
+            print(f"blessed {regress.golden_path(scenario.name, goldens_dir)} (seed {golden.seed})")
             for mode, values in golden.values.items():
                 shown = "  ".join(f"{q} {v:.6g}" for q, v in sorted(values.items()))
                 print(f"  {mode:<11} {shown}")
             continue
         try:
-            report = regress.check(scenario.name)
+            report = regress.check(scenario, goldens_dir=goldens_dir)
         except FileNotFoundError:
-            _err(f"scenario {name!r} has no golden; create it with: {PROG} regress --bless {name}")
+            _err(
+                f"scenario {scenario.name!r} has no golden in {goldens_dir}; create it with: "
+                f"{PROG} regress --bless {scenario.name}"
+            )
             code = max(code, EXIT_FAILED)
             continue
-        status = "ok" if report.ok else "MISMATCH"
-        print(f"{scenario.name}: {status}")
+        print(f"{scenario.name}: {'ok' if report.ok else 'MISMATCH'}")
         for problem in report.problems:
             print(f"  FAIL {problem}")
         for comparison in report.comparisons:
@@ -353,6 +357,9 @@ def _register_regress(subparsers: Any) -> None:
     )
     p.add_argument("scenarios", nargs="*", help="scenarios (default: every one with a golden)")
     p.add_argument("--bless", action="store_true", help="rewrite the goldens from fresh runs")
+    p.add_argument(
+        "--goldens", default=None, help="folder of golden files (default: harness/goldens)"
+    )
     p.set_defaults(handler=_cmd_regress)
 
 

@@ -156,19 +156,19 @@ class Report:
         return not self.problems and all(c.ok for c in self.comparisons)
 
 
-def golden_path(name: str) -> Path:
+def golden_path(name: str, goldens_dir: Path | str = GOLDENS_DIR) -> Path:
     """Path of the golden file of scenario ``name``."""
-    return GOLDENS_DIR / f"{name}.json"
+    return Path(goldens_dir) / f"{name}.json"
 
 
-def scenarios_with_goldens() -> list[str]:
+def scenarios_with_goldens(goldens_dir: Path | str = GOLDENS_DIR) -> list[str]:
     """Scenario names that have a golden file, sorted."""
-    return sorted(p.stem for p in GOLDENS_DIR.glob("*.json"))
+    return sorted(p.stem for p in Path(goldens_dir).glob("*.json"))
 
 
-def load_golden(name: str) -> Golden:
+def load_golden(name: str, goldens_dir: Path | str = GOLDENS_DIR) -> Golden:
     """Read the golden of scenario ``name``; FileNotFoundError when it has none."""
-    path = golden_path(name)
+    path = golden_path(name, goldens_dir)
     return Golden.from_json(path.read_text(encoding="utf-8"), source=str(path))
 
 
@@ -184,8 +184,13 @@ def measure(
     return values, failed
 
 
-def bless(scenario: Scenario, seed: int | None = None) -> Golden:
-    """Run every mode of ``scenario`` and write its golden file; returns what was written."""
+def bless(
+    scenario: Scenario, seed: int | None = None, goldens_dir: Path | str = GOLDENS_DIR
+) -> Golden:
+    """Run every mode of ``scenario`` and write its golden file; returns what was written.
+
+    The file is written to a temporary sibling and renamed, so it is never half-written.
+    """
     seed = scenario.seed if seed is None else seed
     values, failed = measure(scenario, seed)
     golden = Golden(
@@ -196,8 +201,8 @@ def bless(scenario: Scenario, seed: int | None = None) -> Golden:
         values=values,
         failed=failed,
     )
-    GOLDENS_DIR.mkdir(parents=True, exist_ok=True)
-    path = golden_path(scenario.name)
+    path = golden_path(scenario.name, goldens_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(golden.to_json(), encoding="utf-8")
     tmp.replace(path)
@@ -227,15 +232,24 @@ def compare(
     return Report(golden.scenario, tuple(comparisons), tuple(problems))
 
 
-def check(name: str, modes: Sequence[str] | None = None) -> Report:
-    """Re-run scenario ``name`` with its golden's seed and compare.
+def check(
+    scenario: Scenario | str,
+    modes: Sequence[str] | None = None,
+    goldens_dir: Path | str = GOLDENS_DIR,
+) -> Report:
+    """Re-run a scenario with its golden's seed and compare.
 
     Args:
-        name: Scenario with a golden file.
+        scenario: A scenario, or a library name / file path, with a golden file.
         modes: Only these modes (default: every mode in the golden).
+        goldens_dir: Folder of the golden files.
+
+    Raises:
+        FileNotFoundError: the scenario has no golden.
     """
-    golden = load_golden(name)
-    scenario = load_scenario(name)
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    golden = load_golden(scenario.name, goldens_dir)
     run_modes = tuple(golden.values) if modes is None else tuple(modes)
     values, failed = measure(scenario, golden.seed, run_modes)
     if modes is not None:
