@@ -1,0 +1,232 @@
+"""The flat B-spline solver against the LQ oracle, direct transcription and the adjoint."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from rhc.costates import costates_by_adjoint, terminal_costate
+from rhc.models import double_integrator_2d, dynamic_unicycle, van_der_pol
+from rhc.ocp import OCP
+from rhc.plan import SolveStatus
+from rhc.solvers import make_solver
+from rhc.solvers.bspline_flat import BSplineFlatSolver, FlatParametrization
+
+X0 = np.array([5.0, -1.0, -6.0, 0.0])
+BOX = {"u_lb": -np.ones(2), "u_ub": np.ones(2)}
+
+
+@pytest.fixture(scope="module")
+def p_are() -> np.ndarray:
+    a, b = double_integrator_2d().linearize_origin()
+    return sla.solve_continuous_are(a, b, np.eye(4), np.eye(2))
+
+
+def _di(p: np.ndarray, **kw) -> OCP:
+    return OCP(double_integrator_2d(), 5.0, np.eye(4), np.eye(2), p, **kw)
+
+
+def test_unconstrained_gap_to_the_oracle_shrinks_with_n(p_are):
+    ocp = _di(p_are)
+    ref = make_solver("lq_exact", ocp).solve(X0)
+    gaps = []
+    for n in (5, 10, 20):
+        plan = make_solver("bspline_flat", ocp, {"n_intervals": n}).solve(X0)
+        assert plan.success
+        # The spline inputs are admissible and the cost integral exact, so the spline
+        # optimum cannot beat the true optimum (1e-9: rounding).
+        assert plan.cost >= ref.cost - 1e-9
+        gaps.append((plan.cost - ref.cost, np.abs(plan.u[0] - ref.u[0]).max()))
+    cost_gaps, u_gaps = zip(*gaps, strict=True)
+    # Cubic splines: the cost gap falls roughly as N^-4 and u(0) as N^-2; ask for a
+    # factor 8 (cost) and 2.5 (u) per halving of the interval length.
+    assert cost_gaps[0] > 8 * cost_gaps[1] > 64 * cost_gaps[2]
+    assert u_gaps[0] > 2.5 * u_gaps[1] > 6.25 * u_gaps[2]
+    # N = 20: within 1e-5 relative of the optimum (measured 6e-6).
+    assert cost_gaps[2] < 1e-5 * ref.cost
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp", "qpoases"])
+def test_precomputed_map_equals_the_qp_path(p_are, backend):
+    ocp = _di(p_are)
+    fast = make_solver("bspline_flat", ocp).solve(X0)
+    qp = make_solver(
+        "bspline_flat", ocp, {"precompute_unconstrained": False, "qp_backend": backend}
+    ).solve(X0)
+    assert qp.success, qp.message
+    assert backend in qp.message.lower()
+    # 1e-6: QP solver tolerances (OSQP eps 1e-9 with polishing; active-set ones exact).
+    np.testing.assert_allclose(qp.x, fast.x, atol=1e-6)
+    np.testing.assert_allclose(qp.u, fast.u, atol=1e-6)
+    assert qp.cost == pytest.approx(fast.cost, rel=1e-9)
+
+
+@pytest.fixture(scope="module")
+def boxed_reference(p_are):
+    """Direct collocation on a fine grid for the boxed thesis problem."""
+    ocp = _di(p_are, **BOX)
+    return make_solver("transcription", ocp, {"n_intervals": 200, "method": "collocation"}).solve(
+        X0
+    )
+
+
+def test_boxed_problem_agrees_with_direct_transcription(p_are, boxed_reference):
+    ocp = _di(p_are, **BOX)
+    ref = boxed_reference
+    assert ref.success
+    fine = np.linspace(0.0, 5.0, 5001)
+    for backend in ("daqp", "osqp", "qpoases"):
+        plan = make_solver("bspline_flat", ocp, {"n_intervals": 40, "qp_backend": backend}).solve(
+            X0
+        )
+        assert plan.success, plan.message
+        # Feasibility tolerance: exact for the active-set solvers, OSQP's ADMM 1e-7.
+        feas = 1e-7 if backend == "osqp" else 1e-9
+        # The optimum saturates: the box is active somewhere.
+        assert np.abs(plan.u).max() == pytest.approx(1.0, abs=feas)
+        # The bound holds on a fine grid, not only at the knots.
+        u_fine = np.array([plan.u_at(t) for t in fine])
+        assert np.abs(u_fine).max() <= 1.0 + feas
+        # Both are restrictions of the continuous problem (N = 40 linear pieces vs 200 held
+        # pieces); measured gap 2e-4 on 117.3, so 1e-3 absolute leaves room for both errors.
+        assert plan.cost == pytest.approx(ref.cost, abs=1e-3)
+        dx = max(np.abs(plan.x_at(t) - ref.x_at(t)).max() for t in fine[::10])
+        # Trajectories: the held input of the 0.025 s grid gives O(1e-3) state error; 1e-2.
+        assert dx < 1e-2
+    # With N = 10 (thesis) the spline is coarser: gap 0.086 measured, bounded by 0.2.
+    coarse = make_solver("bspline_flat", ocp).solve(X0)
+    assert 0.0 < coarse.cost - ref.cost < 0.2
+
+
+def test_backends_agree_and_warm_start_is_harmless(p_are):
+    ocp = _di(p_are, **BOX)
+    plans = {
+        b: make_solver("bspline_flat", ocp, {"qp_backend": b}).solve(X0)
+        for b in ("daqp", "osqp", "qpoases")
+    }
+    for b in ("osqp", "qpoases"):
+        # 1e-6: OSQP's polished solution vs the exact active-set solution.
+        np.testing.assert_allclose(plans[b].u, plans["daqp"].u, atol=1e-6)
+    solver = make_solver("bspline_flat", ocp)
+    cold = solver.solve(X0 + 0.1)
+    warm = solver.solve(X0 + 0.1, warm_start=plans["daqp"])
+    np.testing.assert_allclose(warm.u, cold.u, atol=1e-9)  # same QP, same optimum
+
+
+def test_costates_equal_the_backward_adjoint(p_are):
+    ocp = _di(p_are, **BOX)
+    plan = make_solver("bspline_flat", ocp).solve(X0)
+    lam = costates_by_adjoint(ocp, plan.t, plan.x, plan.u, plan.u_interp)
+    # 1e-7: the Hermite interpolation is exact for the cubic states; what is left is the
+    # adjoint integration tolerance (rtol 1e-10 on |lam| ~ 40).
+    np.testing.assert_allclose(plan.lam, lam, atol=1e-7)
+
+
+def test_terminal_set_is_imposed_through_ipopt(p_are):
+    alpha = 0.01
+    ocp = _di(p_are, terminal_alpha=alpha, **BOX)
+    plan = make_solver("bspline_flat", ocp, {"n_intervals": 40}).solve(X0)
+    assert plan.success, plan.message
+    assert "terminal set active" in plan.message
+    # 1e-6 relative: IPOPT's constraint tolerance.
+    assert plan.x[-1] @ p_are @ plan.x[-1] <= alpha * (1 + 1e-6)
+    free = make_solver("bspline_flat", _di(p_are, **BOX), {"n_intervals": 40}).solve(X0)
+    assert plan.cost > free.cost  # the set is active, so it costs something
+    ref = make_solver("transcription", ocp, {"n_intervals": 200, "method": "collocation"}).solve(X0)
+    # Same discretisation argument as for the boxed problem (measured gap 4e-4).
+    assert plan.cost == pytest.approx(ref.cost, abs=2e-3)
+    # Multiplier of x'Px <= alpha: two methods agree within 0.2 % (measured 0.06 %).
+    mu = plan.multipliers["terminal_set"]
+    assert mu == pytest.approx(ref.multipliers["terminal_set"], rel=2e-3)
+    # Costate at T includes the active terminal-set term: 2 P x(T) (1 + mu).
+    np.testing.assert_allclose(plan.lam[-1], 2 * (1 + mu) * p_are @ plan.x[-1], atol=1e-9)
+    # A looser set that the free optimum already meets leaves the QP answer untouched.
+    loose = make_solver("bspline_flat", _di(p_are, terminal_alpha=10.0, **BOX)).solve(X0)
+    assert "QP" in loose.message
+    assert loose.cost == pytest.approx(
+        make_solver("bspline_flat", _di(p_are, **BOX)).solve(X0).cost, rel=1e-12
+    )
+
+
+def test_unreachable_terminal_set_is_reported_not_raised(p_are):
+    ocp = _di(p_are, terminal_alpha=1e-6, **BOX)
+    plan = make_solver("bspline_flat", ocp).solve(np.array([50.0, 0.0, 0.0, 0.0]))
+    assert plan.status in (SolveStatus.INFEASIBLE, SolveStatus.FAILED)
+    assert "IPOPT" in plan.message
+    assert np.isinf(plan.cost)
+
+
+def _vdp_tpbvp() -> OCP:
+    xs = ca.SX.sym("x", 2)
+    psi = ca.Function("psi", [xs], [xs[1] - xs[0] - 1])
+    return OCP(
+        van_der_pol(),
+        5.0,
+        0.5 * np.eye(2),
+        0.5 * np.eye(1),
+        np.zeros((2, 2)),
+        terminal_constraint=psi,
+    )
+
+
+def test_van_der_pol_through_its_flat_output_matches_direct_transcription():
+    ocp = _vdp_tpbvp()
+    x0 = np.array([1.0, 0.0])
+    plan = make_solver("bspline_flat", ocp, {"n_intervals": 20}).solve(x0)
+    ref = make_solver("transcription", ocp, {"n_intervals": 200}).solve(x0)
+    assert plan.success and ref.success, (plan.message, ref.message)
+    # Terminal equality met to IPOPT's tolerance.
+    assert abs(plan.x[-1, 1] - plan.x[-1, 0] - 1) < 1e-8
+    # Both discretise the same problem (20 cubic pieces / 200 held inputs): measured cost
+    # gap 2e-4 on 1.686, multiplier gap 1e-4; 1e-3 bounds both.
+    assert plan.cost == pytest.approx(ref.cost, abs=1e-3)
+    assert plan.multipliers["nu"][0] == pytest.approx(ref.multipliers["nu"][0], abs=1e-3)
+    # lam(T) = nu psi_x = nu [-1, 1] (P = 0).
+    lam_t = terminal_costate(ocp, plan.x[-1], plan.multipliers["nu"])
+    np.testing.assert_allclose(plan.lam[-1], lam_t, atol=1e-9)
+    np.testing.assert_allclose(plan.lam[-1], plan.multipliers["nu"][0] * np.array([-1, 1]))
+    # Pontryagin with R = 1/2: u = -lam2 along the optimum (0.02: spline approximation).
+    assert np.abs(plan.u[:, 0] + plan.lam[:, 1]).max() < 0.02
+
+
+def test_van_der_pol_input_box_holds_at_the_constraint_points():
+    ocp = OCP(
+        van_der_pol(),
+        5.0,
+        np.eye(2),
+        np.eye(1),
+        np.eye(2),
+        u_lb=np.array([-1.0]),
+        u_ub=np.array([1.0]),
+    )
+    solver = make_solver("bspline_flat", ocp, {"n_intervals": 20})
+    plan = solver.solve(np.array([1.0, 0.0]))
+    assert plan.success, plan.message
+    z = solver.basis.z_matrix(solver.box_times, 1) @ plan.multipliers["spline_coefficients"]
+    u_box = np.array([float(solver.flat.input_map(zi)) for zi in z])
+    assert np.abs(u_box).max() <= 1.0 + 1e-7  # IPOPT constraint tolerance
+    assert np.abs(u_box).max() == pytest.approx(1.0, abs=1e-6)  # active
+    # Same problem by direct transcription (held inputs, N = 100): costs within 1 %.
+    ref = make_solver("transcription", ocp, {"n_intervals": 100}).solve(np.array([1.0, 0.0]))
+    assert plan.cost == pytest.approx(ref.cost, rel=1e-2)
+
+
+def test_flat_parametrisation_is_checked_against_the_model():
+    z = ca.SX.sym("z", 6)
+    x = ca.SX.sym("x", 4)
+    wrong = FlatParametrization(
+        n_outputs=2,
+        state_map=ca.Function("s", [z], [ca.vertcat(z[0], z[2], z[1], z[3])]),
+        input_map=ca.Function("u", [z], [ca.vertcat(2 * z[4], z[5])]),  # wrong gain
+        output_map=ca.Function("y", [x], [ca.vertcat(x[0], x[2])]),
+    )
+    with pytest.raises(ValueError, match="does not reproduce"):
+        BSplineFlatSolver(_di(np.eye(4)), flat=wrong)
+    unicycle = dynamic_unicycle()
+    ocp = OCP(unicycle, 5.0, np.eye(5), np.eye(2), np.eye(5))
+    with pytest.raises(ValueError, match="no flat parametrisation"):
+        make_solver("bspline_flat", ocp)
+    with pytest.raises(ValueError, match="qp_backend"):
+        make_solver("bspline_flat", _di(np.eye(4)), {"qp_backend": "gurobi"})
