@@ -1,0 +1,880 @@
+"""Browser-playable MP4 comparison videos replayed from logged poses.
+
+Rendering happens after the simulation, off its critical path: a rover plant logs its
+MuJoCo ``qpos`` per physics step (``extra["qpos"]``); here those poses are written back into
+a replay scene (``mj_forward`` only, no stepping) at the frame times and rendered offscreen
+(:mod:`harness.render`). Frame ``i`` shows simulated time ``t0 + i / fps`` in every pane, so
+the runs are synchronised on simulated time and the video lasts as long as the simulation.
+
+Composition: one pane per mode, side by side, each labelled, with its own head-up display
+(simulated time, state error ``|x|``, applied input), the trail of the tracked point and
+the target marked; every pane uses the same overhead camera, framed on the union of all
+trajectories, so positions compare directly across panes. ``layout="overlay"`` instead
+draws all rovers, coloured, in one scene.
+
+Encoding: H.264 (libx264 from PyAV's wheel), ``yuv420p``, even frame size, ``+faststart``
+(index first), which web browsers play; see ``docs/video.md`` for the measured choice. The
+encoder runs in a worker thread fed through a bounded queue.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import av
+import cv2
+import mujoco
+import numpy as np
+
+from harness.render import OffscreenRenderer
+
+RGBA = tuple[float, float, float, float]
+
+MODE_COLORS: dict[str, RGBA] = {
+    "ideal": (0.55, 0.55, 0.55, 1.0),
+    "delayed": (0.60, 0.30, 0.70, 1.0),
+    "unmodified": (0.85, 0.35, 0.15, 1.0),
+    "corrected": (0.20, 0.45, 0.80, 1.0),
+}
+"""Chassis/trail colour of each controller mode (RGBA in [0, 1])."""
+
+_EXTRA_COLORS: tuple[RGBA, ...] = (
+    (0.20, 0.65, 0.30, 1.0),
+    (0.85, 0.70, 0.10, 1.0),
+    (0.25, 0.70, 0.75, 1.0),
+    (0.80, 0.25, 0.55, 1.0),
+)
+
+TRAIL_HEIGHT = 0.004
+"""Height of the trail's centre line above the ground in m."""
+
+MAX_TRAIL = 600
+"""Most trail samples per run (uniform in simulated time)."""
+
+HUD_ROW_PX = 62
+"""Height in pixels of one run's head-up display block (3 text lines and padding)."""
+
+H264_ENCODERS: tuple[str, ...] = ("libx264", "libopenh264")
+"""H.264 encoders tried in order (the first one the installed PyAV carries is used)."""
+
+
+class RunLogLike(Protocol):
+    """What a video needs from a run log (``harness.runner.RunLog`` satisfies it).
+
+    Attributes:
+        t: Physics-step times ``(N,)`` in s, increasing.
+        x: Nominal-coordinate states ``(N, nx)`` at ``t``.
+        u: Applied nominal inputs ``(N, nu)`` or ``(N-1, nu)`` (held on ``[t[i], t[i+1])``).
+        extra: Must hold ``"qpos"``, ``(N, nq)`` aligned with ``t`` or ``(N-1, nq)`` aligned
+            with ``t[1:]`` (the pose after each step).
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    extra: Mapping[str, np.ndarray]
+
+
+class PoseScene(Protocol):
+    """A compiled scene holding K posable rovers (for replay only)."""
+
+    model: mujoco.MjModel
+
+    def set_pose(self, data: mujoco.MjData, index: int, qpos: np.ndarray) -> None:
+        """Write rover ``index``'s logged ``qpos`` block into ``data.qpos``."""
+        ...
+
+
+SceneBuilder = Callable[[Sequence[RGBA]], PoseScene]
+"""``colors (one RGBA per rover) -> PoseScene`` with that many rovers."""
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """How a video looks and is encoded.
+
+    Attributes:
+        fps: Video frames per second; frame ``i`` shows simulated time ``t0 + i / fps``.
+        size: ``(width, height)`` of one pane in pixels; both even (yuv420p needs it).
+        layout: ``"side_by_side"`` (one pane per run) or ``"overlay"`` (one scene).
+        camera: ``None`` for the computed overhead framing, else a model camera name.
+        margin: Free border around the trajectories' union in the computed framing, m.
+        point_indices: State indices of the tracked point's ``(x, y)`` in ``log.x``
+            (``(0, 2)`` for the double integrator ``[p_x, v_x, p_y, v_y]``).
+        target: Target point ``(x, y)`` in m (the regulation problem's origin).
+        trail_radius: Radius of the trail's capsules in m (0: no trail; ``None``: 0.4 % of
+            the computed view's height, i.e. about 2 px wide at any scale).
+        shadows: Render shadows (about 4x slower on a software rasteriser).
+        crf: x264 constant rate factor (0 lossless ... 51 worst; 23 is x264's default).
+        preset: x264 speed preset (``"ultrafast"`` ... ``"veryslow"``).
+        threaded_encoding: Encode in a worker thread through a bounded queue.
+    """
+
+    fps: int = 30
+    size: tuple[int, int] = (640, 480)
+    layout: str = "side_by_side"
+    camera: str | None = None
+    margin: float = 0.6
+    point_indices: tuple[int, int] = (0, 2)
+    target: tuple[float, float] = (0.0, 0.0)
+    trail_radius: float | None = None
+    shadows: bool = False
+    crf: int = 23
+    preset: str = "veryfast"
+    threaded_encoding: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.fps, int) and self.fps > 0):
+            raise ValueError(f"fps must be a positive int, got {self.fps!r}")
+        w, h = self.size
+        if not (w > 0 and h > 0 and w % 2 == 0 and h % 2 == 0):
+            raise ValueError(f"size must be positive even (width, height) for yuv420p, got {w}x{h}")
+        if self.layout not in ("side_by_side", "overlay"):
+            raise ValueError(f"layout must be 'side_by_side' or 'overlay', got {self.layout!r}")
+        if not self.margin >= 0:
+            raise ValueError(f"margin must be >= 0 m, got {self.margin!r}")
+        if not 0 <= self.crf <= 51:
+            raise ValueError(f"crf must be in [0, 51], got {self.crf!r}")
+
+
+@dataclass(frozen=True)
+class VideoResult:
+    """What was written.
+
+    Attributes:
+        path: The MP4 file.
+        n_frames: Frames in the file (``ceil(duration * fps)``).
+        fps: Frame rate.
+        width, height: Frame size in pixels.
+        duration: Simulated duration covered, s.
+        render_s: Wall time spent posing, rendering and drawing, s.
+        total_s: Wall time of the whole call including encoding, s.
+    """
+
+    path: Path
+    n_frames: int
+    fps: int
+    width: int
+    height: int
+    duration: float
+    render_s: float
+    total_s: float
+
+
+# --------------------------------------------------------------------------------- encoding
+
+
+def available_h264_encoder() -> str:
+    """Name of the first of :data:`H264_ENCODERS` the installed PyAV can encode with."""
+    for name in H264_ENCODERS:
+        try:
+            av.codec.Codec(name, "w")
+        except av.codec.codec.UnknownCodecError:
+            continue
+        return name
+    raise RuntimeError(
+        f"none of the H.264 encoders {H264_ENCODERS} is available in PyAV {av.__version__}; "
+        "install a PyAV wheel (pip install av), which bundles libx264"
+    )
+
+
+class VideoWriter:
+    """Write RGB frames to a browser-playable H.264 MP4 (yuv420p, ``+faststart``).
+
+    Frames are given in simulated-time order at the video's ``fps``; the file is first
+    written beside ``path`` and renamed on success, so a failed call leaves no half file.
+    With ``threaded=True`` encoding runs in a worker thread behind a queue of
+    ``queue_size`` frames (an encoder error is re-raised by :meth:`write` / :meth:`close`).
+
+    Args:
+        path: Output ``.mp4`` path.
+        width, height: Frame size in pixels, both even.
+        fps: Frames per second.
+        crf, preset: x264 quality and speed (ignored by other encoders).
+        threaded: Encode off the calling thread.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        width: int,
+        height: int,
+        fps: int = 30,
+        crf: int = 23,
+        preset: str = "veryfast",
+        threaded: bool = True,
+        queue_size: int = 16,
+    ) -> None:
+        if width <= 0 or height <= 0 or width % 2 or height % 2:
+            raise ValueError(f"frame size must be positive and even, got {width}x{height}")
+        if not (isinstance(fps, int) and fps > 0):
+            raise ValueError(f"fps must be a positive int, got {fps!r}")
+        self.path = Path(path)
+        self.width, self.height, self.fps = int(width), int(height), fps
+        self.frames_written = 0
+        self._tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.partial.mp4")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.encoder = available_h264_encoder()
+        self._container = av.open(
+            str(self._tmp), "w", format="mp4", container_options={"movflags": "+faststart"}
+        )
+        stream = self._container.add_stream(self.encoder, rate=fps)
+        stream.width, stream.height, stream.pix_fmt = self.width, self.height, "yuv420p"
+        if self.encoder == "libx264":
+            stream.options = {"crf": str(crf), "preset": preset}
+        else:
+            stream.bit_rate = 2_000_000
+        self._stream = stream
+        self._error: BaseException | None = None
+        self._queue: queue.Queue[np.ndarray | None] | None = None
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        if threaded:
+            self._queue = queue.Queue(maxsize=queue_size)
+            self._thread = threading.Thread(
+                target=self._worker, args=(self._queue,), name="video-encoder", daemon=True
+            )
+            self._thread.start()
+
+    def _encode(self, frame: np.ndarray | None) -> None:
+        if frame is None:
+            packets = self._stream.encode(None)
+        else:
+            vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
+            vf.pts = self.frames_written
+            packets = self._stream.encode(vf)
+            self.frames_written += 1
+        self._container.mux(packets)
+
+    def _worker(self, frames: queue.Queue[np.ndarray | None]) -> None:
+        while True:
+            frame = frames.get()
+            if frame is None:
+                return
+            if self._error is None:
+                try:
+                    self._encode(frame)
+                except BaseException as err:  # handed to the caller by write()/close()
+                    self._error = err
+
+    def write(self, frame: np.ndarray) -> None:
+        """Append one RGB frame ``(height, width, 3)`` uint8."""
+        if self._closed:
+            raise RuntimeError("VideoWriter is closed")
+        frame = np.asarray(frame)
+        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
+            raise ValueError(
+                f"frame must be uint8 ({self.height}, {self.width}, 3), "
+                f"got {frame.dtype} {frame.shape}"
+            )
+        if self._error is not None:
+            raise RuntimeError(f"video encoding failed: {self._error}") from self._error
+        if self._queue is None:
+            self._encode(frame)
+        else:
+            self._queue.put(np.ascontiguousarray(frame))
+
+    def close(self, discard: bool = False) -> None:
+        """Flush, finish the file and move it to ``path`` (or delete it if ``discard``)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread is not None and self._queue is not None:
+            self._queue.put(None)
+            self._thread.join()
+        try:
+            if self._error is None and not discard:
+                self._encode(None)
+        finally:
+            self._container.close()
+        if self._error is not None or discard:
+            self._tmp.unlink(missing_ok=True)
+            if self._error is not None:
+                raise RuntimeError(f"video encoding failed: {self._error}") from self._error
+            return
+        os.replace(self._tmp, self.path)
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        self.close(discard=exc_type is not None)
+
+
+# ------------------------------------------------------------------------------- geometry
+
+
+def world_to_pixel(
+    scene: mujoco.MjvScene, width: int, height: int, points: np.ndarray
+) -> np.ndarray:
+    """Project world points to pixel coordinates of the image last built into ``scene``.
+
+    Uses the scene's (stereo-averaged) OpenGL camera and its frustum, i.e. exactly the
+    projection ``mjr_render`` applies.
+
+    Args:
+        scene: An ``MjvScene`` after ``mjv_updateScene``.
+        width, height: Image size in pixels.
+        points: World positions ``(N, 3)`` in m.
+
+    Returns:
+        ``(N, 2)`` continuous pixel coordinates ``(column, row)``, row 0 at the top, pixel
+        ``(i, j)`` covering ``[i, i+1) x [j, j+1)`` (its centre at ``+0.5``); points behind
+        the camera are ``nan``.
+    """
+    cam = mujoco.mjv_averageCamera(scene.camera[0], scene.camera[1])
+    pos = np.asarray(cam.pos, dtype=float)
+    forward = np.asarray(cam.forward, dtype=float)
+    up = np.asarray(cam.up, dtype=float)
+    right = np.cross(forward, up)
+    p = np.atleast_2d(np.asarray(points, dtype=float)) - pos
+    xc, yc, zc = p @ right, p @ up, p @ forward
+    top, bottom = float(cam.frustum_top), float(cam.frustum_bottom)
+    half_w = float(cam.frustum_width) or 0.5 * width / height * (top - bottom)
+    left = float(cam.frustum_center) - half_w
+    near = float(cam.frustum_near)
+    if cam.orthographic:
+        xn, yn = xc, yc
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn, yn = near * xc / zc, near * yc / zc
+    col = (xn - left) / (2.0 * half_w) * width
+    row = (top - yn) / (top - bottom) * height
+    out = np.stack([col, row], axis=1)
+    if not cam.orthographic:
+        out[zc <= 0] = np.nan
+    return out
+
+
+def hud_band(n_rows: int, height: int) -> float:
+    """Fraction of the image height (from the top) the head-up display of ``n_rows`` runs
+    covers; the computed framing keeps the trajectories below it."""
+    return min(0.6, (HUD_ROW_PX * n_rows + 8) / height)
+
+
+def framing_camera(
+    model: mujoco.MjModel,
+    points_xy: np.ndarray,
+    aspect: float,
+    margin: float = 0.6,
+    top_reserve: float = 0.0,
+) -> mujoco.MjvCamera:
+    """An overhead free camera whose view contains every point (+x right, +y up).
+
+    Args:
+        model: Supplies the free camera's vertical field of view (``vis.global_.fovy``).
+        points_xy: Ground positions ``(N, 2)`` in m (the union of all trajectories).
+        aspect: Image width / height.
+        margin: Free border in m on each side.
+        top_reserve: Fraction of the image height at the top kept free of the points
+            (room for the head-up display), in ``[0, 1)``.
+    """
+    if not 0.0 <= top_reserve < 1.0:
+        raise ValueError(f"top_reserve must be in [0, 1), got {top_reserve!r}")
+    pts = np.asarray(points_xy, dtype=float).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.size == 0:
+        raise ValueError("framing_camera needs at least one finite (x, y) point")
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    center = 0.5 * (lo + hi)
+    half_h = max(0.5 * (hi[1] - lo[1]) / (1.0 - top_reserve), 0.5 * (hi[0] - lo[0]) / aspect, 0.5)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    # usable rows: world y in [lookat - V, lookat + V - 2 r V]; centre the points in them
+    cam.lookat[:] = [center[0], center[1] + top_reserve * half_h, 0.0]
+    cam.azimuth = 90.0
+    cam.elevation = -90.0
+    cam.distance = half_h / math.tan(math.radians(model.vis.global_.fovy) / 2.0)
+    return cam
+
+
+def _named_camera(model: mujoco.MjModel, name: str) -> mujoco.MjvCamera:
+    cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+    if cam_id < 0:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"camera {name!r} is not in the model; cameras: {names}")
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+    cam.fixedcamid = cam_id
+    return cam
+
+
+# ------------------------------------------------------------------------------ sampling
+
+
+@dataclass(frozen=True)
+class _Track:
+    """One run's arrays, validated, with zero-order-hold lookup by simulated time."""
+
+    label: str
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    qpos: np.ndarray
+    qpos_t: np.ndarray
+    failure: Any
+
+    @staticmethod
+    def of(label: str, log: RunLogLike) -> _Track:
+        t = np.asarray(log.t, dtype=float).reshape(-1)
+        x = np.asarray(log.x, dtype=float)
+        u = np.asarray(log.u, dtype=float)
+        extra = getattr(log, "extra", None)
+        if extra is None or "qpos" not in extra:
+            raise ValueError(f"log {label!r} has no extra['qpos'] channel to replay")
+        qpos = np.asarray(extra["qpos"], dtype=float)
+        if t.size == 0 or np.any(np.diff(t) < 0):
+            raise ValueError(f"log {label!r}: t must be non-empty and non-decreasing")
+        if x.ndim != 2 or x.shape[0] != t.size:
+            raise ValueError(f"log {label!r}: x must be ({t.size}, nx), got {x.shape}")
+        if qpos.ndim != 2 or qpos.shape[0] not in (t.size, t.size - 1) or qpos.shape[0] == 0:
+            raise ValueError(
+                f"log {label!r}: extra['qpos'] must be ({t.size}, nq) or ({t.size - 1}, nq), "
+                f"got {qpos.shape}"
+            )
+        qpos_t = t if qpos.shape[0] == t.size else t[1:]
+        return _Track(label, t, x, u, qpos, qpos_t, getattr(log, "failure", None))
+
+    @staticmethod
+    def _index(times: np.ndarray, at: float) -> int:
+        return int(np.clip(np.searchsorted(times, at, side="right") - 1, 0, times.size - 1))
+
+    def pose(self, at: float) -> np.ndarray:
+        return self.qpos[self._index(self.qpos_t, at)]
+
+    def state(self, at: float) -> np.ndarray:
+        return self.x[self._index(self.t, at)]
+
+    def input(self, at: float) -> np.ndarray:
+        if self.u.size == 0:
+            return np.zeros(0)
+        return self.u[min(self._index(self.t, at), self.u.shape[0] - 1)]
+
+    def points(self, idx: tuple[int, int]) -> np.ndarray:
+        return self.x[:, list(idx)]
+
+
+def _rover_roots(model: mujoco.MjModel, n: int) -> list[int]:
+    """Root body ids of the scene's free-joint rovers, in the order of their qpos blocks."""
+    free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    free.sort(key=lambda j: int(model.jnt_qposadr[j]))
+    roots = [int(model.body_rootid[model.jnt_bodyid[j]]) for j in free]
+    if len(roots) != n:
+        raise ValueError(
+            f"the replay scene must hold one free-joint rover per run ({n}), found {len(roots)}"
+        )
+    return roots
+
+
+def _color_for(label: str, i: int) -> RGBA:
+    return MODE_COLORS.get(label, _EXTRA_COLORS[i % len(_EXTRA_COLORS)])
+
+
+def _rgb255(color: RGBA) -> tuple[int, int, int]:
+    return (int(255 * color[0]), int(255 * color[1]), int(255 * color[2]))
+
+
+# ---------------------------------------------------------------------------------- HUD
+
+
+def draw_hud(
+    image: np.ndarray,
+    label: str,
+    t: float,
+    x: np.ndarray,
+    u: np.ndarray,
+    color: RGBA,
+    status: str | None = None,
+    row: int = 0,
+) -> None:
+    """Draw the head-up display into an RGB image in place.
+
+    Shows the label (in ``color``), simulated time ``t`` in s, the state error ``|x|`` (the
+    Euclidean norm of the nominal-coordinate state, the regulation target being the origin),
+    the applied input ``u`` and, if given, a status (e.g. the plant failure) in red.
+    ``row`` stacks several runs' displays (overlay layout).
+    """
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1
+    u_text = ", ".join(f"{v:+.2f}" for v in np.asarray(u).reshape(-1))
+    white, red = (255, 255, 255), (255, 90, 90)
+    lines = [
+        [(label, _rgb255(color))],
+        [(f"t = {t:6.2f} s   |x| = {float(np.linalg.norm(x)):.3f}", white)],
+        [(f"u = ({u_text})", white)] + ([(f"  {status}", red)] if status else []),
+    ]
+
+    def width(text: str) -> int:
+        return cv2.getTextSize(text, font, scale, thick)[0][0]
+
+    y0 = 8 + row * HUD_ROW_PX
+    box_w = max(sum(width(text) for text, _ in line) for line in lines) + 16
+    box_h = HUD_ROW_PX - 6
+    roi = image[y0 : y0 + box_h, 8 : 8 + box_w]
+    roi[:] = (roi.astype(np.uint16) * 2 // 5).astype(np.uint8)
+    for k, line in enumerate(lines):
+        col = 16
+        for text, rgb in line:
+            cv2.putText(image, text, (col, y0 + 18 + 16 * k), font, scale, rgb, thick, cv2.LINE_AA)
+            col += width(text)
+
+
+def _draw_target(image: np.ndarray, pixel: np.ndarray) -> None:
+    if not np.all(np.isfinite(pixel)):
+        return
+    c = (int(round(pixel[0])), int(round(pixel[1])))
+    cv2.circle(image, c, 12, (255, 255, 255), 2, cv2.LINE_AA)
+    cv2.drawMarker(image, c, (255, 255, 255), cv2.MARKER_CROSS, 30, 1, cv2.LINE_AA)
+
+
+def add_trail_geoms(
+    scene: mujoco.MjvScene, points: np.ndarray, color: RGBA, radius: float = 0.015
+) -> int:
+    """Append a polyline of capsules through ``points`` ``(N, 3)`` (m) to ``scene``.
+
+    The trail is part of the 3-D scene, so a rover drawn over it occludes it. Its colour
+    is a pale tint of ``color``. Stops silently when the scene is full.
+
+    Returns:
+        The number of segments added.
+    """
+    tint = np.array([0.5 + 0.5 * c for c in color[:3]] + [1.0], dtype=np.float32)
+    eye = np.eye(3).ravel()
+    added = 0
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        if scene.ngeom >= scene.maxgeom:
+            break
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or np.allclose(a, b):
+            continue
+        geom = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(
+            geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye, tint
+        )
+        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, a, b)
+        geom.category = mujoco.mjtCatBit.mjCAT_DECOR
+        scene.ngeom += 1
+        added += 1
+    return added
+
+
+# ------------------------------------------------------------------------------ composer
+
+
+class _Composer:
+    """Poses, renders and decorates the composed frame at any simulated time."""
+
+    def __init__(
+        self,
+        logs: Mapping[str, RunLogLike],
+        scene_builder: SceneBuilder,
+        settings: VideoSettings,
+    ) -> None:
+        if not logs:
+            raise ValueError("need at least one log to render, got none")
+        self.settings = settings
+        self.tracks = [_Track.of(str(label), log) for label, log in logs.items()]
+        self.colors = [_color_for(tr.label, i) for i, tr in enumerate(self.tracks)]
+        overlay = settings.layout == "overlay"
+        self.scene = scene_builder(self.colors)
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.rover_roots = _rover_roots(self.model, len(self.tracks))
+        w, h = settings.size
+        gl = self.model.vis.global_
+        gl.offwidth, gl.offheight = max(gl.offwidth, w), max(gl.offheight, h)
+        self.t0 = min(float(tr.t[0]) for tr in self.tracks)
+        self.t_end = max(float(tr.t[-1]) for tr in self.tracks)
+        if settings.camera is None:
+            idx = settings.point_indices
+            pts = [tr.points(idx) for tr in self.tracks] + [np.array([settings.target])]
+            rows = len(self.tracks) if overlay else 1
+            self.camera = framing_camera(
+                self.model, np.vstack(pts), w / h, settings.margin, hud_band(rows, h)
+            )
+        else:
+            self.camera = _named_camera(self.model, settings.camera)
+        if settings.trail_radius is not None:
+            self.trail_radius = float(settings.trail_radius)
+        elif settings.camera is None:
+            fovy = math.radians(self.model.vis.global_.fovy)
+            self.trail_radius = 0.004 * 2.0 * self.camera.distance * math.tan(fovy / 2.0)
+        else:
+            self.trail_radius = 0.02
+        n_trail = min(MAX_TRAIL, max(2, int(math.ceil(self.duration * settings.fps)) + 1))
+        self._trail_times = np.linspace(self.t0, self.t_end, n_trail)
+        max_geom = 1000 + len(self.tracks) * (n_trail + 1)
+        self.renderer = OffscreenRenderer(
+            self.model, w, h, max_geom=max_geom, shadows=settings.shadows
+        )
+        self.panes = 1 if overlay else len(self.tracks)
+        self._geom_root = self.model.body_rootid[self.model.geom_bodyid]
+        self._trail_world: list[np.ndarray] | None = None
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        w, h = self.settings.size
+        return w * self.panes, h
+
+    @property
+    def duration(self) -> float:
+        return self.t_end - self.t0
+
+    def _pose(self, rover: int, track: _Track, at: float) -> None:
+        self.scene.set_pose(self.data, rover, track.pose(at))
+
+    def _trail_points(self) -> list[np.ndarray]:
+        """Tracked-point trails ``(n_trail, 3)`` (m) at the trail times, one per run."""
+        if self._trail_world is None:
+            idx = list(self.settings.point_indices)
+            height = np.full(self._trail_times.size, TRAIL_HEIGHT)
+            self._trail_world = [
+                np.column_stack([np.array([tr.state(s)[idx] for s in self._trail_times]), height])
+                for tr in self.tracks
+            ]
+        return self._trail_world
+
+    def _status(self, track: _Track, at: float) -> str | None:
+        fail = track.failure
+        if fail is not None and at >= float(getattr(fail, "time", track.t[-1])):
+            return (
+                f"stopped at {float(getattr(fail, 'time', track.t[-1])):.2f} s: "
+                + str(getattr(fail, "cause", fail))[:60]
+            )
+        if at > float(track.t[-1]) + 1e-9:
+            return f"run ended at {float(track.t[-1]):.2f} s"
+        return None
+
+    def _decorate(self, image: np.ndarray, tracks: Sequence[int], at: float) -> None:
+        s = self.settings
+        w, h = s.size
+        tgt = np.array([[s.target[0], s.target[1], 0.0]])
+        _draw_target(image, world_to_pixel(self.renderer.scene, w, h, tgt)[0])
+        for row, k in enumerate(tracks):
+            tr = self.tracks[k]
+            draw_hud(
+                image,
+                tr.label,
+                at,
+                tr.state(at),
+                tr.input(at),
+                self.colors[k],
+                self._status(tr, at),
+                row=row,
+            )
+
+    def frame(self, at: float) -> np.ndarray:
+        """The composed RGB frame ``(height, panes * width, 3)`` at simulated time ``at``."""
+        w, h = self.settings.size
+        out = np.empty((h, w * self.panes, 3), dtype=np.uint8)
+        for k, tr in enumerate(self.tracks):
+            self._pose(k, tr, at)
+        mujoco.mj_forward(self.model, self.data)
+        if self.settings.layout == "overlay":
+            self._render_into(out, range(len(self.tracks)), at)
+            return out
+        for k in range(len(self.tracks)):
+            self._render_into(out[:, k * w : (k + 1) * w], [k], at)
+            if k:
+                out[:, k * w] = 255  # pane separator
+        return out
+
+    def _render_into(self, out: np.ndarray, tracks: Sequence[int], at: float) -> None:
+        self.renderer.update_scene(self.data, self.camera)
+        hidden = {r for k, r in enumerate(self.rover_roots) if k not in tracks}
+        if hidden:  # side by side: only this pane's rover is drawn (others fully transparent)
+            geom_obj = mujoco.mjtObj.mjOBJ_GEOM
+            for g in self.renderer.scene.geoms[: self.renderer.scene.ngeom]:
+                if g.objtype == geom_obj and self._geom_root[g.objid] in hidden:
+                    g.rgba[3] = 0.0
+        if self.trail_radius > 0:
+            idx = list(self.settings.point_indices)
+            trails = self._trail_points()
+            n_shown = int(np.searchsorted(self._trail_times, at + 1e-9, side="right"))
+            for k in tracks:
+                head = np.append(self.tracks[k].state(at)[idx], TRAIL_HEIGHT)
+                pts = np.vstack([trails[k][:n_shown], head])
+                add_trail_geoms(self.renderer.scene, pts, self.colors[k], self.trail_radius)
+        pane = self.renderer.render()
+        self._decorate(pane, list(tracks), at)
+        out[:] = pane
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def n_video_frames(duration: float, fps: int) -> int:
+    """Frames of a video covering ``duration`` s: ``ceil(duration * fps)`` (at least 1).
+
+    Frame ``i`` shows simulated time ``i / fps``, so the file lasts ``n / fps`` s, which is
+    the simulated duration rounded up to a whole frame (a 1e-9 s slack absorbs float noise).
+    """
+    return max(1, int(math.ceil(duration * fps - 1e-9)))
+
+
+def render_comparison_video(
+    logs: Mapping[str, RunLogLike],
+    scene_builder: SceneBuilder,
+    out_path: str | os.PathLike[str],
+    settings: VideoSettings = VideoSettings(),
+    progress: Callable[[int, int], None] | None = None,
+) -> VideoResult:
+    """Render several runs (label -> log, e.g. mode -> RunLog) into one MP4.
+
+    Args:
+        logs: Runs to show, in pane order; each needs ``t``, ``x``, ``u``, ``extra["qpos"]``.
+        scene_builder: Builds the replay scene with one free-joint rover per run, coloured
+            as given (in ``side_by_side`` each pane draws only its own rover); see
+            :func:`rover_scene_builder`.
+        out_path: The ``.mp4`` to write (replaced atomically).
+        settings: Frame rate, pane size, layout, camera, encoder quality.
+        progress: Called as ``progress(frames_done, n_frames)`` after each frame.
+
+    Returns:
+        A :class:`VideoResult`; the file holds :func:`n_video_frames` frames.
+
+    Raises:
+        harness.render.RendererUnavailable: no offscreen GL backend (nothing is written).
+    """
+    start = time.perf_counter()
+    composer = _Composer(logs, scene_builder, settings)
+    render_s = 0.0
+    try:
+        n = n_video_frames(composer.duration, settings.fps)
+        width, height = composer.frame_size
+        with VideoWriter(
+            out_path,
+            width,
+            height,
+            settings.fps,
+            settings.crf,
+            settings.preset,
+            threaded=settings.threaded_encoding,
+        ) as writer:
+            for i in range(n):
+                t_render = time.perf_counter()
+                frame = composer.frame(composer.t0 + i / settings.fps)
+                render_s += time.perf_counter() - t_render
+                writer.write(frame)
+                if progress is not None:
+                    progress(i + 1, n)
+    finally:
+        composer.close()
+    return VideoResult(
+        path=Path(out_path),
+        n_frames=n,
+        fps=settings.fps,
+        width=width,
+        height=height,
+        duration=composer.duration,
+        render_s=render_s,
+        total_s=time.perf_counter() - start,
+    )
+
+
+def render_single_video(
+    log: RunLogLike,
+    scene_builder: SceneBuilder,
+    out_path: str | os.PathLike[str],
+    label: str = "run",
+    settings: VideoSettings = VideoSettings(),
+    progress: Callable[[int, int], None] | None = None,
+) -> VideoResult:
+    """Render one run into an MP4 (one pane labelled ``label``); see
+    :func:`render_comparison_video`."""
+    return render_comparison_video({label: log}, scene_builder, out_path, settings, progress)
+
+
+def render_snapshots(
+    logs: Mapping[str, RunLogLike],
+    times: Sequence[float],
+    out_dir: str | os.PathLike[str],
+    scene_builder: SceneBuilder,
+    settings: VideoSettings = VideoSettings(),
+    prefix: str = "snapshot",
+) -> list[Path]:
+    """Write PNG stills of the composed frame at the simulated ``times`` (s).
+
+    Returns:
+        The written paths, ``<out_dir>/<prefix>_t<seconds, 3 decimals>s.png``, in the order
+        of ``times``; each image is ``(height, panes * width)`` like the video's frames.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    composer = _Composer(logs, scene_builder, settings)
+    paths: list[Path] = []
+    try:
+        for at in times:
+            if not math.isfinite(at):
+                raise ValueError(f"snapshot time must be finite, got {at!r}")
+            rgb = composer.frame(float(at))
+            path = out / f"{prefix}_t{float(at):08.3f}s.png"
+            if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+                raise OSError(f"could not write {path}")
+            paths.append(path)
+    finally:
+        composer.close()
+    return paths
+
+
+# --------------------------------------------------------------------- the rover scenes
+
+
+class RoverReplayScene:
+    """The project's MuJoCo rover arena with K rovers, posed from logged ``qpos``.
+
+    Built with :mod:`harness.rover_model`; rover ``i`` is ``"rover{i}/"`` and its 9-entry
+    qpos block (free joint 7 + two wheel angles) is written by :meth:`set_pose`.
+    """
+
+    def __init__(
+        self,
+        colors: Sequence[RGBA],
+        geometry: Any = None,
+        target: tuple[float, float] = (0.0, 0.0),
+        arena_half_size: float = 4.0,
+    ) -> None:
+        from harness import rover_model  # the rover module is only needed for rover scenes
+
+        geometry = rover_model.RoverGeometry() if geometry is None else geometry
+        names = [f"rover{i}" for i in range(len(colors))]
+        root = rover_model.build_scene(
+            [geometry] * len(colors),
+            names=names,
+            target=target,
+            colors=list(colors),
+            arena_half_size=arena_half_size,
+        )
+        self.model = rover_model.compile_scene(root)
+        self.nq = rover_model.ROVER_NQ
+        self._adr = [rover_model.rover_index(self.model, n).qpos_adr for n in names]
+
+    def set_pose(self, data: mujoco.MjData, index: int, qpos: np.ndarray) -> None:
+        """Write rover ``index``'s ``(9,)`` qpos block (m, unit quaternion, rad)."""
+        q = np.asarray(qpos, dtype=float).reshape(-1)
+        if q.size != self.nq:
+            raise ValueError(f"rover qpos must have {self.nq} entries, got {q.size}")
+        adr = self._adr[index]
+        data.qpos[adr : adr + self.nq] = q
+
+
+def rover_scene_builder(
+    geometry: Any = None,
+    target: tuple[float, float] = (0.0, 0.0),
+    arena_half_size: float = 4.0,
+) -> SceneBuilder:
+    """A :data:`SceneBuilder` for the MuJoCo rover (``geometry``: a ``RoverGeometry``)."""
+
+    def build(colors: Sequence[RGBA]) -> PoseScene:
+        return RoverReplayScene(colors, geometry, target, arena_half_size)
+
+    return build
