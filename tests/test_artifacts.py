@@ -1,0 +1,159 @@
+"""Run folders: contents, round trips, refusal, atomicity under failure midway."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+from harness.artifacts import FORMAT, load_run_folder, write_run_folder
+from harness.disturbances import make_disturbance
+from harness.metrics import summarize
+from harness.plants.ode import Params, build
+from harness.runner import logs_equal, run_closed_loop
+from rhc.controller import ControlDecision
+from rhc.models import double_integrator_2d
+
+SCENARIO = {
+    "name": "unit_v1",
+    "plant": {"kind": "ode", "dt": 0.01},
+    "controller": {"modes": ["a", "b"], "period": 0.1},
+    "ocp": {"Q": [[1.0, 0.0], [0.0, 1.0]], "u_lb": [-1.0, -1.0]},
+    "disturbance": [{"kind": "uniform_random", "amp": 1.0}],
+    "run": {"x0": [5.0, -1.0, -6.0, 0.0], "duration": 1.0, "seeds": [3]},
+    "note": None,
+}
+
+
+class _Gain:
+    period = 0.1
+
+    def __init__(self, mode: str, k: float) -> None:
+        self.mode, self.k = mode, k
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, k, t, x):
+        u = -self.k * np.array([x[0] + 1.7 * x[1], x[2] + 1.7 * x[3]])
+        return ControlDecision(schedule=lambda tau: u, info={"dx0_norm": float(k)})
+
+
+@pytest.fixture(scope="module")
+def logs():
+    out = {}
+    for mode, k in (("a", 1.0), ("b", 0.5)):
+        plant = build(Params(), double_integrator_2d(), make_disturbance("uniform_random"))
+        x0 = np.array([5.0, -1.0, -6.0, 0.0])
+        out[mode] = run_closed_loop(plant, _Gain(mode, k), x0, 1.0, np.random.default_rng(3))
+    return out
+
+
+def _metrics(logs):
+    return {m: summarize(log, np.eye(4), np.eye(2)) for m, log in logs.items()}
+
+
+def _figure() -> Figure:
+    fig = Figure(figsize=(2, 2))
+    fig.subplots().plot([0, 1], [1, 0])
+    return fig
+
+
+class _ExplodingFigure:
+    """Stands in for a Figure whose rendering fails midway through the folder."""
+
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+    def savefig(self, *args, **kwargs):
+        raise self.exc
+
+
+def _siblings(path):
+    return sorted(p.name for p in path.parent.iterdir() if p.name != path.name)
+
+
+def test_folder_contents_round_trip(tmp_path, logs) -> None:
+    out = tmp_path / "runs" / "r1"
+    metrics = _metrics(logs)
+    got = write_run_folder(out, SCENARIO, logs, metrics, {"norm": _figure()})
+    assert got == out
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(
+        [
+            "scenario.toml", "scenario.json", "metrics.json", "manifest.json", "norm.png",
+            "trajectories_a.npz", "trajectories_b.npz", "steps_a.csv", "steps_b.csv",
+        ]
+    )  # fmt: skip
+    expected = {k: v for k, v in SCENARIO.items() if v is not None}  # TOML has no null
+    assert tomllib.loads((out / "scenario.toml").read_text()) == expected
+    assert json.loads((out / "scenario.json").read_text()) == SCENARIO
+    back = load_run_folder(out)
+    assert back["manifest"]["format"] == FORMAT and back["manifest"]["modes"] == ["a", "b"]
+    for mode in logs:
+        assert logs_equal(back["logs"][mode], logs[mode])
+        assert np.array_equal(back["logs"][mode].x, logs[mode].x)
+    # metrics: finite values exact through JSON, nan (no solve times here) -> null -> nan
+    assert back["metrics"]["a"]["final_state_error"] == metrics["a"]["final_state_error"]
+    assert math.isnan(metrics["a"]["solve_time_median"])
+    assert math.isnan(back["metrics"]["a"]["solve_time_median"])
+    assert "NaN" not in (out / "metrics.json").read_text()
+    with open(out / "steps_b.csv", newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert len(rows) == 1 + logs["b"].n_periods and rows[0][-1] == "dx0_norm"
+    assert (out / "norm.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert _siblings(out) == []  # no temporary folders left behind
+
+
+def test_existing_folder_is_refused_without_force(tmp_path, logs) -> None:
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "keep.txt").write_text("previous")
+    with pytest.raises(FileExistsError, match="exists; pass force=True"):
+        write_run_folder(out, SCENARIO, logs, {}, {})
+    assert (out / "keep.txt").read_text() == "previous"
+
+
+def test_force_replaces_only_after_completion(tmp_path, logs) -> None:
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "keep.txt").write_text("previous")
+    write_run_folder(out, SCENARIO, logs, _metrics(logs), {}, force=True)
+    assert not (out / "keep.txt").exists() and (out / "trajectories_a.npz").exists()
+    assert _siblings(out) == []
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("render failed"), KeyboardInterrupt()])
+def test_failure_midway_leaves_no_partial_folder(tmp_path, logs, exc) -> None:
+    out = tmp_path / "r"
+    figures = {"ok": _figure(), "bad": _ExplodingFigure(exc)}
+    with pytest.raises(type(exc)):
+        write_run_folder(out, SCENARIO, logs, _metrics(logs), figures)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # the temporary sibling is gone too
+
+
+def test_failure_midway_with_force_keeps_the_old_folder(tmp_path, logs) -> None:
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "keep.txt").write_text("previous")
+    with pytest.raises(RuntimeError, match="render failed"):
+        write_run_folder(
+            out, SCENARIO, logs, {}, {"bad": _ExplodingFigure(RuntimeError("render failed"))},
+            force=True,
+        )  # fmt: skip
+    assert (out / "keep.txt").read_text() == "previous"
+    assert _siblings(out) == []
+
+
+def test_names_are_validated(tmp_path, logs) -> None:
+    with pytest.raises(ValueError, match="mode name '../x' cannot be used in a file name"):
+        write_run_folder(tmp_path / "r", SCENARIO, {"../x": logs["a"]}, {}, {})
+    with pytest.raises(ValueError, match="metrics given for mode"):
+        write_run_folder(tmp_path / "r", SCENARIO, {"a": logs["a"]}, {"zz": {}}, {})
+    assert not (tmp_path / "r").exists()
