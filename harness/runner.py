@@ -327,6 +327,11 @@ class _Recorder:
                 f"plant segment is inconsistent: t {np.shape(seg.t)}, x {np.shape(seg.x)}, "
                 f"u {np.shape(seg.u)}"
             )
+        if self.extra_kind and set(seg.extra) != set(self.extra_kind):
+            raise ValueError(
+                f"plant extra channels changed from {sorted(self.extra_kind)} to "
+                f"{sorted(seg.extra)}; every segment must carry the same channels"
+            )
         for name, ch in seg.extra.items():
             ch = np.asarray(ch)
             rows = ch.shape[0] if ch.ndim else -1

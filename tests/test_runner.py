@@ -241,3 +241,24 @@ def test_runlog_arrays_are_read_only() -> None:
     with pytest.raises(ValueError, match="read-only"):
         log.x[0, 0] = 1.0
     assert math.isfinite(log.wall_time) and log.wall_time >= 0
+
+
+class _ChannelDroppingPlant(_RaisingPlant):
+    """Carries the ``node`` channel in its first segment only."""
+
+    def advance(self, schedule, n_steps):
+        self.calls += 1
+        t = self.t + np.arange(n_steps + 1) * self.dt
+        self.t = float(t[-1])
+        extra = {"node": np.arange(n_steps + 1.0)} if self.calls == 1 else {}
+        return PlantSegment(
+            t=t, x=np.zeros((n_steps + 1, 1)), u=np.zeros((n_steps, 1)), extra=extra
+        )
+
+
+def test_changing_extra_channels_is_recorded_as_plant_failure() -> None:
+    log = run_closed_loop(
+        _ChannelDroppingPlant(), _ZeroController(), np.zeros(1), 1.0, np.random.default_rng(0)
+    )
+    assert log.failure is not None and "extra channels changed" in log.failure.cause
+    assert log.t.shape == (3,) and log.extra["node"].shape == (3,)  # first period kept
