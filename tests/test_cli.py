@@ -1,0 +1,186 @@
+"""The command line as a user runs it: ``python -m harness ...`` in a temporary folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from harness.experiment import compare_scenario, run_scenario
+from harness.runner import RunLog, logs_equal
+from harness.scenario import list_scenarios, load_scenario, parse_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+LIBRARY_CH4 = REPO / "harness" / "scenarios" / "thesis_ch4_delay_v1.toml"
+LIBRARY_CH3 = REPO / "harness" / "scenarios" / "thesis_ch3_bounded_perturbation_v1.toml"
+SUBPROCESS_TIMEOUT = 300  # s; a hang guard only, never a performance threshold
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run(
+        [sys.executable, "-m", "harness", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=SUBPROCESS_TIMEOUT,
+    )
+
+
+def _short_case(tmp_path: Path, source: Path = LIBRARY_CH4, duration: float = 2.0) -> Path:
+    """A library scenario shortened to ``duration`` s, as a file in ``tmp_path``."""
+    text = source.read_text(encoding="utf-8").replace("duration = 20.0", f"duration = {duration}")
+    path = tmp_path / "short.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_list_names_every_library_scenario(tmp_path):
+    res = _cli("list", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    for name in list_scenarios():
+        assert name in res.stdout
+    assert "golden" in res.stdout
+
+
+def test_show_prints_resolved_toml_that_reads_back(tmp_path):
+    res = _cli("show", "thesis_ch4_delay_v1", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    shown = parse_scenario(tomllib.loads(res.stdout))
+    assert shown == load_scenario("thesis_ch4_delay_v1")
+
+
+def test_bad_scenario_exits_2_with_one_line_naming_the_field(tmp_path):
+    text = LIBRARY_CH4.read_text(encoding="utf-8").replace("horizon = 5.0", "horizon = -5.0")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text, encoding="utf-8")
+    for command in ("show", "run", "compare"):
+        res = _cli(command, str(bad), cwd=tmp_path)
+        assert res.returncode == 2, (command, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in res.stderr
+        assert str(bad) in lines[0] and "ocp.horizon" in lines[0] and "expected" in lines[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_unknown_scenario_and_bad_usage_exit_2(tmp_path):
+    res = _cli("run", "thesis_ch4_dealy_v1", cwd=tmp_path)
+    assert res.returncode == 2 and "did you mean 'thesis_ch4_delay_v1'" in res.stderr
+    assert _cli("frobnicate", cwd=tmp_path).returncode == 2
+    res = _cli("run", "thesis_ch4_delay_v1", "--mode", "optimal", cwd=tmp_path)
+    assert res.returncode == 2 and "unknown controller mode 'optimal'" in res.stderr
+
+
+def test_run_writes_folder_and_refuses_to_overwrite(tmp_path):
+    case = _short_case(tmp_path)
+    res = _cli("run", str(case), "--mode", "corrected", "--seed", "3", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "runs" / "thesis_ch4_delay_v1" / "corrected_seed3"
+    assert out.is_dir()
+    assert "final_state_error" in res.stdout and "corrected" in res.stdout
+    files = {p.name for p in out.rglob("*") if p.is_file()}
+    assert any(f.endswith(".npz") for f in files), files
+    assert any(f.endswith(".png") for f in files), files
+    again = _cli("run", str(case), "--mode", "corrected", "--seed", "3", cwd=tmp_path)
+    assert again.returncode == 2 and "--force" in again.stderr
+    forced = _cli("run", str(case), "--mode", "corrected", "--seed", "3", "--force", cwd=tmp_path)
+    assert forced.returncode == 0, forced.stderr
+
+
+def _load_logs(folder: Path) -> dict[str, RunLog]:
+    return {p.stem: RunLog.load_npz(p) for p in sorted(folder.rglob("*.npz"))}
+
+
+def test_compare_is_deterministic_and_writes_every_mode(tmp_path):
+    case = _short_case(tmp_path, LIBRARY_CH3)
+    args = ("compare", str(case), "--modes", "ideal,delayed", "--seed", "5")
+    first = _cli(*args, "--out", "a", cwd=tmp_path)
+    second = _cli(*args, "--out", "b", cwd=tmp_path)
+    assert first.returncode == 0 and second.returncode == 0, first.stderr + second.stderr
+    logs_a, logs_b = _load_logs(tmp_path / "a"), _load_logs(tmp_path / "b")
+    assert len(logs_a) == 2 and logs_a.keys() == logs_b.keys()
+    for name in logs_a:
+        a, b = logs_a[name], logs_b[name]
+        # identical arrays bit for bit; only wall-clock timing may differ between runs
+        assert logs_equal(a, b, ignore_timing=True), name
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.u, b.u)
+    assert {log.mode for log in logs_a.values()} == {"ideal", "delayed"}
+
+
+def test_same_seed_same_log_other_seed_other_log():
+    scenario = load_scenario("thesis_ch3_bounded_perturbation_v1").with_overrides(duration=1.0)
+    a = run_scenario(scenario, "ideal", seed=1)
+    b = run_scenario(scenario, "ideal", seed=1)
+    c = run_scenario(scenario, "ideal", seed=2)
+    assert logs_equal(a, b, ignore_timing=True)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert not np.array_equal(a.x, c.x)  # the random perturbation differs between seeds
+
+
+def test_compare_gives_each_mode_the_run_it_would_have_alone():
+    # each mode has a fresh plant, controller and Generator(seed): order and company do not matter
+    scenario = load_scenario("thesis_ch3_bounded_perturbation_v1").with_overrides(duration=1.0)
+    logs = compare_scenario(scenario, ["ideal", "delayed"], seed=4)
+    alone = run_scenario(scenario, "delayed", seed=4)
+    assert logs_equal(logs["delayed"], alone, ignore_timing=True)
+
+
+def test_regress_ok_then_mismatch_after_tampering(tmp_path):
+    case = _short_case(tmp_path)
+    goldens = tmp_path / "goldens"
+    bless = _cli("regress", "--bless", "--goldens", str(goldens), str(case), cwd=tmp_path)
+    assert bless.returncode == 0, bless.stderr
+    path = goldens / "thesis_ch4_delay_v1.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    assert set(data["modes"]) == {"ideal", "delayed", "unmodified", "corrected"}
+    ok = _cli("regress", "--goldens", str(goldens), str(case), cwd=tmp_path)
+    assert ok.returncode == 0 and "thesis_ch4_delay_v1: ok" in ok.stdout, ok.stdout + ok.stderr
+    data["modes"]["corrected"]["final_state_error"] *= 1.5  # far outside the 1 % band
+    path.write_text(json.dumps(data), encoding="utf-8")
+    bad = _cli("regress", "--goldens", str(goldens), str(case), cwd=tmp_path)
+    assert bad.returncode == 1 and "MISMATCH" in bad.stdout
+    assert "FAIL corrected" in bad.stdout
+
+
+def test_ctrl_c_exits_130_and_writes_nothing(tmp_path):
+    case = _short_case(tmp_path, duration=2000.0)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "harness", "compare", str(case), "--quiet", "--out", "out"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stderr.readline()  # the start message: the runs are under way
+        assert "running" in line, line
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=SUBPROCESS_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert not any(tmp_path.glob("out*")), list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("flag", ["--help"])
+def test_help_lists_core_commands(tmp_path, flag):
+    res = _cli(flag, cwd=tmp_path)
+    assert res.returncode == 0
+    for command in ("list", "show", "run", "compare", "regress"):
+        assert command in res.stdout
