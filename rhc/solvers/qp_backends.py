@@ -155,7 +155,7 @@ class OsqpBackend:
         ub[: self._n_eq] = b_eq
         self._prob.update(l=lb, u=ub)
         self._prob.warm_start(x=np.zeros(self._n) if warm is None else warm, y=np.zeros(lb.size))
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         text = f"OSQP {res.info.status} (polish {res.info.status_polish})"
         iters = int(res.info.iter)
         val = res.info.status_val
