@@ -130,9 +130,7 @@ def van_der_pol() -> NominalModel:
     u = ca.SX.sym("u", 1)
     xdot = ca.vertcat(x[1], -x[0] + (1 - x[0] ** 2) * x[1] + u[0])
     f = ca.Function("van_der_pol", [x, u], [xdot], ["x", "u"], ["xdot"])
-    return NominalModel(
-        name="van_der_pol", f=f, state_names=("x1", "x2"), input_names=("u",)
-    )
+    return NominalModel(name="van_der_pol", f=f, state_names=("x1", "x2"), input_names=("u",))
 
 
 MODELS = {

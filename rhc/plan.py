@@ -118,12 +118,24 @@ class Plan:
 
 
 def failed_plan(
-    nx: int, nu: int, horizon: float, solver: str, message: str, solve_time: float = 0.0,
+    nx: int,
+    nu: int,
+    horizon: float,
+    solver: str,
+    message: str,
+    solve_time: float = 0.0,
     status: SolveStatus = SolveStatus.FAILED,
 ) -> Plan:
     """A plan that carries only a failure: zero input, NaN states, infinite cost."""
     t = np.array([0.0, horizon])
     return Plan(
-        t=t, x=np.full((2, nx), np.nan), u=np.zeros((2, nu)), lam=None, cost=float("inf"),
-        status=status, message=message, solve_time=solve_time, solver=solver,
+        t=t,
+        x=np.full((2, nx), np.nan),
+        u=np.zeros((2, nu)),
+        lam=None,
+        cost=float("inf"),
+        status=status,
+        message=message,
+        solve_time=solve_time,
+        solver=solver,
     )
