@@ -8,7 +8,9 @@ and its constructor; :func:`make_solver` builds one from an :class:`~rhc.ocp.OCP
 * ``"transcription"`` — CasADi + IPOPT multiple shooting or collocation, any model,
   :class:`~rhc.solvers.transcription.DirectTranscriptionSolver`;
 * ``"lq_exact"`` — Riccati oracle for the unconstrained linear problem,
-  :class:`~rhc.solvers.lq_exact.FiniteHorizonLQ`.
+  :class:`~rhc.solvers.lq_exact.FiniteHorizonLQ`;
+* ``"tpbvp_shooting"`` / ``"tpbvp_collocation"`` — indirect (Pontryagin) methods for
+  unconstrained-input problems, :mod:`rhc.solvers.tpbvp`.
 """
 
 from __future__ import annotations
@@ -22,6 +24,12 @@ from rhc.solvers.base import OCPSolver
 from rhc.solvers.bspline_flat import BSplineFlatSolver
 from rhc.solvers.lq_exact import FiniteHorizonLQ
 from rhc.solvers.qp_backends import QP_BACKENDS
+from rhc.solvers.tpbvp import (
+    CollocationSettings,
+    CollocationTPBVPSolver,
+    ShootingSettings,
+    ShootingTPBVPSolver,
+)
 from rhc.solvers.transcription import METHODS, DirectTranscriptionSolver
 
 
@@ -121,6 +129,14 @@ SOLVERS: dict[str, tuple[type, Callable[..., OCPSolver]]] = {
     "bspline_flat": (BSplineFlatSettings, BSplineFlatSolver),
     "transcription": (TranscriptionSettings, DirectTranscriptionSolver),
     "lq_exact": (LQExactSettings, FiniteHorizonLQ),
+    "tpbvp_shooting": (
+        ShootingSettings,
+        lambda ocp, **values: ShootingTPBVPSolver(ocp, ShootingSettings(**values)),
+    ),
+    "tpbvp_collocation": (
+        CollocationSettings,
+        lambda ocp, **values: CollocationTPBVPSolver(ocp, CollocationSettings(**values)),
+    ),
 }
 """Solver name -> (settings dataclass, constructor ``ctor(ocp, **settings)``)."""
 
