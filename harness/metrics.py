@@ -52,10 +52,13 @@ def _grid(t: Any, x: Any) -> tuple[np.ndarray, np.ndarray]:
     return t, x
 
 
+_TRAPEZOID = getattr(np, "trapezoid", None) or np.trapz  # numpy >= 2 renamed trapz  # noqa: NPY201
+
+
 def _trapz(y: np.ndarray, t: np.ndarray) -> np.ndarray:
     if len(t) < 2:
         return np.zeros(y.shape[1:])
-    return np.trapezoid(y, t, axis=0)
+    return _TRAPEZOID(y, t, axis=0)
 
 
 def final_state_error(x: Any, target: Any = None) -> float:
