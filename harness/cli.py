@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -37,7 +38,7 @@ PROG = "rhc-harness"
 
 EXTENSION_MODULES = ("harness.sweep", "harness.bench", "harness.video", "harness.snapshot")
 """Modules that may add subcommands/options through ``register_cli(subparsers, parsers)``;
-a module that does not exist is skipped."""
+one that does not exist, or whose source defines no ``register_cli``, is not imported."""
 
 DEFAULT_RUNS_DIR = Path("runs")
 """Default root of run folders: ``runs/<scenario>/<mode>_seed<S>`` or ``compare_seed<S>``."""
@@ -375,16 +376,32 @@ def build_parser(extensions: Sequence[str] = EXTENSION_MODULES) -> argparse.Argu
     parsers = {"run": _register_run(subparsers), "compare": _register_compare(subparsers)}
     _register_regress(subparsers)
     for module_name in extensions:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as err:
-            if err.name == module_name:
-                continue
-            raise
+        if not _provides_register_cli(module_name):
+            continue
+        module = importlib.import_module(module_name)
         register = getattr(module, "register_cli", None)
         if register is not None:
             register(subparsers, parsers)
     return parser
+
+
+def _provides_register_cli(module_name: str) -> bool:
+    """True when the module exists and its source defines ``register_cli``.
+
+    Read from the source rather than imported, so that modules with heavy imports (MuJoCo,
+    video codecs) that add nothing to the command line cost nothing at start-up.
+    """
+    try:
+        spec = importlib.util.find_spec(module_name)
+    except ModuleNotFoundError:
+        return False
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        return spec is not None
+    try:
+        source = Path(spec.origin).read_text(encoding="utf-8")
+    except OSError:
+        return False
+    return "def register_cli(" in source
 
 
 def main(argv: Sequence[str] | None = None) -> int:

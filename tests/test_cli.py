@@ -100,6 +100,7 @@ def _load_logs(folder: Path) -> dict[str, RunLog]:
     return {p.stem: RunLog.load_npz(p) for p in sorted(folder.rglob("*.npz"))}
 
 
+@pytest.mark.slow
 def test_compare_is_deterministic_and_writes_every_mode(tmp_path):
     case = _short_case(tmp_path, LIBRARY_CH3)
     args = ("compare", str(case), "--modes", "ideal,delayed", "--seed", "5")
@@ -135,6 +136,7 @@ def test_compare_gives_each_mode_the_run_it_would_have_alone():
     assert logs_equal(logs["delayed"], alone, ignore_timing=True)
 
 
+@pytest.mark.slow
 def test_regress_ok_then_mismatch_after_tampering(tmp_path):
     case = _short_case(tmp_path)
     goldens = tmp_path / "goldens"
