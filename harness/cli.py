@@ -163,18 +163,41 @@ def _fmt(value: Any) -> str:
     return "nan" if math.isnan(v) else f"{v:.6g}"
 
 
-def run_metrics(scenario: Scenario, log: Any) -> dict[str, float]:
-    """All metrics of one run (:func:`harness.metrics.summarize` with the scenario's weights)."""
+def run_metrics(scenario: Scenario, log: Any, r: float | None = None) -> dict[str, float]:
+    """All metrics of one run (:func:`harness.metrics.summarize` with the scenario's weights).
+
+    ``r`` is the radius of ``B_r`` (chapter-3 certificate) for the ball metrics, or None.
+    """
     from harness import metrics
 
-    return dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array))
+    return dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array, r=r))
 
 
-def _figures(scenario: Scenario, logs: Mapping[str, Any]) -> dict[str, Any]:
+def _certificate(scenario: Scenario, seed: int) -> Any:
+    """The chapter-3 certificate when the scenario has ``[robustness]``; printed on stdout."""
+    if scenario.robustness is None:
+        return None
+    from harness.experiment import build_setup, robustness_certificate
+
+    cert = robustness_certificate(build_setup(scenario), seed)
+    vacuous = cert.r > scenario.robustness.region_radius
+    note = (
+        f" (vacuous: r exceeds the K_J region radius {scenario.robustness.region_radius:g})"
+        if vacuous
+        else ""
+    )
+    print(
+        f"certificate: LMI {'holds' if cert.lmi_ok else 'FAILS'} at d = {cert.d:g} s, "
+        f"K_J = {cert.K_J:.6g}, b = {cert.b:g}, R_c = {cert.R_c:.4g}, r = {cert.r:.6g}{note}"
+    )
+    return cert
+
+
+def _figures(scenario: Scenario, logs: Mapping[str, Any], r: float | None = None) -> dict[str, Any]:
     """PNG figures for the run folder from ``harness.plots`` (name -> matplotlib Figure)."""
     from harness import plots
 
-    return dict(plots.run_figures(logs, scenario=scenario))
+    return dict(plots.run_figures(logs, scenario=scenario, r=r))
 
 
 def _announce(scenario: Scenario, modes: Sequence[str], seed: int, out: Path) -> None:
@@ -198,10 +221,15 @@ def _finish(
     """Metrics table, run folder, post-run hooks; exit 1 when a run failed."""
     from harness.artifacts import write_run_folder
 
-    metrics = {mode: run_metrics(scenario, log) for mode, log in logs.items()}
-    print(f"{scenario.name}  seed {args.seed if args.seed is not None else scenario.seed}")
+    print(f"{scenario.name}  seed {scenario.seed}")
+    cert = _certificate(scenario, scenario.seed)
+    r = None if cert is None or not math.isfinite(cert.r) else float(cert.r)
+    metrics = {mode: run_metrics(scenario, log, r) for mode, log in logs.items()}
+    if cert is not None:
+        for row in metrics.values():
+            row.update(certificate_K_J=float(cert.K_J), certificate_r=float(cert.r))
     print(format_table(metrics))
-    figures = _figures(scenario, logs)
+    figures = _figures(scenario, logs, r)
     path = write_run_folder(
         out, scenario.resolved(), logs, metrics, figures, force=bool(args.force)
     )

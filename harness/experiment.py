@@ -220,3 +220,49 @@ def compare_scenario(
         mode: run_mode(setup, mode, seed, None if progress is None else progress(mode))
         for mode in modes
     }
+
+
+def robustness_certificate(setup: Setup, seed: int | None = None):
+    """The chapter-3 certificate of a scenario with a ``[robustness]`` table, else None.
+
+    ``K_J`` is the largest sampled ``|grad J*_T| = |lambda(0)|`` over ``robustness.n_samples``
+    points of the ball ``|x| <= robustness.region_radius`` (half on its boundary), drawn from
+    ``Generator(seed)``; ``d`` is the control period ``h``; ``A, B`` are the nominal model's
+    Jacobians at the origin (exact for a linear model).
+
+    Returns:
+        ``rhc.robustness.Certificate`` (its ``r`` is the radius of ``B_r``) or None.
+
+    Raises:
+        ScenarioError: the scenario's OCP has no input box (the certificate needs one).
+    """
+    from rhc import robustness
+
+    scenario = setup.scenario
+    spec = scenario.robustness
+    if spec is None:
+        return None
+    if not setup.ocp.has_input_bounds:
+        raise ScenarioError(
+            f"{scenario.source}: robustness: the certificate needs an input box "
+            "(ocp.u_min / ocp.u_max)"
+        )
+    seed = scenario.seed if seed is None else seed
+    rng = np.random.default_rng(int(seed))
+    k_j = robustness.lipschitz_sampled(
+        setup.solver.solve,
+        setup.model.nx,
+        spec.region_radius,
+        rng,
+        n_samples=spec.n_samples,
+    )
+    a, b = setup.model.linearize_origin()
+    return robustness.certificate(
+        setup.ocp.Q,
+        a,
+        b,
+        scenario.controller.period,
+        k_j.K_J,
+        spec.b,
+        (setup.ocp.lower_bound(), setup.ocp.upper_bound()),
+    )
