@@ -197,6 +197,7 @@ def test_nan_state_is_a_failure_with_time_and_cause() -> None:
     assert seg.t.shape == (1,) and seg.u.shape == (0, 2)  # no data from after the failure
     again = plant.advance(lambda tau: np.zeros(2), 10)  # a failed plant stays failed
     assert again.failure == seg.failure and again.u.shape == (0, 2)
+    assert again.extra["qpos"].shape == (1, 9) and again.extra["g"].shape == (0, 2)
     plant = _plant()
     plant.reset(X0, np.random.default_rng(0))
     plant.measure()
@@ -256,3 +257,23 @@ def test_invalid_params_and_models_are_rejected() -> None:
         build(Params(), dynamic_unicycle())
     with pytest.raises(ValueError, match=r"x0 must be a finite"):
         _plant().reset(np.array([0.0, np.nan, 0.0, 0.0]), np.random.default_rng(0))
+
+
+def test_rover_scenario_runs_through_the_runner() -> None:
+    """rover_ideal_v1 for 2 s in the ideal mode: the log is complete and the point moves
+    as the controller asked (measured p'' - u is the logged g to rounding)."""
+    import dataclasses
+
+    from harness.experiment import run_scenario
+    from harness.scenario import load_scenario
+
+    sc = load_scenario("rover_ideal_v1")
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration=2.0))
+    log = run_scenario(sc, "ideal", 0)
+    assert log.failure is None
+    assert log.extra["qpos"].shape == (log.t.shape[0], 9)
+    assert log.extra["g"].shape == log.u.shape
+    accel = np.diff(log.x[:, [1, 3]], axis=0) / log.dt
+    np.testing.assert_allclose(accel - log.u, log.extra["g"], atol=1e-9)
+    assert np.abs(log.extra["g"][1:]).mean() < 0.01  # ideal rover: see the oracle test
+    assert np.linalg.norm(log.x[-1]) < np.linalg.norm(log.x[0])

@@ -52,6 +52,7 @@ HEADING_POLICIES = ("from_velocity", "given")
 velocity is zero; ``given``: ``initial_heading``."""
 
 _NAME = "rover"
+_NODE_CHANNELS = ("qpos", "heading", "yaw_rate", "wheel_slip")  # (n+1)-row channels
 _VEL_EPS = 1e-9  # m/s: below this the initial velocity counts as zero
 
 
@@ -344,6 +345,15 @@ class MujocoRoverPlant:
         self._slip_time[:] = 0.0
         self._spin_time = 0.0
         self._step1()
+        x, th, _, w = self._read()
+        self._x = x
+        q = self.index.qpos_adr
+        self._last_node = {
+            "qpos": np.array(d.qpos[q : q + ROVER_NQ]),
+            "heading": np.array(th),
+            "yaw_rate": np.array(w),
+            "wheel_slip": self._wheel_slip(th),
+        }
         self._warnings = self._warning_count()
         if self.failure is None and self._warnings > 0:
             self.failure = PlantFailure(0.0, self._warning_cause() + " during reset")
@@ -440,18 +450,16 @@ class MujocoRoverPlant:
             "wheel_slip": slip[:k].copy(),
             "external_force": fext[:nu].copy(),
         }
-        if k == 0:  # nothing valid this segment: repeat the last known state
+        if k == 0:  # nothing valid this segment: repeat the last known state, no steps
+            node = {key: val[None, ...].copy() for key, val in self._last_node.items()}
             return PlantSegment(
                 t=np.array([t0]),
                 x=self._x[None, :].copy(),
                 u=np.zeros((0, 2)),
-                extra={key: val[:0] for key, val in extra.items()}
-                | {
-                    "qpos": np.zeros((0, nq)),
-                    "heading": np.zeros(0),
-                },
+                extra={key: val[:0] for key, val in extra.items()} | node,
                 failure=failure,
             )
+        self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
         self._x = xs[last].copy()
         return PlantSegment(
             t=t[:k].copy(), x=xs[:k].copy(), u=us[:nu].copy(), extra=extra, failure=failure
