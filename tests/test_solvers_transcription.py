@@ -99,7 +99,13 @@ def test_unreachable_terminal_equality_reports_infeasible():
 
 
 def test_registry_errors_name_the_bad_value():
-    assert set(SOLVERS) == {"bspline_flat", "transcription", "lq_exact"}
+    assert set(SOLVERS) == {
+        "bspline_flat",
+        "transcription",
+        "lq_exact",
+        "tpbvp_shooting",
+        "tpbvp_collocation",
+    }
     with pytest.raises(ValueError, match="unknown solver 'ntg'"):
         make_solver("ntg", _di())
     with pytest.raises(ValueError, match=r"unknown setting\(s\) \['intervals'\]"):
