@@ -277,3 +277,14 @@ def test_rover_scenario_runs_through_the_runner() -> None:
     np.testing.assert_allclose(accel - log.u, log.extra["g"], atol=1e-9)
     assert np.abs(log.extra["g"][1:]).mean() < 0.01  # ideal rover: see the oracle test
     assert np.linalg.norm(log.x[-1]) < np.linalg.norm(log.x[0])
+
+
+def test_chassis_spin_is_detected() -> None:
+    """Moving sideways at 1 m/s with La = 0.2 m starts the rover turning at w = 5 rad/s, and
+    u = 0 keeps it turning (the heading's zero dynamics: La w' = -v w with v = 0). With a
+    2 rad/s threshold held for 0.1 s that is reported as a spin after 0.1 s."""
+    plant = _plant(heading_policy="given", initial_heading=0.0, spin_rate=2.0, spin_duration=0.1)
+    plant.reset(np.array([0.0, 0.0, 0.0, 1.0]), np.random.default_rng(0))
+    seg = plant.advance(lambda tau: np.zeros(2), 250)
+    assert seg.failure is not None and "chassis spinning" in seg.failure.cause
+    assert seg.failure.time == pytest.approx(0.1, abs=2 * plant.dt)
