@@ -1,0 +1,265 @@
+"""The benchmark machinery computes correct numbers (no timing thresholds here).
+
+Truths used: closed-form integrals of the double integrator under zero / constant input, the
+project's QP optimum, a second solver (IPOPT) and python-control on the same problem, numpy's
+percentile definition, and hand-written target rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from harness import bench
+from harness.bench import (
+    BenchConfig,
+    IpoptKnotBaseline,
+    Results,
+    exact_cost,
+    knot_cost_matrix,
+    summarize_samples,
+    thesis_problem,
+    time_calls,
+)
+from rhc.models import double_integrator_2d
+from rhc.ocp import OCP
+from rhc.solvers import make_solver
+
+
+def _small_ocp(p_weight: float = 2.0, box: bool = False) -> OCP:
+    model = double_integrator_2d()
+    lim = np.ones(2) if box else None
+    return OCP(
+        model,
+        2.0,
+        np.diag([1.0, 0.5, 2.0, 0.25]),
+        np.diag([1.0, 3.0]),
+        p_weight * np.eye(4),
+        u_lb=None if lim is None else -lim,
+        u_ub=lim,
+    )
+
+
+def _closed_form_cost(ocp: OCP, x0: np.ndarray, a: np.ndarray) -> float:
+    """Cost under the constant input ``a`` ``(2,)`` by exact polynomial integration."""
+    from numpy.polynomial import polynomial as poly
+
+    q, p, horizon = np.diag(ocp.Q), np.asarray(ocp.P), ocp.horizon
+    total = float(a @ np.asarray(ocp.R) @ a) * horizon
+    x_end = np.zeros(4)
+    for axis in range(2):
+        p0, v0 = x0[2 * axis], x0[2 * axis + 1]
+        pos = np.array([p0, v0, 0.5 * a[axis]])  # p(t) coefficients, low order first
+        vel = np.array([v0, a[axis]])
+        for coef, weight in ((pos, q[2 * axis]), (vel, q[2 * axis + 1])):
+            antider = poly.polyint(poly.polymul(coef, coef))
+            total += weight * poly.polyval(horizon, antider)
+        x_end[2 * axis] = poly.polyval(horizon, pos)
+        x_end[2 * axis + 1] = poly.polyval(horizon, vel)
+    return total + float(x_end @ p @ x_end)
+
+
+def test_exact_cost_matches_closed_form_for_constant_inputs() -> None:
+    ocp = _small_ocp()
+    x0 = np.array([1.0, -0.5, 2.0, 0.3])
+    a = np.array([0.7, -1.2])
+    expected = _closed_form_cost(ocp, x0, a)
+    t = np.linspace(0.0, ocp.horizon, 7)
+    u = np.tile(a, (t.size, 1))
+    # Matrix exponentials against polynomial integration: equal to round-off.
+    assert exact_cost(ocp, x0, t, u, "zoh") == pytest.approx(expected, rel=1e-11)
+    assert exact_cost(ocp, x0, t, u, "linear") == pytest.approx(expected, rel=1e-11)
+    zero = exact_cost(ocp, x0, t, np.zeros_like(u), "linear")
+    assert zero == pytest.approx(_closed_form_cost(ocp, x0, np.zeros(2)), rel=1e-11)
+
+
+def test_exact_cost_zoh_differs_from_linear_for_a_ramp() -> None:
+    ocp = _small_ocp()
+    x0 = np.zeros(4)
+    t = np.array([0.0, ocp.horizon])
+    u = np.array([[0.0, 0.0], [1.0, 0.0]])
+    # Linear: u1 = t / T on [0, T]; zoh holds u1 = 0 (cost 0 from rest).
+    assert exact_cost(ocp, x0, t, u, "zoh") == 0.0
+    horizon = ocp.horizon
+    # p = t^3 / (6T), v = t^2 / (2T), u = t / T: polynomials integrated exactly.
+    from numpy.polynomial import polynomial as poly
+
+    pos = np.array([0, 0, 0, 1 / (6 * horizon)])
+    vel = np.array([0, 0, 1 / (2 * horizon)])
+    acc = np.array([0, 1 / horizon])
+    expected = (
+        1.0 * poly.polyval(horizon, poly.polyint(poly.polymul(pos, pos)))
+        + 0.5 * poly.polyval(horizon, poly.polyint(poly.polymul(vel, vel)))
+        + 1.0 * poly.polyval(horizon, poly.polyint(poly.polymul(acc, acc)))
+    )
+    x_end = np.array([poly.polyval(horizon, pos), poly.polyval(horizon, vel), 0.0, 0.0])
+    expected += float(x_end @ np.asarray(ocp.P) @ x_end)
+    assert exact_cost(ocp, x0, t, u, "linear") == pytest.approx(expected, rel=1e-11)
+
+
+def test_exact_cost_rejects_bad_arguments() -> None:
+    ocp = _small_ocp()
+    with pytest.raises(ValueError, match="interp must be"):
+        exact_cost(ocp, np.zeros(4), np.array([0.0, 1.0]), np.zeros((2, 2)), "cubic")
+    with pytest.raises(ValueError, match=r"u must have shape \(2, 2\)"):
+        exact_cost(ocp, np.zeros(4), np.array([0.0, 1.0]), np.zeros((3, 2)), "zoh")
+
+
+def test_exact_cost_agrees_with_the_project_qp_cost() -> None:
+    """The QP integrates its cost by Gauss-Legendre on spline pieces; exact_cost by expm."""
+    prob = thesis_problem()
+    solver = make_solver("bspline_flat", prob.constrained)
+    for x0 in bench.initial_states(np.random.default_rng(3), 4):
+        plan = solver.solve(x0)
+        assert plan.success
+        # Two exact methods in double precision on costs ~1e2: round-off only.
+        assert exact_cost(prob.constrained, x0, plan.t, plan.u, plan.u_interp) == pytest.approx(
+            plan.cost, rel=1e-9
+        )
+
+
+def test_knot_cost_matrix_is_the_exact_cost_of_knot_inputs() -> None:
+    ocp = _small_ocp()
+    knots = np.linspace(0.0, ocp.horizon, 5)
+    m = knot_cost_matrix(ocp, knots)
+    assert m.shape == (4 + 5 * 2, 4 + 5 * 2)
+    assert np.allclose(m, m.T)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        x0 = rng.normal(size=4)
+        u = rng.normal(size=(5, 2))
+        v = np.concatenate([x0, u.reshape(-1)])
+        # Same Van Loan blocks, assembled as a matrix vs propagated numerically: round-off.
+        assert float(v @ m @ v) == pytest.approx(exact_cost(ocp, x0, knots, u, "linear"), rel=1e-11)
+
+
+def test_ipopt_baseline_reaches_the_qp_optimum() -> None:
+    prob = thesis_problem()
+    qp = make_solver("bspline_flat", prob.constrained)
+    ipopt = IpoptKnotBaseline(prob.constrained, prob.knots)
+    x0 = np.array(bench.THESIS_X0)
+    plan = qp.solve(x0)
+    u, ok = ipopt.solve(x0)
+    assert ok
+    # Same problem, IPOPT tol 1e-10: the optimal costs agree far inside the 1e-6 criterion.
+    assert exact_cost(prob.constrained, x0, prob.knots, u, "linear") == pytest.approx(
+        plan.cost, rel=1e-7
+    )
+    # And the inputs themselves (strictly convex QP: unique minimiser).
+    knots_idx = np.searchsorted(plan.t, prob.knots)
+    np.testing.assert_allclose(u, plan.u[knots_idx], atol=1e-5)
+
+
+def test_python_control_flat_reaches_the_qp_optimum_on_a_small_problem() -> None:
+    ocp = _small_ocp(box=True)
+    knots = np.linspace(0.0, ocp.horizon, 4)
+    qp = make_solver("bspline_flat", ocp, {"n_intervals": 3})
+    x0 = np.array([1.5, 0.0, -1.0, 0.5])
+    plan = qp.solve(x0)
+    traj = bench.python_control_flat(ocp, knots, x0, plan.u[0])
+    u = np.asarray(traj.eval(knots)[1]).T
+    # Same basis and exact quadrature: the criterion the benchmark itself uses.
+    assert exact_cost(ocp, x0, knots, u, "linear") == pytest.approx(
+        plan.cost, rel=bench.SAME_OPTIMUM_RTOL
+    )
+
+
+def test_summarize_samples_percentiles_and_nan_filtering() -> None:
+    s = summarize_samples([float(v) for v in range(1, 12)] + [math.nan])
+    # numpy's linear percentile on 1..11: p10 = 2, median = 6, p90 = 10.
+    assert (s.n, s.median, s.p10, s.p90, s.min, s.max) == (11, 6.0, 2.0, 10.0, 1.0, 11.0)
+    empty = summarize_samples([math.nan])
+    assert empty.n == 0 and math.isnan(empty.median)
+
+
+def test_time_calls_calls_repeats_times_and_returns_the_last_result() -> None:
+    calls = []
+
+    def fn() -> int:
+        calls.append(1)
+        return len(calls)
+
+    best, out = time_calls(fn, 4)
+    assert len(calls) == 4 and out == 4
+    assert best >= 0.0
+
+
+def test_targets_pass_miss_and_nan() -> None:
+    res = Results()
+    res.target("a", 60.0, 50.0, ">=")
+    res.target("b", 40.0, 50.0, ">=")
+    res.target("c", 5.0, 10.0, "<=")
+    res.target("d", math.nan, 10.0, "<=")
+    assert [t["pass"] for t in res.targets] == [True, False, True, False]
+
+
+def test_evaluate_targets_forms_ratios_of_the_rows() -> None:
+    res = Results()
+    s = bench.Stats(10, 20e-6, 18e-6, 30e-6, 15e-6, 40e-6)
+    res.add("solvers", "bspline_flat QP daqp (box, cold)", s)
+    ipopt = bench.Stats(10, 5e-3, 4e-3, 6e-3, 3e-3, 7e-3)
+    res.add(
+        "solvers", "CasADi+IPOPT same B-spline problem (box, cold)", ipopt, max_rel_cost_vs_qp=2e-9
+    )
+    res.add("closed_loop", "mujoco_rover closed loop (corrected, dt = 0.002 s)", None, rtf=42.0)
+    bench.evaluate_targets(res)
+    by_name = {t["name"]: t for t in res.targets}
+    speed = by_name["flat QP vs IPOPT same problem (speed-up)"]
+    assert speed["value"] == pytest.approx(250.0) and speed["pass"]
+    assert by_name["IPOPT same problem: cost rel. difference"]["pass"]
+    assert by_name["constrained solve median (cold)"]["value"] == pytest.approx(20.0)
+    rtf = by_name["MuJoCo closed loop real-time factor (no video)"]
+    assert rtf["value"] == 42.0 and not rtf["pass"]
+    text = bench.format_results(res)
+    assert "PASS  flat QP vs IPOPT same problem" in text
+    assert "MISS  MuJoCo closed loop real-time factor" in text
+
+
+def test_results_json_has_no_nan() -> None:
+    res = Results(machine=bench.machine_info())
+    res.add("x", "row", summarize_samples([]), value=float("inf"))
+    text = json.dumps(res.to_json(), allow_nan=False)
+    back = json.loads(text)
+    assert back["rows"]["x"][0]["median_s"] is None and back["rows"]["x"][0]["value"] is None
+    assert back["machine"]["versions"]["numpy"] == np.__version__
+
+
+def test_config_validation_messages() -> None:
+    with pytest.raises(ValueError, match=r"BenchConfig.n_states must be an int >= 1, got 0"):
+        BenchConfig(n_states=0)
+    with pytest.raises(ValueError, match=r"unknown bench section\(s\) \['gpu'\]"):
+        BenchConfig(sections=("gpu",))
+    with pytest.raises(ValueError, match="loop_duration must be a number of seconds > 0"):
+        BenchConfig(loop_duration=-1.0)
+    quick = BenchConfig.quick(seed=7)
+    assert quick.seed == 7 and quick.n_states < BenchConfig().n_states
+
+
+def test_cli_registration_builds_the_config() -> None:
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="command")
+    bench.add_bench_command(sub)
+    args = parser.parse_args(
+        ["bench", "--quick", "--only", "solvers", "sweep", "--skip", "sweep", "--no-dask"]
+    )
+    assert args.handler is bench.bench_main
+    cfg = bench._config_from_args(args)
+    assert (
+        cfg.sections == ("solvers",)
+        and not cfg.dask
+        and cfg == BenchConfig.quick(sections=("solvers",), dask=False, seed=0, profile=False)
+    )
+
+
+def test_closed_loop_states_follow_the_plans() -> None:
+    prob = thesis_problem()
+    solver = make_solver("bspline_flat", prob.unconstrained)
+    rng = np.random.default_rng(1)
+    states = bench.closed_loop_states(solver, bench.THESIS_X0, 4, 0.1, rng, noise=0.0)
+    assert len(states) == 4
+    for a, b in zip(states[:-1], states[1:], strict=True):
+        np.testing.assert_allclose(b, solver.solve(a).x_at(0.1), rtol=0, atol=1e-12)
