@@ -1,4 +1,4 @@
-"""Regression goldens: final-state error and integrated cost of the ODE scenarios.
+"""Regression goldens: final-state error and integrated cost of every library scenario.
 
 Re-bless after an intended behaviour change with ``rhc-harness regress --bless`` and review
 the diff of ``harness/goldens/*.json``.
@@ -21,8 +21,15 @@ from harness.regress import (
 )
 from harness.scenario import load_scenario
 
-ODE_GOLDENS = [n for n in scenarios_with_goldens() if load_scenario(n).plant.kind == "ode"]
-CASES = [(name, mode) for name in ODE_GOLDENS for mode in sorted(load_golden(name).values)]
+ALL_GOLDENS = scenarios_with_goldens()
+ODE_GOLDENS = [n for n in ALL_GOLDENS if load_scenario(n).plant.kind == "ode"]
+CASES = [(name, mode) for name in ALL_GOLDENS for mode in sorted(load_golden(name).values)]
+
+
+def _deterministic(name: str) -> bool:
+    """A measured solve delay depends on the machine, so such scenarios keep no golden."""
+    scenario = load_scenario(name)
+    return scenario.controller.options.get("delay_source") != "measured"
 
 
 def test_every_ode_library_scenario_has_a_golden():
@@ -30,6 +37,13 @@ def test_every_ode_library_scenario_has_a_golden():
 
     ode = [n for n in list_scenarios() if load_scenario(n).plant.kind == "ode"]
     assert set(ode) <= set(ODE_GOLDENS), f"missing goldens: {sorted(set(ode) - set(ODE_GOLDENS))}"
+
+
+def test_every_deterministic_library_scenario_has_a_golden():
+    from harness.scenario import list_scenarios
+
+    wanted = {n for n in list_scenarios() if _deterministic(n)}
+    assert wanted <= set(ALL_GOLDENS), f"missing goldens: {sorted(wanted - set(ALL_GOLDENS))}"
 
 
 @functools.cache
@@ -57,7 +71,7 @@ def test_golden_matches(name, mode):
     assert {c.quantity for c in report.comparisons} == {"final_state_error", "integrated_cost"}
 
 
-@pytest.mark.parametrize("name", ODE_GOLDENS)
+@pytest.mark.parametrize("name", ALL_GOLDENS)
 def test_golden_file_is_deterministically_formatted(name):
     text = golden_path(name).read_text(encoding="utf-8")
     golden = Golden.from_json(text, source=name)
