@@ -15,13 +15,20 @@ midpoint projected on the ground.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import mujoco
 import numpy as np
-from dm_control import mjcf
+
+with warnings.catch_warnings():
+    # dm_control probes its own (windowed) GLFW renderer at import and warns when there is no
+    # display. Only its MJCF composer is used here; offscreen rendering goes through
+    # harness.render, so the warning is noise.
+    warnings.simplefilter("ignore")
+    from dm_control import mjcf
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 """Folder of the MJCF files."""
