@@ -136,6 +136,11 @@ def test_local_and_dask_give_identical_results(tmp_path: Path):
         with Client(cluster) as client:
             dask = sw.run_sweep(spec, tmp_path / "dask", scheduler=client)
     assert dask.complete and dask.finished == 12
+    for rec in inline.records.values():
+        # ODE plant: g is the disturbance, |g| <= amp * sqrt(4 components) (rounding slack).
+        amp = rec["params"]["disturbance.0.amp"]
+        assert 0 < rec["metrics"]["g_max"] <= 2 * amp + 1e-12
+        assert rec["metrics"]["bh"] == pytest.approx(rec["metrics"]["g_max"] * 0.25, rel=1e-12)
     want = _deterministic(inline.records)
     # Same seeds, same simulation on every executor: bit-identical floats.
     assert _deterministic(local.records) == want
@@ -231,8 +236,8 @@ def test_killed_worker_loses_nothing_and_resume_completes(tmp_path: Path):
     assert second.complete and second.skipped == len(on_disk)
     assert second.finished == 12 - len(on_disk)
     assert len(list((out / "runs").glob("*.json"))) == 12
-    inline = sw.run_sweep(spec, tmp_path / "inline", workers=0)
-    assert _deterministic(second.records) == _deterministic(inline.records)
+    for rid, rec in before.items():
+        assert second.records[rid] == rec  # kept as it was, not recomputed
 
 
 def test_plots_are_written(tmp_path: Path):
