@@ -440,15 +440,21 @@ def core_metrics(log: Any, period: float, tail_fraction: float = 0.25) -> dict[s
     return out
 
 
+_RADIUS_CACHE: dict[str, float] = {}
+"""Certificate radius per resolved scenario, kept per worker process (seeds share it)."""
+
+
 def _certificate_radius(scenario: Any) -> float:
-    """The chapter-3 ultimate-bound radius ``r`` when the scenario has ``[robustness]``."""
+    """The chapter-3 radius ``r`` of ``B_r`` when the scenario has ``[robustness]``, else nan."""
     if scenario.robustness is None:
         return math.nan
-    try:
-        from harness.experiment import certificate  # type: ignore[attr-defined]
-    except ImportError:
-        return math.nan
-    return float(getattr(certificate(scenario), "r", math.nan))
+    key = _digest(scenario.resolved())
+    if key not in _RADIUS_CACHE:
+        from harness.experiment import build_setup, robustness_certificate
+
+        cert = robustness_certificate(build_setup(scenario))
+        _RADIUS_CACHE[key] = math.nan if cert is None else float(cert.r)
+    return _RADIUS_CACHE[key]
 
 
 def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
@@ -477,16 +483,16 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
         scenario = parse_scenario(task.scenario, source=f"sweep run {task.run_id}")
         log = run_scenario(scenario, task.mode, task.seed)
         metrics = core_metrics(log, scenario.controller.period)
+        radius = _certificate_radius(scenario)
         try:
             from harness.metrics import summarize
-        except ImportError:
-            summarize = None
-        if summarize is not None:
-            try:
-                metrics = {**summarize(log), **metrics}
-            except Exception as exc:  # a metric bug must not lose the run
-                record["metrics_error"] = f"{type(exc).__name__}: {exc}"
-        metrics["r_certificate"] = _certificate_radius(scenario)
+
+            q, r = scenario.ocp.Q_array, scenario.ocp.R_array
+            extra = summarize(log, q, r, r=None if math.isnan(radius) else radius)
+            metrics = {**extra, **metrics}
+        except Exception as exc:  # a metric defect must not lose the run
+            record["metrics_error"] = f"{type(exc).__name__}: {exc}"
+        metrics["r_certificate"] = radius
         record["metrics"] = {k: _finite(float(v)) for k, v in metrics.items() if _is_number(v)}
         failure = getattr(log, "failure", None)
         if failure is not None:
