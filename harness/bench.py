@@ -33,6 +33,7 @@ import argparse
 import cProfile
 import io
 import json
+import logging
 import math
 import os
 import platform
@@ -72,6 +73,8 @@ U0_MARGIN = 1e-9
 """How far inside the box python-control's fixed initial input is put (input units)."""
 ROVER_X0 = (1.0, 0.0, -0.8, 0.0)
 """Initial off-axis point state of the rover runs (m, m/s): inside the 4 m arena."""
+LOOP_MODES = ("ideal", "corrected")
+"""Controller modes whose closed-loop real-time factor is measured."""
 
 
 # ------------------------------------------------------------------------------ configuration
@@ -607,6 +610,7 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
         seq = closed_loop_states(solver, THESIS_X0, cfg.n_closed_loop, 0.1, rng)
         cold, plans = _time_project(solver, box_states, False, cfg.repeats)
         warm, _ = _time_project(solver, seq, True, cfg.repeats)
+        seq_cold, _ = _time_project(solver, seq, False, cfg.repeats)
         costs = [_plan_cost(prob.constrained, x, p) for x, p in zip(box_states, plans, strict=True)]
         reported = [p.cost for p in plans]
         ok = sum(p.success for p in plans)
@@ -624,6 +628,7 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
             parametrisation="same",
         )
         res.add(sec, f"bspline_flat QP {backend} (box, closed-loop warm)", warm)
+        res.add(sec, f"bspline_flat QP {backend} (box, closed-loop cold)", seq_cold)
         qp = getattr(solver, "_qp", None)
         if qp is not None:
             kernel = [
@@ -845,7 +850,11 @@ def _mujoco_step_rate(setup: Any, scenario: Any, n: int = 2000) -> float:
 
 
 def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
-    """Real-time factor per plant, without and (rover plants) with the video of the replay."""
+    """Real-time factor per plant and mode, without and (MuJoCo) with the video of the replay.
+
+    ``ideal`` costs one solve per period; ``corrected`` adds the prediction, the sweep and the
+    on-line correction (all computed in the loop's thread, so they count here).
+    """
     from harness.experiment import build_setup, run_mode
 
     sec = "closed_loop"
@@ -853,48 +862,47 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
         try:
             scenario = rover_scenario(kind, cfg.loop_duration)
             setup = build_setup(scenario)
-            run_mode(setup, "corrected", 0)  # first run: imports, JIT-free warm-up of caches
-            log = run_mode(setup, "corrected", 0)
+            logs = {mode: run_mode(setup, mode, 0) for mode in LOOP_MODES}
         except Exception as exc:  # a missing engine is reported, the rest goes on
             res.add(sec, f"{kind} closed loop", None, error=f"{type(exc).__name__}: {exc}")
             continue
-        steps = len(log.t) - 1
-        sim = float(log.t[-1] - log.t[0])
-        res.add(
-            sec,
-            f"{kind} closed loop (corrected, dt = {log.dt:g} s, h = {log.period:g} s)",
-            None,
-            rtf=sim / log.wall_time,
-            wall_s=log.wall_time,
-            simulated_s=sim,
-            us_per_physics_step=log.wall_time / max(steps, 1) * 1e6,
-            failure=None if log.failure is None else log.failure.cause,
-        )
+        for mode, log in logs.items():
+            steps = len(log.t) - 1
+            sim = float(log.t[-1] - log.t[0])
+            res.add(
+                sec,
+                f"{kind} closed loop ({mode}, dt = {log.dt:g} s, h = {log.period:g} s)",
+                None,
+                rtf=sim / log.wall_time,
+                wall_s=log.wall_time,
+                simulated_s=sim,
+                us_per_physics_step=log.wall_time / max(steps, 1) * 1e6,
+                solve_median_s=float(np.nanmedian(log.solve_time)),
+                failure=None if log.failure is None else log.failure.cause,
+            )
         if kind == "mujoco_rover":
             rate = _mujoco_step_rate(setup, scenario)
             res.add(
                 sec,
-                "mujoco bare mj_step",
+                "mujoco bare mj_step (rover model)",
                 None,
                 steps_per_s=rate,
-                rtf_bound=rate * log.dt,
+                rtf_bound=rate * logs["ideal"].dt,
                 us_per_step=1e6 / rate,
             )
             if cfg.profile:
-                res.profiles["mujoco_rover closed loop"] = _profile(
-                    lambda su=setup: run_mode(su, "corrected", 0)
+                res.profiles["mujoco_rover closed loop (ideal)"] = _profile(
+                    lambda su=setup: run_mode(su, "ideal", 0)
                 )
             if with_video:
-                _video_after(cfg, res, scenario, setup, log)
+                _video_after(cfg, res, scenario)
 
 
-def _video_after(cfg: BenchConfig, res: Results, scenario: Any, setup: Any, log: Any) -> None:
-    from harness.experiment import run_mode
+def _video_after(cfg: BenchConfig, res: Results, scenario: Any) -> None:
+    from harness.experiment import build_setup, run_mode
     from harness.video import VideoSettings, render_single_video, rover_scene_builder
 
     short = scenario.with_overrides(duration=cfg.video_duration)
-    from harness.experiment import build_setup
-
     vsetup = build_setup(short)
     vlog = run_mode(vsetup, "corrected", 0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -934,7 +942,6 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, setup: Any, log:
         fps=out.n_frames / out.total_s,
         frames=out.n_frames,
     )
-    _ = setup, log
 
 
 def bench_encode(cfg: BenchConfig, res: Results, n_frames: int = 60) -> None:
@@ -990,7 +997,11 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
             from distributed import Client, LocalCluster
 
             cluster = LocalCluster(
-                n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+                n_workers=2,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+                silence_logs=logging.ERROR,
             )
             client = Client(cluster)
             plans.append(("dask LocalCluster, 2 workers", {"scheduler": client}))
@@ -1073,10 +1084,15 @@ def evaluate_targets(res: Results) -> None:
         if row:
             res.target(f"correction on-line / solve ({label})", row["ratio_to_solve"], 0.10, "<=")
     for row in res.rows.get("closed_loop", []):
-        if row["name"].startswith("mujoco_rover closed loop (") and "rtf" in row:
-            res.target(
-                "MuJoCo closed loop real-time factor (no video)", row["rtf"], 100.0, ">=", "x"
-            )
+        for mode in LOOP_MODES:
+            if row["name"].startswith(f"mujoco_rover closed loop ({mode},") and "rtf" in row:
+                res.target(
+                    f"MuJoCo closed loop real-time factor ({mode}, no video)",
+                    row["rtf"],
+                    100.0,
+                    ">=",
+                    "x",
+                )
 
 
 # ------------------------------------------------------------------------------ running

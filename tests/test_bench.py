@@ -205,14 +205,14 @@ def test_evaluate_targets_forms_ratios_of_the_rows() -> None:
     res.add(
         "solvers", "CasADi+IPOPT same B-spline problem (box, cold)", ipopt, max_rel_cost_vs_qp=2e-9
     )
-    res.add("closed_loop", "mujoco_rover closed loop (corrected, dt = 0.002 s)", None, rtf=42.0)
+    res.add("closed_loop", "mujoco_rover closed loop (ideal, dt = 0.002 s)", None, rtf=42.0)
     bench.evaluate_targets(res)
     by_name = {t["name"]: t for t in res.targets}
     speed = by_name["flat QP vs IPOPT same problem (speed-up)"]
     assert speed["value"] == pytest.approx(250.0) and speed["pass"]
     assert by_name["IPOPT same problem: cost rel. difference"]["pass"]
     assert by_name["constrained solve median (cold)"]["value"] == pytest.approx(20.0)
-    rtf = by_name["MuJoCo closed loop real-time factor (no video)"]
+    rtf = by_name["MuJoCo closed loop real-time factor (ideal, no video)"]
     assert rtf["value"] == 42.0 and not rtf["pass"]
     text = bench.format_results(res)
     assert "PASS  flat QP vs IPOPT same problem" in text
