@@ -45,6 +45,7 @@ import math
 import os
 import signal
 import socket
+import sys
 import time
 import tomllib
 import traceback
@@ -806,8 +807,14 @@ def add_sweep_command(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     parser.add_argument("--out", default=None, help="sweep folder (default runs/sweeps/NAME)")
     parser.add_argument("--no-plots", action="store_true", help="skip the summary plots")
-    parser.set_defaults(func=sweep_main)
+    parser.set_defaults(func=sweep_main, handler=sweep_main)
     return parser
+
+
+def register_cli(subparsers: Any, parsers: Mapping[str, argparse.ArgumentParser]) -> None:
+    """CLI extension hook (see :mod:`harness.cli`): adds the ``sweep`` command."""
+    del parsers  # sweep adds no options to run/compare
+    add_sweep_command(subparsers)
 
 
 def sweep_main(args: argparse.Namespace) -> int:
@@ -817,7 +824,7 @@ def sweep_main(args: argparse.Namespace) -> int:
     try:
         spec = load_sweep(args.spec)
     except SweepError as err:
-        print(f"error: {err}")
+        print(f"rhc-harness sweep: error: {err}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path("runs") / "sweeps" / spec.name
     bar = tqdm(total=len(spec.points) * len(spec.seeds) * len(spec.modes), unit="run")
@@ -838,7 +845,7 @@ def sweep_main(args: argparse.Namespace) -> int:
         )
     except SweepError as err:
         bar.close()
-        print(f"error: {err}")
+        print(f"rhc-harness sweep: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         bar.close()
