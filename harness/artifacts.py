@@ -74,6 +74,7 @@ def _write_contents(
     logs: Mapping[str, RunLog],
     metrics: Mapping[str, Mapping[str, float]],
     figures: Mapping[str, Any],
+    extra_files: Mapping[str, str] | None = None,
 ) -> None:
     folder.mkdir()
     scenario = plain(dict(resolved_scenario))
@@ -88,6 +89,8 @@ def _write_contents(
     _write_text(folder / "metrics.json", json.dumps(metrics_out, indent=2, allow_nan=False))
     for name, fig in figures.items():
         fig.savefig(folder / f"{name}.png", dpi=_PNG_DPI, format="png")
+    for name, text in (extra_files or {}).items():
+        _write_text(folder / name, text)
     manifest = {
         "format": FORMAT,
         "modes": list(logs),
@@ -110,6 +113,7 @@ def write_run_folder(
     metrics: Mapping[str, Mapping[str, float]],
     figures: Mapping[str, Any],
     force: bool = False,
+    extra_files: Mapping[str, str] | None = None,
 ) -> Path:
     """Write a run folder atomically (see the module docstring for layout and guarantees).
 
@@ -120,6 +124,8 @@ def write_run_folder(
         metrics: ``mode -> {name: value}`` (e.g. :func:`harness.metrics.summarize`).
         figures: ``name -> matplotlib Figure``, written as ``<name>.png``.
         force: Replace an existing ``out_dir`` (only once the new folder is complete).
+        extra_files: ``file name -> text`` of further files (reports, tables) written into
+            the folder with the rest; names must be plain file names.
 
     Returns:
         The target path.
@@ -134,6 +140,8 @@ def write_run_folder(
         _check_name("mode", mode)
     for name in figures:
         _check_name("figure", name)
+    for name in extra_files or {}:
+        _check_name("file", name)
     extra = sorted(set(metrics) - set(logs))
     if extra:
         raise ValueError(f"metrics given for mode(s) {extra} that have no log; logs: {list(logs)}")
@@ -148,7 +156,7 @@ def write_run_folder(
             shutil.rmtree(stale)
     moved_old = False
     try:
-        _write_contents(tmp, resolved_scenario, logs, metrics, figures)
+        _write_contents(tmp, resolved_scenario, logs, metrics, figures, extra_files)
         if target.exists():
             os.replace(target, old)
             moved_old = True

@@ -60,6 +60,16 @@ TABLE_KEYS = (
 )
 """Metrics shown in the printed table when present (all are written to the run folder)."""
 
+TAIL_SECONDS = 10.0
+"""Length in s of the "last part" of the results table's tail metrics (``..._last_10s``)."""
+
+WINDOW_SECONDS = 5.0
+"""Length in s of the windows of the oscillation-amplitude / cost table (``windows.csv``)."""
+
+RESULT_KEYS = ("final_state_error", "integrated_cost", "rms_state_last_10s")
+"""Leading columns of ``results_table.md`` / ``.csv``; ``peak_abs_<x>_last_10s`` per state
+follows."""
+
 PostRunHook = Callable[[argparse.Namespace, Scenario, Mapping[str, Any], Path], int | None]
 """``hook(args, scenario, logs, out_dir) -> exit code or None``, after a run folder is written."""
 
@@ -173,31 +183,121 @@ def run_metrics(scenario: Scenario, log: Any, r: float | None = None) -> dict[st
     return dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array, r=r))
 
 
-def _certificate(scenario: Scenario, seed: int) -> Any:
-    """The chapter-3 certificate when the scenario has ``[robustness]``; printed on stdout."""
-    if scenario.robustness is None:
-        return None
-    from harness.experiment import build_setup, robustness_certificate
+def _certificate(scenario: Scenario, logs: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """Chapter-3 certificate when the scenario has ``[robustness]``: ``(primary, reports)``.
 
-    cert = robustness_certificate(build_setup(scenario), seed)
-    vacuous = cert.r > scenario.robustness.region_radius
-    note = (
-        f" (vacuous: r exceeds the K_J region radius {scenario.robustness.region_radius:g})"
-        if vacuous
-        else ""
+    ``primary`` is the certificate of ``robustness.region_radius`` with the sampled ``K_J``
+    (its ``r`` feeds the ball metrics); ``reports`` maps each mode to its
+    ``CertificateReport`` (every region, closed-form LQ and sampled ``K_J``). Both None /
+    empty without ``[robustness]``.
+    """
+    if scenario.robustness is None:
+        return None, {}
+    from harness.experiment import (
+        build_setup,
+        certificate_report_for,
+        lipschitz_estimates,
+        robustness_certificate,
     )
-    print(
-        f"certificate: LMI {'holds' if cert.lmi_ok else 'FAILS'} at d = {cert.d:g} s, "
-        f"K_J = {cert.K_J:.6g}, b = {cert.b:g}, R_c = {cert.R_c:.4g}, r = {cert.r:.6g}{note}"
-    )
-    return cert
+
+    setup = build_setup(scenario)
+    primary = robustness_certificate(setup, scenario.seed)
+    estimates = lipschitz_estimates(setup, scenario.seed)
+    reports = {mode: certificate_report_for(setup, log, estimates) for mode, log in logs.items()}
+    return primary, reports
 
 
 def _figures(scenario: Scenario, logs: Mapping[str, Any], r: float | None = None) -> dict[str, Any]:
     """PNG figures for the run folder from ``harness.plots`` (name -> matplotlib Figure)."""
     from harness import plots
 
-    return dict(plots.run_figures(logs, scenario=scenario, r=r))
+    figs = dict(plots.run_figures(logs, scenario=scenario, r=r))
+    figs.update(plots.signal_figures(logs, scenario=scenario))
+    return figs
+
+
+def results_rows(
+    scenario: Scenario, logs: Mapping[str, Any], metrics: Mapping[str, Mapping[str, float]]
+) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows of the results table: one row per mode, :data:`RESULT_KEYS` and
+    ``peak_abs_<x>_last_10s`` per state."""
+    from harness.metrics import seconds_label
+
+    first = next(iter(logs.values()))
+    tag = seconds_label(TAIL_SECONDS)
+    keys = [*RESULT_KEYS, *(f"peak_abs_{n}_last_{tag}" for n in first.state_names)]
+    rows = [[mode, *(metrics[mode].get(k, math.nan) for k in keys)] for mode in logs]
+    return ["mode", *keys], rows
+
+
+def window_rows(scenario: Scenario, logs: Mapping[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows of the per-window table: for every mode and :data:`WINDOW_SECONDS`
+    window, the oscillation amplitude (half peak-to-peak) of each state and the window's
+    integrated cost."""
+    from harness import metrics as mt
+
+    first = next(iter(logs.values()))
+    head = ["mode", "window", *(f"amp_{n}" for n in first.state_names), "cost"]
+    rows: list[list[Any]] = []
+    q, r = scenario.ocp.Q_array, scenario.ocp.R_array
+    for mode, log in logs.items():
+        edges, amp = mt.window_amplitudes(log.t, log.x, WINDOW_SECONDS)
+        cost = mt.window_costs(log.t, log.x, log.u, q, r, WINDOW_SECONDS)
+        for k in range(len(edges) - 1):
+            rows.append([mode, f"{edges[k]:g}-{edges[k + 1]:g} s", *amp[k], cost[k]])
+    return head, rows
+
+
+def markdown_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub-flavoured Markdown table (numbers to 6 significant digits)."""
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def csv_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """Comma-separated values, full precision (``repr`` of each float), header first."""
+
+    def cell(v: Any) -> str:
+        return repr(float(v)) if isinstance(v, float) else str(v)
+
+    return "\n".join([",".join(head), *(",".join(cell(v) for v in row) for row in rows)]) + "\n"
+
+
+def _plain_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    width = [max(len(h), *(len(_fmt(r[i])) for r in rows)) for i, h in enumerate(head)]
+    lines = ["  ".join(f"{h:>{w}}" for h, w in zip(head, width, strict=True))]
+    lines.append("-" * len(lines[0]))
+    for row in rows:
+        lines.append("  ".join(f"{_fmt(v):>{w}}" for v, w in zip(row, width, strict=True)))
+    return "\n".join(lines)
+
+
+def _tables(
+    scenario: Scenario, logs: Mapping[str, Any], metrics: Mapping[str, Mapping[str, float]]
+) -> dict[str, str]:
+    """Print the results and per-window tables; return them as run-folder files."""
+    rh, rr = results_rows(scenario, logs, metrics)
+    wh, wr = window_rows(scenario, logs)
+    print(f"\nresults (tail metrics over the last {TAIL_SECONDS:g} s):")
+    print(_plain_table(rh, rr))
+    print(
+        f"\noscillation amplitude (half peak-to-peak) per {WINDOW_SECONDS:g} s window and "
+        "the cost in it:"
+    )
+    print(_plain_table(wh, wr))
+    md = (
+        f"# {scenario.name}, seed {scenario.seed}\n\n"
+        f"Tail metrics over the last {TAIL_SECONDS:g} s of the run.\n\n"
+        + markdown_table(rh, rr)
+        + f"\nOscillation amplitude (half peak-to-peak) per {WINDOW_SECONDS:g} s window and "
+        "the integrated cost in the window.\n\n" + markdown_table(wh, wr)
+    )
+    return {
+        "results_table.md": md,
+        "results_table.csv": csv_table(rh, rr),
+        "windows.csv": csv_table(wh, wr),
+    }
 
 
 def _announce(scenario: Scenario, modes: Sequence[str], seed: int, out: Path) -> None:
@@ -218,20 +318,33 @@ def _out_dir(args: argparse.Namespace, scenario: Scenario, leaf: str) -> Path:
 def _finish(
     args: argparse.Namespace, scenario: Scenario, logs: Mapping[str, Any], out: Path
 ) -> int:
-    """Metrics table, run folder, post-run hooks; exit 1 when a run failed."""
+    """Metrics and results tables, certificate, run folder, post-run hooks; exit 1 when a
+    run failed."""
     from harness.artifacts import write_run_folder
+    from harness.metrics import tail_metrics
 
     print(f"{scenario.name}  seed {scenario.seed}")
-    cert = _certificate(scenario, scenario.seed)
+    cert, reports = _certificate(scenario, logs)
     r = None if cert is None or not math.isfinite(cert.r) else float(cert.r)
     metrics = {mode: run_metrics(scenario, log, r) for mode, log in logs.items()}
+    for mode, log in logs.items():
+        metrics[mode].update(tail_metrics(log.t, log.x, log.state_names, TAIL_SECONDS))
     if cert is not None:
         for row in metrics.values():
             row.update(certificate_K_J=float(cert.K_J), certificate_r=float(cert.r))
     print(format_table(metrics))
+    files = _tables(scenario, logs, metrics)
     figures = _figures(scenario, logs, r)
+    for mode, report in reports.items():
+        print()
+        print(report.text, end="")
+        suffix = "" if len(reports) == 1 else f"_{mode}"
+        files[f"certificate{suffix}.txt"] = report.text
+        files[f"certificate{suffix}.json"] = report.to_json()
+        for name, fig in report.figures.items():
+            figures[f"certificate_{name}{suffix}"] = fig
     path = write_run_folder(
-        out, scenario.resolved(), logs, metrics, figures, force=bool(args.force)
+        out, scenario.resolved(), logs, metrics, figures, force=bool(args.force), extra_files=files
     )
     out = Path(path) if path is not None else out
     print(f"wrote {out}")

@@ -266,3 +266,97 @@ def robustness_certificate(setup: Setup, seed: int | None = None):
         spec.b,
         (setup.ocp.lower_bound(), setup.ocp.upper_bound()),
     )
+
+
+def certificate(scenario: Scenario, seed: int | None = None):
+    """The chapter-3 certificate of a scenario (built here) on its primary ``K_J`` region.
+
+    Same as ``robustness_certificate(build_setup(scenario), seed)``; None without a
+    ``[robustness]`` table.
+    """
+    if scenario.robustness is None:
+        return None
+    return robustness_certificate(build_setup(scenario), seed)
+
+
+LIPSCHITZ_KINDS = ("lq_exact", "sampled")
+"""How :func:`lipschitz_estimates` obtains ``K_J`` on each region: the closed form of the
+unconstrained LQ value function ``J* = x'Pi x`` (``2 |Pi|_2 rho``; exact for the problem
+without the input box), and the largest sampled ``|lambda(0)|`` of the scenario's own
+(constrained) solver (a lower estimate of the supremum)."""
+
+
+def lipschitz_estimates(setup: Setup, seed: int | None = None) -> list:
+    """``K_J`` on every region of ``robustness.all_radii`` by each of :data:`LIPSCHITZ_KINDS`.
+
+    ``lq_exact`` needs a linear nominal model (its Jacobians at the origin are used);
+    ``sampled`` draws ``robustness.n_samples`` points per region (half on the boundary)
+    from a fresh ``Generator(seed)`` per region, so a region's estimate does not depend on
+    which other regions are listed.
+
+    Returns:
+        ``rhc.robustness.LipschitzEstimate`` list, sorted by radius, ``lq_exact`` first.
+    """
+    from rhc import robustness
+
+    scenario = setup.scenario
+    spec = scenario.robustness
+    if spec is None:
+        return []
+    seed = scenario.seed if seed is None else seed
+    a, b = setup.model.linearize_origin()
+    pi = robustness.lq_value_matrix(a, b, setup.ocp.Q, setup.ocp.R, setup.ocp.P, setup.ocp.horizon)
+    out = []
+    for rho in spec.all_radii:
+        out.append(robustness.lipschitz_lq(pi, rho))
+        out.append(
+            robustness.lipschitz_sampled(
+                setup.solver.solve,
+                setup.model.nx,
+                rho,
+                np.random.default_rng(int(seed)),
+                n_samples=spec.n_samples,
+            )
+        )
+    return out
+
+
+def certificate_report_for(setup: Setup, log, estimates: Sequence | None = None, seed=None):
+    """The chapter-3 certificate report of one run, for every ``K_J`` estimate.
+
+    Args:
+        setup: From :func:`build_setup` (needs ``[robustness]`` and an input box).
+        log: ``harness.runner.RunLog`` whose trajectory is checked against each ``B_r``.
+        estimates: From :func:`lipschitz_estimates` (computed when None).
+        seed: Seed of the ``K_J`` samples when ``estimates`` is None.
+
+    Returns:
+        ``harness.certificate.CertificateReport`` or None without ``[robustness]``.
+    """
+    from harness.certificate import certificate_report
+
+    scenario = setup.scenario
+    if scenario.robustness is None:
+        return None
+    if not setup.ocp.has_input_bounds:
+        raise ScenarioError(
+            f"{scenario.source}: robustness: the certificate needs an input box "
+            "(ocp.u_min / ocp.u_max)"
+        )
+    estimates = lipschitz_estimates(setup, seed) if estimates is None else list(estimates)
+    a, b = setup.model.linearize_origin()
+    return certificate_report(
+        log.t,
+        log.x,
+        Q=setup.ocp.Q,
+        A=a,
+        B=b,
+        d=scenario.controller.period,
+        b=scenario.robustness.b,
+        u_lb=setup.ocp.lower_bound(),
+        u_ub=setup.ocp.upper_bound(),
+        region_radii=[e.radius for e in estimates],
+        lipschitz=[e.K_J for e in estimates],
+        methods=["sampled" if e.method == "costate" else e.method for e in estimates],
+        title=f"{scenario.name} ({log.mode})",
+    )

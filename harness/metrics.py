@@ -34,9 +34,14 @@ __all__ = [
     "last_part",
     "peak_abs",
     "rms",
+    "seconds_label",
     "solve_time_stats",
     "summarize",
+    "tail_metrics",
     "time_to_enter_ball",
+    "window_amplitudes",
+    "window_costs",
+    "window_edges",
 ]
 
 
@@ -302,6 +307,88 @@ def summarize(
         float((t[-1] - t[0]) / wall) if math.isfinite(wall) and wall > 0 else float("nan")
     )
     return out
+
+
+def seconds_label(seconds: float) -> str:
+    """``10.0 -> "10s"``, ``2.5 -> "2.5s"``: the suffix of tail-window metric names."""
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"window length must be a finite number of seconds > 0, got {seconds}")
+    return f"{float(seconds):g}s"
+
+
+def tail_metrics(
+    t: Any, x: Any, state_names: tuple[str, ...], seconds: float = 10.0
+) -> dict[str, float]:
+    """RMS state norm and per-state peaks over the last ``seconds`` of a run.
+
+    Args:
+        t: ``(N+1,)`` s. x: ``(N+1, nx)``. state_names: ``nx`` names (e.g. ``x1..x4``).
+        seconds: Tail length L in s (the whole run when it is shorter).
+
+    Keys (``10s`` stands for the label of ``seconds``): ``rms_state_last_10s`` =
+    ``sqrt((1/L) int |x|^2 dt)`` (trapezoid), ``peak_norm_last_10s`` = ``max |x|``,
+    ``peak_abs_<x>_last_10s`` = ``max |x_i|`` per state, all over ``t >= t_end - L``.
+    """
+    t, x = _grid(t, x)
+    if len(state_names) != x.shape[1]:
+        raise ValueError(f"{len(state_names)} state names for nx = {x.shape[1]}")
+    tag = seconds_label(seconds)
+    mask = last_part(t, seconds=seconds)
+    norm = _norms(x)[:, None]
+    out = {f"rms_state_last_{tag}": float(rms(t, norm, seconds=seconds)[0])}
+    out[f"peak_norm_last_{tag}"] = float(np.max(norm[mask]))
+    peaks = np.max(np.abs(x[mask]), axis=0)
+    for name, value in zip(state_names, peaks, strict=True):
+        out[f"peak_abs_{name}_last_{tag}"] = float(value)
+    return out
+
+
+def window_edges(t: Any, window: float) -> np.ndarray:
+    """Edges ``(n+1,)`` in s of the consecutive windows of length ``window`` from ``t[0]``;
+    a last partial window shorter than half a window is merged into the one before."""
+    t = np.asarray(t, dtype=float).reshape(-1)
+    if not (math.isfinite(window) and window > 0):
+        raise ValueError(f"window must be a finite length in s > 0, got {window}")
+    span = t[-1] - t[0]
+    n = max(1, int(math.floor(span / window + 0.5)))
+    edges = t[0] + window * np.arange(n + 1)
+    edges[-1] = t[-1]
+    return edges
+
+
+def window_amplitudes(t: Any, x: Any, window: float) -> tuple[np.ndarray, np.ndarray]:
+    """Oscillation amplitude per window: half the peak-to-peak ``(max - min) / 2`` of every state.
+
+    Args:
+        t: ``(N+1,)`` s. x: ``(N+1, nx)``. window: Window length in s.
+
+    Returns:
+        ``edges (n+1,)`` in s (see :func:`window_edges`) and ``amplitude (n, nx)`` in state
+        units; window ``k`` is ``edges[k] <= t <= edges[k+1]``.
+    """
+    t, x = _grid(t, x)
+    edges = window_edges(t, window)
+    amp = np.empty((len(edges) - 1, x.shape[1]))
+    for k in range(len(edges) - 1):
+        m = (t >= edges[k] - 1e-12) & (t <= edges[k + 1] + 1e-12)
+        amp[k] = 0.5 * (np.max(x[m], axis=0) - np.min(x[m], axis=0))
+    return edges, amp
+
+
+def window_costs(t: Any, x: Any, u: Any, Q: Any, R: Any, window: float) -> np.ndarray:
+    """``int (x'Qx + u'Ru) dt`` over each window of :func:`window_edges` ``(n,)``; the windows
+    split the grid at the nearest sample, so the entries add up to :func:`integrated_cost`."""
+    t, x = _grid(t, x)
+    u = np.asarray(u, dtype=float).reshape(len(t) - 1, -1)
+    edges = window_edges(t, window)
+    idx = np.unique(np.clip(np.searchsorted(t, edges - 1e-9), 0, len(t) - 1))
+    idx[-1] = len(t) - 1
+    return np.array(
+        [
+            integrated_cost(t[a : b + 1], x[a : b + 1], u[a:b], Q, R)
+            for a, b in zip(idx[:-1], idx[1:], strict=True)
+        ]
+    )
 
 
 def as_json_ready(metrics: Mapping[str, float]) -> dict[str, float | None]:

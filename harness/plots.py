@@ -12,6 +12,11 @@ touched (PNG output goes through Agg).
   the position of the tracked point), start and end marked, optional ``B_r`` slice.
 * :func:`plot_norm_ball` -- ``|x(t)|`` against a radius ``r`` (log scale by default), with the
   time each run enters ``B_r`` for good.
+* :func:`plot_signals` -- chosen states / inputs stacked, one panel each (the thesis's figures
+  8-10: ``x1, x2``; ``x3, x4``; ``u1, u2``).
+* :func:`plot_state_zoom` -- one state of every run over the whole run and, below, over
+  ``t >= zoom_from`` on its own scale (the thesis's figures 11-14, one per state).
+* :func:`signal_figures` -- those figures for a run folder.
 """
 
 from __future__ import annotations
@@ -32,9 +37,12 @@ __all__ = [
     "plot_comparison",
     "plot_norm_ball",
     "plot_phase",
+    "plot_signals",
+    "plot_state_zoom",
     "plot_time_histories",
     "run_figures",
     "save_png",
+    "signal_figures",
 ]
 
 _MODE_STYLES: dict[str, dict[str, Any]] = {
@@ -300,6 +308,129 @@ def run_figures(
         j = 2 if nx >= 4 else 1
         figs["phase"] = plot_phase(runs, i=0, j=j, r=r)
     figs["norm"] = plot_norm_ball(runs, r)
+    return figs
+
+
+def _signal(log: Any, name: str) -> tuple[np.ndarray, np.ndarray, bool]:
+    """``(t, values, held)`` of a state (on ``t``) or an input (zero-order hold) by name."""
+    if name in log.state_names:
+        return log.t, log.x[:, log.state_names.index(name)], False
+    if name in log.input_names:
+        if not len(log.u):
+            return log.t[:1], np.zeros(1), True
+        j = log.input_names.index(name)
+        return np.append(log.t[:-1], log.t[-1]), np.append(log.u[:, j], log.u[-1, j]), True
+    raise ValueError(f"no signal {name!r}; states {log.state_names}, inputs {log.input_names}")
+
+
+def _unit_of(name: str) -> str:
+    return _DOUBLE_INTEGRATOR_UNITS.get(name, _DOUBLE_INTEGRATOR_INPUT_UNITS.get(name, ""))
+
+
+def _draw(ax: Axes, t: np.ndarray, v: np.ndarray, held: bool, label: str, style: dict) -> None:
+    if held:
+        ax.step(t, v, where="post", label=label, **style)
+    else:
+        ax.plot(t, v, label=label, **style)
+
+
+def plot_signals(
+    logs: Any, names: Sequence[str], *, title: str | None = None, legend: bool = True
+) -> Figure:
+    """The named states / inputs stacked (one panel each, shared time axis), runs overlaid.
+
+    Args:
+        logs: A RunLog or ``label -> RunLog``.
+        names: Signal names, e.g. ``("x1", "x2")`` or ``("u1", "u2")``.
+        title: Figure title.
+        legend: Draw the legend of the runs in the first panel.
+    """
+    runs = _as_logs(logs)
+    if not names:
+        raise ValueError("plot_signals needs at least one signal name")
+    fig = Figure(figsize=(8.0, 2.4 * len(names) + 0.6), layout="constrained")
+    axes = fig.subplots(len(names), 1, sharex=True, squeeze=False)[:, 0]
+    for idx, (label, log) in enumerate(runs.items()):
+        style = mode_style(label, idx)
+        for ax, name in zip(axes, names, strict=True):
+            _draw(ax, *_signal(log, name), label, style)
+            _mark_failure(ax, log, style)
+    for ax, name in zip(axes, names, strict=True):
+        ax.set_ylabel(_label(name, _unit_of(name)))
+        ax.grid(True, alpha=0.3)
+        ax.axhline(0.0, color="0.6", linewidth=0.6, zorder=0)
+    axes[-1].set_xlabel("t [s]")
+    if legend:
+        axes[0].legend(loc="best", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def plot_state_zoom(
+    logs: Any, name: str, *, zoom_from: float = 5.0, title: str | None = None
+) -> Figure:
+    """One signal of every run: the whole run (top) and ``t >= zoom_from`` (bottom, own scale).
+
+    The bottom panel shows what the transient hides: whether the residual oscillation grows
+    or decays. ``zoom_from`` is in s.
+    """
+    runs = _as_logs(logs)
+    fig = Figure(figsize=(8.0, 6.0), layout="constrained")
+    top, bottom = fig.subplots(2, 1)
+    for idx, (label, log) in enumerate(runs.items()):
+        style = mode_style(label, idx)
+        t, v, held = _signal(log, name)
+        _draw(top, t, v, held, label, style)
+        keep = t >= zoom_from
+        if np.any(keep):
+            _draw(bottom, t[keep], v[keep], held, label, style)
+        _mark_failure(top, log, style)
+    unit = _unit_of(name)
+    top.set_ylabel(_label(name, unit))
+    bottom.set_ylabel(_label(name, unit))
+    top.set_title("whole run", fontsize="medium")
+    bottom.set_title(f"t >= {zoom_from:g} s (zoomed)", fontsize="medium")
+    for ax in (top, bottom):
+        ax.grid(True, alpha=0.3)
+        ax.axhline(0.0, color="0.6", linewidth=0.6, zorder=0)
+        ax.set_xlabel("t [s]")
+    top.legend(loc="best", fontsize="small")
+    fig.suptitle(title or f"Time history of {name}")
+    return fig
+
+
+def signal_figures(
+    logs: Mapping[str, Any], *, scenario: Any = None, zoom_from: float = 5.0
+) -> dict[str, Figure]:
+    """Figures in the layout of the thesis's chapters 3 and 4, name -> Figure.
+
+    ``states_<a>_<b>`` for consecutive state pairs and ``inputs`` (figures 8-10: states and
+    inputs against time, runs overlaid); with several runs also ``state_<x>`` per state
+    (figures 11-14: one state, the modes overlaid, the part after ``zoom_from`` s zoomed).
+    """
+    runs = _as_logs(logs)
+    first = next(iter(runs.values()))
+    name = getattr(scenario, "name", None)
+    prefix = f"{name}: " if name else ""
+    figs: dict[str, Figure] = {}
+    sn = list(first.state_names)
+    for k in range(0, len(sn), 2):
+        pair = sn[k : k + 2]
+        figs["states_" + "_".join(pair)] = plot_signals(
+            runs, pair, title=prefix + "time history of " + " and ".join(pair)
+        )
+    if first.input_names:
+        figs["inputs"] = plot_signals(
+            runs,
+            list(first.input_names),
+            title=prefix + "time history of the inputs " + ", ".join(first.input_names),
+        )
+    if len(runs) > 1:
+        for state in sn:
+            figs[f"state_{state}"] = plot_state_zoom(
+                runs, state, zoom_from=zoom_from, title=prefix + f"time history of {state}"
+            )
     return figs
 
 

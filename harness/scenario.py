@@ -17,7 +17,7 @@ Layout of a file (see ``docs/scenarios.md`` for the full reference)::
     [controller]  modes, period, then ControllerSettings fields (delay_source, correction, ...)
     [[disturbance]]  kind = "...", then that disturbance's params fields (zero or more tables)
     [run]         x0, duration, seeds
-    [robustness]  optional: b, region_radius, n_samples
+    [robustness]  optional: b, region_radius, n_samples, region_radii
     [goldens]     optional: rel, abs
 
 Parameters of plants, solvers, controllers and disturbances are validated generically
@@ -240,11 +240,20 @@ class RobustnessSpec:
         region_radius: Radius of the ball on which the Lipschitz constant ``K_J`` of
             ``J*`` is estimated (state units).
         n_samples: Number of sampled states for the ``K_J`` estimate.
+        region_radii: Further region radii (state units) for which the certificate is
+            also reported (``region_radius`` is always included and stays the one whose
+            ``r`` feeds the ball metrics).
     """
 
     b: float
     region_radius: float
     n_samples: int = 200
+    region_radii: tuple[float, ...] = ()
+
+    @property
+    def all_radii(self) -> tuple[float, ...]:
+        """``region_radius`` and ``region_radii``, sorted, without repeats."""
+        return tuple(sorted({float(self.region_radius), *map(float, self.region_radii)}))
 
 
 @dataclass(frozen=True)
@@ -688,6 +697,11 @@ def _parse_robustness(data: Mapping[str, Any]) -> RobustnessSpec | None:
         )
     if spec.n_samples < 1:
         raise FieldError("robustness.n_samples", f"found {spec.n_samples}; expected >= 1")
+    bad = [v for v in spec.region_radii if not (math.isfinite(v) and v > 0)]
+    if bad:
+        raise FieldError(
+            "robustness.region_radii", f"found {bad}; expected every radius finite and > 0"
+        )
     return spec
 
 
