@@ -1,6 +1,6 @@
 """The ``rhc-harness`` command line (also ``python -m harness``).
 
-Subcommands: ``list``, ``show``, ``run``, ``compare``, ``regress``; further ones are
+Subcommands: ``list``, ``show``, ``run``, ``compare``, ``regress``, ``overlay``; further ones are
 registered from other modules (see :data:`EXTENSION_MODULES`).
 
 Exit codes: :data:`EXIT_OK` 0 success; :data:`EXIT_FAILED` 1 a run failed or a
@@ -26,6 +26,8 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from harness.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
 
@@ -217,7 +219,7 @@ def _figures(scenario: Scenario, logs: Mapping[str, Any], r: float | None = None
 
 
 def results_rows(
-    scenario: Scenario, logs: Mapping[str, Any], metrics: Mapping[str, Mapping[str, float]]
+    logs: Mapping[str, Any], metrics: Mapping[str, Mapping[str, float]]
 ) -> tuple[list[str], list[list[Any]]]:
     """Header and rows of the results table: one row per mode, :data:`RESULT_KEYS` and
     ``peak_abs_<x>_last_10s`` per state."""
@@ -230,7 +232,7 @@ def results_rows(
     return ["mode", *keys], rows
 
 
-def window_rows(scenario: Scenario, logs: Mapping[str, Any]) -> tuple[list[str], list[list[Any]]]:
+def window_rows(logs: Mapping[str, Any], Q: Any, R: Any) -> tuple[list[str], list[list[Any]]]:
     """Header and rows of the per-window table: for every mode and :data:`WINDOW_SECONDS`
     window, the oscillation amplitude (half peak-to-peak) of each state and the window's
     integrated cost."""
@@ -239,7 +241,7 @@ def window_rows(scenario: Scenario, logs: Mapping[str, Any]) -> tuple[list[str],
     first = next(iter(logs.values()))
     head = ["mode", "window", *(f"amp_{n}" for n in first.state_names), "cost"]
     rows: list[list[Any]] = []
-    q, r = scenario.ocp.Q_array, scenario.ocp.R_array
+    q, r = Q, R
     for mode, log in logs.items():
         edges, amp = mt.window_amplitudes(log.t, log.x, WINDOW_SECONDS)
         cost = mt.window_costs(log.t, log.x, log.u, q, r, WINDOW_SECONDS)
@@ -274,11 +276,15 @@ def _plain_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 def _tables(
-    scenario: Scenario, logs: Mapping[str, Any], metrics: Mapping[str, Mapping[str, float]]
+    title: str,
+    logs: Mapping[str, Any],
+    metrics: Mapping[str, Mapping[str, float]],
+    Q: Any,
+    R: Any,
 ) -> dict[str, str]:
     """Print the results and per-window tables; return them as run-folder files."""
-    rh, rr = results_rows(scenario, logs, metrics)
-    wh, wr = window_rows(scenario, logs)
+    rh, rr = results_rows(logs, metrics)
+    wh, wr = window_rows(logs, Q, R)
     print(f"\nresults (tail metrics over the last {TAIL_SECONDS:g} s):")
     print(_plain_table(rh, rr))
     print(
@@ -287,7 +293,7 @@ def _tables(
     )
     print(_plain_table(wh, wr))
     md = (
-        f"# {scenario.name}, seed {scenario.seed}\n\n"
+        f"# {title}\n\n"
         f"Tail metrics over the last {TAIL_SECONDS:g} s of the run.\n\n"
         + markdown_table(rh, rr)
         + f"\nOscillation amplitude (half peak-to-peak) per {WINDOW_SECONDS:g} s window and "
@@ -333,7 +339,13 @@ def _finish(
         for row in metrics.values():
             row.update(certificate_K_J=float(cert.K_J), certificate_r=float(cert.r))
     print(format_table(metrics))
-    files = _tables(scenario, logs, metrics)
+    files = _tables(
+        f"{scenario.name}, seed {scenario.seed}",
+        logs,
+        metrics,
+        scenario.ocp.Q_array,
+        scenario.ocp.R_array,
+    )
     figures = _figures(scenario, logs, r)
     for mode, report in reports.items():
         print()
@@ -415,6 +427,92 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     factory = _progress_factory(args.quiet, scenario.run.duration)
     logs = compare_scenario(scenario, modes, seed, progress=factory)
     return _finish(args, scenario, logs, out)
+
+
+def parse_overlay_spec(text: str) -> tuple[str, str, str]:
+    """``"SCENARIO:MODE[=LABEL]"`` -> ``(scenario, mode, label)``; the label defaults to the
+    mode. Raises UsageError on a malformed spec."""
+    head, _, label = text.partition("=")
+    name, sep, mode = head.rpartition(":")
+    if not sep or not name or not mode or (_ and not label):
+        raise UsageError(f"overlay run {text!r}: expected SCENARIO:MODE or SCENARIO:MODE=LABEL")
+    return name, mode, label or mode
+
+
+def _cmd_overlay(args: argparse.Namespace) -> int:
+    from harness.artifacts import write_run_folder
+    from harness.experiment import run_scenario
+    from harness.metrics import tail_metrics
+
+    specs = [parse_overlay_spec(text) for text in args.runs]
+    labels = [label for _, _, label in specs]
+    if len(set(labels)) != len(labels):
+        raise UsageError(f"overlay labels must be distinct, got {labels}; name them MODE=LABEL")
+    loaded = {name: _load(name) for name, _, _ in specs}  # every file validated first
+    first = loaded[specs[0][0]]
+    for name, scenario in loaded.items():
+        same = scenario.ocp.Q_array.shape == first.ocp.Q_array.shape and bool(
+            np.allclose(scenario.ocp.Q_array, first.ocp.Q_array)
+            and np.allclose(scenario.ocp.R_array, first.ocp.R_array)
+        )
+        if not same:
+            raise UsageError(
+                f"overlay of {name} and {first.name}: their weights Q, R differ, so their "
+                "costs are not comparable"
+            )
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise UsageError(f"output folder {out} exists; pass --force to replace it")
+    logs: dict[str, Any] = {}
+    metrics: dict[str, dict[str, float]] = {}
+    runs = []
+    for name, mode, label in specs:
+        seed = loaded[name].seed if args.seed is None else args.seed
+        scenario = loaded[name].with_overrides(modes=[mode], seed=seed)
+        print(f"{PROG}: running {name} ({mode}) seed {seed} as {label!r}", file=sys.stderr)
+        factory = _progress_factory(args.quiet, scenario.run.duration)
+        log = run_scenario(scenario, mode, seed, progress=factory(label))
+        logs[label] = log
+        metrics[label] = run_metrics(scenario, log)
+        metrics[label].update(tail_metrics(log.t, log.x, log.state_names, TAIL_SECONDS))
+        runs.append({"label": label, "scenario": name, "mode": mode, "seed": seed})
+    print(format_table(metrics))
+    title = "overlay: " + ", ".join(f"{r['label']} = {r['scenario']}:{r['mode']}" for r in runs)
+    files = _tables(title, logs, metrics, first.ocp.Q_array, first.ocp.R_array)
+    from harness import plots
+
+    figures = dict(plots.run_figures(logs))
+    figures.update(plots.signal_figures(logs))
+    resolved = {
+        "overlay": runs,
+        "scenarios": {name: scenario.resolved() for name, scenario in loaded.items()},
+    }
+    write_run_folder(
+        out, resolved, logs, metrics, figures, force=bool(args.force), extra_files=files
+    )
+    print(f"wrote {out}")
+    failed = [label for label, log in logs.items() if log.failure is not None]
+    for label in failed:
+        failure = logs[label].failure
+        _err(f"run {label!r} failed at t = {failure.time:.3f} s: {failure.cause}")
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def _register_overlay(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "overlay",
+        help="run modes of several scenarios (e.g. correction variants) into one folder",
+        description="Run SCENARIO:MODE[=LABEL] pairs, each with a fresh plant, controller and "
+        "Generator(seed), and write one folder with their metrics, results tables and "
+        "overlaid figures. Example: overlay thesis_ch4_delay_bounded_v1:corrected=saturate "
+        "thesis_ch4_delay_bounded_active_set_v1:corrected=active_set --out DIR",
+    )
+    p.add_argument("runs", nargs="+", metavar="SCENARIO:MODE[=LABEL]", help="runs to overlay")
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: each scenario's first)")
+    p.add_argument("--force", action="store_true", help="replace an existing run folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_cmd_overlay)
 
 
 def _cmd_regress(args: argparse.Namespace) -> int:
@@ -516,6 +614,7 @@ def build_parser(extensions: Sequence[str] = EXTENSION_MODULES) -> argparse.Argu
     _register_show(subparsers)
     parsers = {"run": _register_run(subparsers), "compare": _register_compare(subparsers)}
     _register_regress(subparsers)
+    _register_overlay(subparsers)
     for module_name in extensions:
         if not _provides_register_cli(module_name):
             continue
