@@ -198,6 +198,7 @@ class OffscreenRenderer:
         max_geom: Capacity of the ``MjvScene`` (extra geoms can be appended after
             :meth:`update_scene`).
         shadows: Render shadows (about 4x slower on a software rasteriser).
+        reflections: Render reflective materials (draws the scene a second time).
     """
 
     def __init__(
@@ -207,6 +208,7 @@ class OffscreenRenderer:
         height: int,
         max_geom: int = 2000,
         shadows: bool = False,
+        reflections: bool = False,
     ) -> None:
         if width <= 0 or height <= 0:
             raise ValueError(f"image size must be positive, got {width}x{height}")
@@ -227,6 +229,7 @@ class OffscreenRenderer:
         self.scene = mujoco.MjvScene(model, maxgeom=max_geom)
         self.option = mujoco.MjvOption()
         self.shadows = shadows
+        self.reflections = reflections
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._closed = False
 
@@ -236,6 +239,7 @@ class OffscreenRenderer:
             self.model, data, self.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL, self.scene
         )
         self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
 
     def render(self, out: np.ndarray | None = None) -> np.ndarray:
         """Rasterise the current scene; returns RGB ``(height, width, 3)`` uint8, top row first."""

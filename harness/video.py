@@ -110,9 +110,10 @@ class VideoSettings:
         point_indices: State indices of the tracked point's ``(x, y)`` in ``log.x``
             (``(0, 2)`` for the double integrator ``[p_x, v_x, p_y, v_y]``).
         target: Target point ``(x, y)`` in m (the regulation problem's origin).
-        trail_radius: Radius of the trail's capsules in m (0: no trail; ``None``: 0.4 % of
+        trail_radius: Half width of the trail in m (0: no trail; ``None``: 0.4 % of
             the computed view's height, i.e. about 2 px wide at any scale).
         shadows: Render shadows (about 4x slower on a software rasteriser).
+        reflections: Render floor reflections (about 2x slower on a software rasteriser).
         crf: x264 constant rate factor (0 lossless ... 51 worst; 23 is x264's default).
         preset: x264 speed preset (``"ultrafast"`` ... ``"veryslow"``).
         threaded_encoding: Encode in a worker thread through a bounded queue.
@@ -127,6 +128,7 @@ class VideoSettings:
     target: tuple[float, float] = (0.0, 0.0)
     trail_radius: float | None = None
     shadows: bool = False
+    reflections: bool = False
     crf: int = 23
     preset: str = "veryfast"
     threaded_encoding: bool = True
@@ -537,28 +539,41 @@ def _draw_target(image: np.ndarray, pixel: np.ndarray) -> None:
 def add_trail_geoms(
     scene: mujoco.MjvScene, points: np.ndarray, color: RGBA, radius: float = 0.015
 ) -> int:
-    """Append a polyline of capsules through ``points`` ``(N, 3)`` (m) to ``scene``.
+    """Append a polyline of flat boxes through ``points`` ``(N, 3)`` (m) to ``scene``.
 
-    The trail is part of the 3-D scene, so a rover drawn over it occludes it. Its colour
-    is a pale tint of ``color``. Stops silently when the scene is full.
+    The trail is part of the 3-D scene, so a rover drawn over it occludes it. Each segment
+    is a box ``2 radius`` wide and ``radius / 2`` thick lying along the segment (boxes are
+    12 triangles: far cheaper to rasterise in software than capsules). Its colour is a pale
+    tint of ``color``. Stops silently when the scene is full.
 
     Returns:
         The number of segments added.
     """
     tint = np.array([0.5 + 0.5 * c for c in color[:3]] + [1.0], dtype=np.float32)
-    eye = np.eye(3).ravel()
+    pts = np.asarray(points, dtype=float)
+    d = np.diff(pts, axis=0)
+    length = np.linalg.norm(d, axis=1)
+    up = np.array([0.0, 0.0, 1.0])
     added = 0
-    for a, b in zip(points[:-1], points[1:], strict=True):
+    for k in np.flatnonzero(np.isfinite(length) & (length > 1e-9)):
         if scene.ngeom >= scene.maxgeom:
             break
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or np.allclose(a, b):
-            continue
-        geom = scene.geoms[scene.ngeom]
+        ex = d[k] / length[k]
+        ey = np.cross(up, ex)
+        ny = np.linalg.norm(ey)
+        ey = ey / ny if ny > 1e-9 else np.array([0.0, 1.0, 0.0])
+        ez = np.cross(ex, ey)
+        mat = np.column_stack([ex, ey, ez]).ravel()
+        size = np.array([0.5 * length[k] + 0.5 * radius, radius, 0.25 * radius])
         mujoco.mjv_initGeom(
-            geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye, tint
+            scene.geoms[scene.ngeom],
+            mujoco.mjtGeom.mjGEOM_BOX,
+            size,
+            0.5 * (pts[k] + pts[k + 1]),
+            mat,
+            tint,
         )
-        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, a, b)
-        geom.category = mujoco.mjtCatBit.mjCAT_DECOR
+        scene.geoms[scene.ngeom].category = mujoco.mjtCatBit.mjCAT_DECOR
         scene.ngeom += 1
         added += 1
     return added
@@ -611,11 +626,16 @@ class _Composer:
         self._trail_times = np.linspace(self.t0, self.t_end, n_trail)
         max_geom = 1000 + len(self.tracks) * (n_trail + 1)
         self.renderer = OffscreenRenderer(
-            self.model, w, h, max_geom=max_geom, shadows=settings.shadows
+            self.model,
+            w,
+            h,
+            max_geom=max_geom,
+            shadows=settings.shadows,
+            reflections=settings.reflections,
         )
         self.panes = 1 if overlay else len(self.tracks)
         self._geom_root = self.model.body_rootid[self.model.geom_bodyid]
-        self._trail_world: list[np.ndarray] | None = None
+        self._trail_world: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     @property
     def frame_size(self) -> tuple[int, int]:
@@ -629,15 +649,25 @@ class _Composer:
     def _pose(self, rover: int, track: _Track, at: float) -> None:
         self.scene.set_pose(self.data, rover, track.pose(at))
 
-    def _trail_points(self) -> list[np.ndarray]:
-        """Tracked-point trails ``(n_trail, 3)`` (m) at the trail times, one per run."""
+    def _trail_points(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per run: trail vertex times ``(m,)`` s and positions ``(m, 3)`` m.
+
+        Vertices are the tracked point at the trail times, thinned so that consecutive ones
+        are at least ``3 trail_radius`` apart (each segment is one draw call, the dominant
+        cost of a software rasteriser; finer spacing is invisible at the trail's width).
+        """
         if self._trail_world is None:
             idx = list(self.settings.point_indices)
-            height = np.full(self._trail_times.size, TRAIL_HEIGHT)
-            self._trail_world = [
-                np.column_stack([np.array([tr.state(s)[idx] for s in self._trail_times]), height])
-                for tr in self.tracks
-            ]
+            spacing = 3.0 * self.trail_radius
+            self._trail_world = []
+            for tr in self.tracks:
+                xy = np.array([tr.state(s)[idx] for s in self._trail_times])
+                keep = [0]
+                for i in range(1, len(xy)):
+                    if np.linalg.norm(xy[i] - xy[keep[-1]]) >= spacing:
+                        keep.append(i)
+                pts = np.column_stack([xy[keep], np.full(len(keep), TRAIL_HEIGHT)])
+                self._trail_world.append((self._trail_times[keep], pts))
         return self._trail_world
 
     def _status(self, track: _Track, at: float) -> str | None:
@@ -696,10 +726,11 @@ class _Composer:
         if self.trail_radius > 0:
             idx = list(self.settings.point_indices)
             trails = self._trail_points()
-            n_shown = int(np.searchsorted(self._trail_times, at + 1e-9, side="right"))
             for k in tracks:
+                times, vertices = trails[k]
+                n_shown = int(np.searchsorted(times, at + 1e-9, side="right"))
                 head = np.append(self.tracks[k].state(at)[idx], TRAIL_HEIGHT)
-                pts = np.vstack([trails[k][:n_shown], head])
+                pts = np.vstack([vertices[:n_shown], head])
                 add_trail_geoms(self.renderer.scene, pts, self.colors[k], self.trail_radius)
         pane = self.renderer.render()
         self._decorate(pane, list(tracks), at)
