@@ -56,6 +56,9 @@ _EXTRA_COLORS: tuple[RGBA, ...] = (
 TRAIL_HEIGHT = 0.004
 """Height of the trail's centre line above the ground in m."""
 
+TRAIL_SHADE = 0.6
+"""Trail colour = this factor times the rover's colour (same hue, darker)."""
+
 MAX_TRAIL = 600
 """Most trail samples per run (uniform in simulated time)."""
 
@@ -543,13 +546,14 @@ def add_trail_geoms(
 
     The trail is part of the 3-D scene, so a rover drawn over it occludes it. Each segment
     is a box ``2 radius`` wide and ``radius / 2`` thick lying along the segment (boxes are
-    12 triangles: far cheaper to rasterise in software than capsules). Its colour is a pale
-    tint of ``color``. Stops silently when the scene is full.
+    12 triangles: far cheaper to rasterise in software than capsules). Its colour is a darker
+    shade (:data:`TRAIL_SHADE`) of ``color``, which reads on a light floor. Stops silently
+    when the scene is full.
 
     Returns:
         The number of segments added.
     """
-    tint = np.array([0.5 + 0.5 * c for c in color[:3]] + [1.0], dtype=np.float32)
+    tint = np.array([TRAIL_SHADE * c for c in color[:3]] + [1.0], dtype=np.float32)
     pts = np.asarray(points, dtype=float)
     d = np.diff(pts, axis=0)
     length = np.linalg.norm(d, axis=1)

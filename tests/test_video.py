@@ -21,6 +21,7 @@ from harness import render
 from harness.render import ProbeResult, RendererUnavailable
 from harness.video import (
     MODE_COLORS,
+    TRAIL_SHADE,
     VideoSettings,
     VideoWriter,
     framing_camera,
@@ -132,7 +133,8 @@ def blob_centroid(image, rgba):
     )[0, 0]
     dh = np.abs(hsv[..., 0] - target[0])
     dh = np.minimum(dh, 180 - dh)
-    mask = (dh < 6) & (hsv[..., 1] > 120) & (hsv[..., 2] > 60)
+    # the chassis is lit to V ~ 215; its trail is the same hue at 0.6x (V ~ 130)
+    mask = (dh < 6) & (hsv[..., 1] > 120) & (hsv[..., 2] > 175)
     # an opening removes the thin trail drawn in the same colour and keeps the chassis
     mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
     rows, cols = np.nonzero(mask)
@@ -270,7 +272,7 @@ def test_trail_follows_the_tracked_point(comparison):
         BoxScene([MODE_COLORS["unmodified"]]).model, pts, w / h, settings.margin, hud_band(1, h)
     )
     tint = cv2.cvtColor(
-        np.uint8([[[(127.5 + 127.5 * c) for c in MODE_COLORS["unmodified"][:3]]]]),
+        np.uint8([[[255 * TRAIL_SHADE * c for c in MODE_COLORS["unmodified"][:3]]]]),
         cv2.COLOR_RGB2HSV,
     )[0, 0].astype(float)
 
