@@ -38,7 +38,7 @@ EXIT_INTERRUPTED = 130
 
 PROG = "rhc-harness"
 
-EXTENSION_MODULES = ("harness.sweep", "harness.bench", "harness.video", "harness.snapshot")
+EXTENSION_MODULES = ("harness.sweep", "harness.bench", "harness.video_cli")
 """Modules that may add subcommands/options through ``register_cli(subparsers, parsers)``;
 one that does not exist, or whose source defines no ``register_cli``, is not imported."""
 
