@@ -56,7 +56,16 @@ from typing import Any
 
 import numpy as np
 
-SWEEP_KEYS = ("name", "scenario", "seeds", "modes", "samples", "random_seed", "save_logs")
+SWEEP_KEYS = (
+    "name",
+    "scenario",
+    "seeds",
+    "modes",
+    "samples",
+    "random_seed",
+    "save_logs",
+    "x0_box",
+)
 """Keys of the ``[sweep]`` table besides the ``grid`` and ``random`` sub-tables."""
 
 DISTRIBUTIONS = ("uniform", "loguniform", "normal", "choice", "integers")
@@ -68,6 +77,12 @@ STATUSES = ("ok", "failed", "error")
 
 _FORMAT = 1
 """Version of the on-disk record layout (``manifest.json`` and ``runs/*.json``)."""
+
+SWEEP_DIR = Path(__file__).resolve().parent / "scenarios" / "sweeps"
+"""The library of sweep files; ``load_sweep("NAME")`` finds ``SWEEP_DIR / "NAME.toml"``."""
+
+_X0_STREAM = 0x5EED_0F_0
+"""First entropy word of the initial-state draws, so they never share a stream with a run."""
 
 Progress = Callable[[Mapping[str, Any], int, int], None]
 """``progress(record, finished, total)`` after each run's record is on disk."""
@@ -115,6 +130,23 @@ class SweepSpec:
     points: tuple[Mapping[str, Any], ...] = ({},)
     save_logs: bool = False
     source: str = "<string>"
+    x0_box: tuple[float, ...] | None = None
+
+    def initial_state(self, seed: int) -> tuple[float, ...]:
+        """The initial state of every run with ``seed`` (state units, shape ``(nx,)``).
+
+        Without ``x0_box`` it is the base scenario's ``run.x0``. With it, each component is
+        ``run.x0[i] + U[-x0_box[i], x0_box[i]]`` from ``Generator(SeedSequence([_X0_STREAM,
+        seed]))``: the same for every mode and every parameter point (paired comparisons),
+        independent of the run's own ``Generator(seed)`` (disturbance realisations).
+        """
+        x0 = [float(v) for v in self.base["run"]["x0"]]
+        if self.x0_box is None:
+            return tuple(x0)
+        rng = np.random.default_rng([_X0_STREAM, int(seed)])
+        width = np.asarray(self.x0_box, dtype=float)
+        offset = rng.uniform(-1.0, 1.0, size=width.shape) * width
+        return tuple(float(v) for v in np.asarray(x0) + offset)
 
     def tasks(self) -> list[RunTask]:
         """Every run, in a stable order (point, seed, mode), with its resolved scenario."""
@@ -122,11 +154,16 @@ class SweepSpec:
         for point in self.points:
             scenario = apply_overrides(self.base, point)
             for seed in self.seeds:
+                if self.x0_box is not None:
+                    seeded = copy.deepcopy(scenario)
+                    seeded["run"]["x0"] = list(self.initial_state(seed))
+                else:
+                    seeded = scenario
                 for mode in self.modes:
                     out.append(
                         RunTask(
                             run_id=run_id(point, seed, mode),
-                            scenario=scenario,
+                            scenario=seeded,
                             params=dict(point),
                             seed=seed,
                             mode=mode,
@@ -137,8 +174,10 @@ class SweepSpec:
 
     @property
     def fingerprint(self) -> str:
-        """Hash of the base scenario: a sweep folder only resumes the same base."""
-        return _digest(self.base)
+        """Hash of the base scenario (and ``x0_box``): a sweep folder only resumes the same."""
+        if self.x0_box is None:
+            return _digest(self.base)
+        return _digest({"base": self.base, "x0_box": list(self.x0_box)})
 
 
 def _canonical(value: Any) -> Any:
@@ -288,6 +327,46 @@ def _draw(spec: Any, rng: np.random.Generator, where: str) -> Any:
     return float(math.exp(rng.uniform(math.log(a), math.log(b))))
 
 
+def _grid_axis(key: str, values: list[Any], source: str) -> list[dict[str, Any]]:
+    """One grid axis: ``"a" = [v, ...]``, or linked paths ``"a, b" = [[va, vb], ...]``.
+
+    Linked paths vary together (one axis, not a product): e.g. a disturbance amplitude and
+    the certificate's bound ``b`` that must follow it.
+    """
+    paths = [p.strip() for p in key.split(",")]
+    if len(paths) == 1:
+        return [{paths[0]: v} for v in values]
+    if any(not p for p in paths) or len(set(paths)) != len(paths):
+        raise SweepError(f"{source}: sweep.grid.{key!r}: expected distinct comma-separated paths")
+    out = []
+    for v in values:
+        if not isinstance(v, list) or len(v) != len(paths):
+            raise SweepError(
+                f"{source}: sweep.grid.{key!r}: found entry {v!r}; expected a list of "
+                f"{len(paths)} values, one per linked path"
+            )
+        out.append(dict(zip(paths, v, strict=True)))
+    return out
+
+
+def _x0_box(value: Any, nx: int, source: str) -> tuple[float, ...] | None:
+    """Validate ``sweep.x0_box``: ``nx`` half-widths >= 0 (state units), or absent."""
+    if value is None:
+        return None
+    ok = (
+        isinstance(value, list)
+        and len(value) == nx
+        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        and all(math.isfinite(v) and v >= 0 for v in value)
+    )
+    if not ok:
+        raise SweepError(
+            f"{source}: sweep.x0_box: found {value!r}; expected {nx} finite half-widths >= 0 "
+            "(one per state component)"
+        )
+    return tuple(float(v) for v in value)
+
+
 def parse_sweep(
     data: Mapping[str, Any], source: str = "<string>", base_dir: Path | None = None
 ) -> SweepSpec:
@@ -342,6 +421,8 @@ def parse_sweep(
             raise SweepError(
                 f"{source}: sweep.grid.{path!r}: found {values!r}; expected a non-empty list"
             )
+    axes = [_grid_axis(path, values, source) for path, values in grid.items()]
+    x0_box = _x0_box(table.get("x0_box"), len(base.run.x0), source)
     samples = table.get("samples", 1 if random_table else 0)
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
         raise SweepError(f"{source}: sweep.samples: found {samples!r}; expected an int >= 0")
@@ -355,7 +436,7 @@ def parse_sweep(
         raise SweepError(f"{source}: sweep.save_logs: found {save_logs!r}; expected true/false")
     rng = np.random.default_rng(random_seed)
     grid_points = [
-        dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())
+        {k: v for entry in combo for k, v in entry.items()} for combo in itertools.product(*axes)
     ]
     points: list[dict[str, Any]] = []
     for gp in grid_points:
@@ -386,16 +467,43 @@ def parse_sweep(
         points=tuple(points),
         save_logs=save_logs,
         source=source,
+        x0_box=x0_box,
     )
 
 
+def list_sweeps() -> list[str]:
+    """Names of the sweep files in the library (:data:`SWEEP_DIR`), sorted."""
+    return sorted(p.stem for p in SWEEP_DIR.glob("*.toml"))
+
+
+def sweep_path(path_or_name: str | Path) -> Path:
+    """A sweep file's path from a path, or from a bare library name (``sweep_..._v1``)."""
+    candidate = Path(path_or_name)
+    if candidate.suffix == ".toml" or candidate.exists() or len(candidate.parts) > 1:
+        return candidate
+    return SWEEP_DIR / f"{path_or_name}.toml"
+
+
 def load_sweep(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep file."""
-    path = Path(path)
+    """Read and validate a sweep file, given by path or by bare library name.
+
+    Raises:
+        SweepError: no such file (the message lists the library's sweeps), malformed TOML or
+            an invalid sweep.
+    """
+    path = sweep_path(path)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise SweepError(f"{path}: no such sweep file") from None
+        import difflib
+
+        known = list_sweeps()
+        close = difflib.get_close_matches(path.stem, known, n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise SweepError(
+            f"{path}: no such sweep file{hint}; library sweeps ({SWEEP_DIR}): "
+            f"{', '.join(known) or 'none'}"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise SweepError(f"{path}: malformed TOML: {err}") from None
     return parse_sweep(data, source=str(path), base_dir=path.parent)
@@ -471,6 +579,7 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
         "params": dict(task.params),
         "seed": task.seed,
         "mode": task.mode,
+        "x0": [float(v) for v in task.scenario["run"]["x0"]],
         "status": "error",
         "cause": "",
         "metrics": {},
@@ -563,7 +672,9 @@ def write_summary(out_dir: str | Path, spec: SweepSpec | None = None) -> Path:
     metrics = sorted({k for rec in rows for k in rec.get("metrics", {})})
     buf = io.StringIO()
     writer = csv.writer(buf)
-    writer.writerow(["run_id", "mode", "seed", *params, "status", *metrics, "wall_time", "cause"])
+    writer.writerow(
+        ["run_id", "mode", "seed", "x0", *params, "status", *metrics, "wall_time", "cause"]
+    )
     for rec in rows:
         p, m = rec.get("params", {}), rec.get("metrics", {})
         writer.writerow(
@@ -571,6 +682,7 @@ def write_summary(out_dir: str | Path, spec: SweepSpec | None = None) -> Path:
                 rec["run_id"],
                 rec.get("mode", ""),
                 rec.get("seed", ""),
+                json.dumps(rec["x0"]) if "x0" in rec else "",
                 *[json.dumps(p[k]) if isinstance(p.get(k), list) else p.get(k, "") for k in params],
                 rec.get("status", ""),
                 *["" if m.get(k) is None else repr(float(m[k])) for k in metrics],
@@ -799,7 +911,11 @@ def add_sweep_command(subparsers: Any) -> argparse.ArgumentParser:
         help="run a Monte Carlo sweep (seeds x parameters x modes) from a sweep file",
         description="Run a sweep file's runs on local processes or a dask cluster; resumable.",
     )
-    parser.add_argument("spec", help="sweep file (a scenario with a [sweep] table)")
+    parser.add_argument(
+        "spec",
+        help="sweep file (a scenario with a [sweep] table), or the bare name of a library sweep "
+        "in harness/scenarios/sweeps/",
+    )
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="local workers")
     parser.add_argument(
         "--scheduler", default=None, help="dask scheduler address, e.g. tcp://10.0.0.5:8786"

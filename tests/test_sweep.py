@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import tomllib
@@ -259,3 +260,79 @@ def test_plots_are_written(tmp_path: Path):
     assert set(paths) == {"final_error_by_mode", "correction_ratio_vs_bh", "ultimate_bound_vs_r"}
     for path in paths.values():
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_library_sweeps_resolve_by_bare_name_and_unknown_names_list_them():
+    names = sw.list_sweeps()
+    assert "sweep_thesis_ch4_period_v1" in names and "sweep_thesis_ch4_mc_v1" in names
+    by_name = sw.load_sweep("sweep_thesis_ch4_period_v1")
+    by_path = sw.load_sweep(sw.SWEEP_DIR / "sweep_thesis_ch4_period_v1.toml")
+    assert by_name.fingerprint == by_path.fingerprint
+    assert [t.run_id for t in by_name.tasks()] == [t.run_id for t in by_path.tasks()]
+    with pytest.raises(sw.SweepError, match="did you mean 'sweep_thesis_ch4_period_v1'") as err:
+        sw.load_sweep("sweep_thesis_ch4_perod_v1")
+    for name in names:  # the message lists every library sweep
+        assert name in str(err.value)
+
+
+X0_BOX_SWEEP = """
+[sweep]
+seeds = 3
+x0_box = [0.5, 0.0, 1.0, 2.0]
+[sweep.grid]
+"disturbance.0.amp" = [0.2, 0.6]
+"""
+
+
+def test_x0_box_draws_one_initial_state_per_seed_uniformly_in_the_box():
+    spec = _spec(X0_BOX_SWEEP)
+    x0 = np.array([1.0, 0.0, -1.0, 0.5])
+    by_seed: dict[int, set] = {}
+    for task in spec.tasks():  # every mode and every grid point of a seed: the same x0
+        by_seed.setdefault(task.seed, set()).add(tuple(task.scenario["run"]["x0"]))
+    assert all(len(v) == 1 for v in by_seed.values())
+    assert len({next(iter(v)) for v in by_seed.values()}) == 3  # seeds differ
+    assert spec.fingerprint != _spec().fingerprint  # a folder resumes only the same box
+    # Independent truth: U[-w, w] has mean 0, variance w^2 / 3, support [-w, w]. Over 4000
+    # seeds the sample mean is within 5 standard errors (w / sqrt(3 * 4000)) of x0 and the
+    # sample std within 5 % of w / sqrt(3) (its standard error is about 0.8 % here).
+    draws = np.array([spec.initial_state(s) for s in range(4000)]) - x0
+    w = np.array([0.5, 0.0, 1.0, 2.0])
+    assert np.all(np.abs(draws) <= w)
+    assert np.all(np.abs(draws.mean(axis=0)) <= 5 * w / math.sqrt(3 * 4000))
+    np.testing.assert_allclose(draws.std(axis=0)[w > 0], (w / math.sqrt(3))[w > 0], rtol=0.05)
+    np.testing.assert_array_equal(draws[:, 1], 0.0)  # zero half-width: the base value exactly
+    # The run starts where the record says.
+    from harness.experiment import run_scenario
+    from harness.scenario import parse_scenario
+
+    task = spec.tasks()[3]
+    record = sw.execute_run(task)
+    log = run_scenario(parse_scenario(task.scenario), task.mode, task.seed)
+    np.testing.assert_array_equal(log.x[0], record["x0"])
+    np.testing.assert_array_equal(record["x0"], spec.initial_state(task.seed))
+    with pytest.raises(sw.SweepError, match=r"sweep.x0_box: found \[1.0, 2.0\]; expected 4"):
+        _spec("[sweep]\nx0_box = [1.0, 2.0]\n")
+    with pytest.raises(sw.SweepError, match="half-widths >= 0"):
+        _spec("[sweep]\nx0_box = [1.0, -2.0, 0.0, 0.0]\n")
+
+
+def test_linked_grid_axes_vary_together():
+    extra = """
+[sweep]
+seeds = 1
+[sweep.grid]
+"disturbance.0.amp, run.duration" = [[0.2, 1.0], [0.6, 1.5]]
+"controller.period" = [0.25, 0.5]
+"""
+    spec = _spec(extra)
+    pairs = sorted((p["disturbance.0.amp"], p["run.duration"]) for p in spec.points)
+    assert len(spec.points) == 4  # 2 linked pairs x 2 periods, not 2 x 2 x 2
+    assert pairs == [(0.2, 1.0), (0.2, 1.0), (0.6, 1.5), (0.6, 1.5)]
+    for task in spec.tasks():
+        assert (
+            task.scenario["run"]["duration"]
+            == {0.2: 1.0, 0.6: 1.5}[task.scenario["disturbance"][0]["amp"]]
+        )
+    with pytest.raises(sw.SweepError, match="expected a list of 2 values"):
+        _spec('[sweep]\n[sweep.grid]\n"disturbance.0.amp, run.duration" = [[0.2]]\n')

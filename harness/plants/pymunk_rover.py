@@ -170,6 +170,59 @@ class Params:
         base.update(overrides)
         return cls(**base)
 
+    @classmethod
+    def like_mujoco_rover(
+        cls,
+        actuator_lag: float = 0.05,
+        bearing_damping: float = 0.001,
+        bearing_frictionloss: float = 0.005,
+        **overrides: float,
+    ) -> Params:
+        """The pymunk rover whose only unmodelled effects are those of the MuJoCo rover scenarios.
+
+        The MuJoCo rover of ``rover_ch4_delay_v1`` has exact nominal ``M_eff = 4.817 kg``,
+        ``J_eff = 0.0804 kg m^2`` and its ``g`` comes from a motor lag and the wheel bearings
+        only. The bearing losses are converted to the ground: viscous
+        ``bearing_damping`` (N m s/rad) acts at the contact as ``bearing_damping / r_w^2``
+        (N s/m); Coulomb ``bearing_frictionloss`` (N m) as the force ``frictionloss / r_w``,
+        i.e. a rolling-resistance coefficient ``frictionloss / (r_w N_wheel)``. No chassis
+        damping, no CoM offset, no mass mismatch, wheel friction 1 (MuJoCo's), torque limit
+        0.6 N m. Fields in ``overrides`` replace these values.
+
+        Args:
+            actuator_lag: Motor lag time constant in s.
+            bearing_damping: MuJoCo joint damping of each wheel in N m s/rad.
+            bearing_frictionloss: MuJoCo joint friction loss of each wheel in N m.
+        """
+        for name, value in (
+            ("actuator_lag", actuator_lag),
+            ("bearing_damping", bearing_damping),
+            ("bearing_frictionloss", bearing_frictionloss),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+                raise ValueError(f"like_mujoco_rover: {name} must be a number >= 0, got {value!r}")
+        proto = cls()
+        r_w = float(overrides.get("wheel_radius", proto.wheel_radius))
+        mass = float(overrides.get("mass", 4.817))
+        load = float(overrides.get("wheel_load_fraction", proto.wheel_load_fraction))
+        n_wheel = mass * float(overrides.get("gravity", proto.gravity)) * load / 2.0
+        base = {
+            "mass": mass,
+            "inertia": 0.0804,
+            "com_offset": 0.0,
+            "nominal_mass_scale": 1.0,
+            "nominal_inertia_scale": 1.0,
+            "wheel_friction": 1.0,
+            "linear_damping": 0.0,
+            "angular_damping": 0.0,
+            "wheel_damping": bearing_damping / r_w**2,
+            "rolling_resistance": bearing_frictionloss / (r_w * n_wheel),
+            "actuator_lag": actuator_lag,
+            "torque_limit": 0.6,
+        }
+        base.update(overrides)
+        return cls(**base)
+
     @property
     def nominal_mass(self) -> float:
         """``M`` in kg the flat map uses."""
