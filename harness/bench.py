@@ -1175,6 +1175,44 @@ def format_results(res: Results) -> str:
     return "\n".join(lines)
 
 
+def _cell(row: dict[str, Any]) -> str:
+    if row.get("median_s") is not None:
+        return (
+            f"{_fmt_time(row['median_s'])} (p10 {_fmt_time(row['p10_s'])}, "
+            f"p90 {_fmt_time(row['p90_s'])}, n {row['n']})"
+        )
+    keys = ("rtf", "fps", "runs_per_s", "steps_per_s", "value_s", "error")
+    parts = [f"{k} {_fmt(row[k])}" for k in keys if k in row and row[k] is not None]
+    return ", ".join(parts) or "-"
+
+
+def markdown_table(data: dict[str, Any]) -> str:
+    """Markdown of a saved result (:meth:`Results.to_json`): machine line, rows, targets."""
+    m = data.get("machine", {})
+    versions = ", ".join(f"{k} {v}" for k, v in m.get("versions", {}).items())
+    quick = " (quick)" if data.get("config", {}).get("n_states", 200) < 200 else ""
+    lines = [
+        f"### {m.get('date', '')}{quick}",
+        "",
+        f"{m.get('cpu')}, {m.get('cores')} cores, load {_fmt(m.get('load_1min'))}; "
+        f"{m.get('platform')}; Python {m.get('python')}; {versions}",
+        "",
+        "| section | measurement | result |",
+        "|---|---|---|",
+    ]
+    for section, rows in data.get("rows", {}).items():
+        for row in rows:
+            lines.append(f"| {section} | {row['name']} | {_cell(row)} |")
+    lines += ["", "| target | value | criterion | |", "|---|---|---|---|"]
+    for t in data.get("targets", []):
+        value = "-" if t["value"] is None else f"{_fmt(float(t['value']))} {t['unit']}"
+        lines.append(
+            f"| {t['name']} | {value} | {t['kind']} {_fmt(float(t['limit']))} {t['unit']} "
+            f"| {'PASS' if t['pass'] else 'MISS'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _config_from_args(args: argparse.Namespace) -> BenchConfig:
     sections = tuple(args.only) if args.only else SECTIONS
     if args.skip:
@@ -1188,6 +1226,9 @@ def _config_from_args(args: argparse.Namespace) -> BenchConfig:
 def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="fewer samples, about a minute")
     parser.add_argument("--json", default=None, metavar="PATH", help="save the results as JSON")
+    parser.add_argument(
+        "--markdown", default=None, metavar="PATH", help="save the results as a Markdown table"
+    )
     parser.add_argument(
         "--only", nargs="+", choices=SECTIONS, default=None, help="run only these sections"
     )
@@ -1226,6 +1267,11 @@ def bench_main(args: argparse.Namespace) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(res.to_json(), indent=2) + "\n", encoding="utf-8")
         print(f"\nresults written to {path}")
+    if args.markdown:
+        path = Path(args.markdown)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(markdown_table(res.to_json()), encoding="utf-8")
+        print(f"table written to {path}")
     return 0
 
 
@@ -1249,6 +1295,7 @@ __all__ = [
     "initial_states",
     "knot_cost_matrix",
     "machine_info",
+    "markdown_table",
     "python_control_flat",
     "python_control_ocp",
     "run_bench",

@@ -263,3 +263,16 @@ def test_closed_loop_states_follow_the_plans() -> None:
     assert len(states) == 4
     for a, b in zip(states[:-1], states[1:], strict=True):
         np.testing.assert_allclose(b, solver.solve(a).x_at(0.1), rtol=0, atol=1e-12)
+
+
+def test_markdown_table_lists_rows_and_targets() -> None:
+    res = Results(machine={"date": "d", "cpu": "c", "cores": 2, "versions": {"numpy": "1"}})
+    res.add("solvers", "qp", bench.Stats(3, 2e-5, 1e-5, 3e-5, 1e-5, 3e-5))
+    res.add("closed_loop", "loop", None, rtf=12.5)
+    res.target("speed", 80.0, 50.0, ">=", "x")
+    res.target("rtf", 12.5, 100.0, ">=", "x")
+    text = bench.markdown_table(res.to_json())
+    assert "| solvers | qp | 20.0 us (p10 10.0 us, p90 30.0 us, n 3) |" in text
+    assert "| closed_loop | loop | rtf 12.5 |" in text
+    assert "| speed | 80 x | >= 50 x | PASS |" in text
+    assert "| rtf | 12.5 x | >= 100 x | MISS |" in text
