@@ -895,53 +895,49 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
                     lambda su=setup: run_mode(su, "ideal", 0)
                 )
             if with_video:
-                _video_after(cfg, res, scenario)
+                _video_after(cfg, res, scenario, kind)
 
 
-def _video_after(cfg: BenchConfig, res: Results, scenario: Any) -> None:
+def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> None:
+    """The closed loop followed by its video (replayed in the MuJoCo scene from the logged
+    ``qpos``), and the render / whole-call frame rates of that video. The pymunk rover logs a
+    planar pose, not a MuJoCo ``qpos``, so only the MuJoCo rover is filmed here."""
     from harness.experiment import build_setup, run_mode
     from harness.video import VideoSettings, render_single_video, rover_scene_builder
 
-    short = scenario.with_overrides(duration=cfg.video_duration)
-    vsetup = build_setup(short)
-    vlog = run_mode(vsetup, "corrected", 0)
+    vlog = run_mode(
+        build_setup(scenario.with_overrides(duration=cfg.video_duration)), "corrected", 0
+    )
+    label = f"{kind} closed loop + video (corrected, 640x480, 30 fps)"
     with tempfile.TemporaryDirectory() as tmp:
         try:
             out = render_single_video(
                 vlog, rover_scene_builder(), Path(tmp) / "bench.mp4", "corrected", VideoSettings()
             )
-        except Exception as exc:
-            res.add(
-                "closed_loop",
-                "mujoco_rover closed loop + video",
-                None,
-                error=f"{type(exc).__name__}: {exc}",
-            )
+        except Exception as exc:  # no GL backend: reported, the rest goes on
+            res.add("closed_loop", label, None, error=f"{type(exc).__name__}: {exc}")
             return
     sim = float(vlog.t[-1] - vlog.t[0])
     res.add(
         "closed_loop",
-        "mujoco_rover closed loop + video (640x480, 30 fps)",
+        label,
         None,
         rtf=sim / (vlog.wall_time + out.total_s),
         simulated_s=sim,
         loop_s=vlog.wall_time,
         video_s=out.total_s,
     )
-    res.add(
-        "video",
-        "render (pose + mj_forward + draw) 640x480",
-        None,
-        fps=out.n_frames / out.render_s,
-        frames=out.n_frames,
-    )
-    res.add(
-        "video",
-        "render + encode, whole video call",
-        None,
-        fps=out.n_frames / out.total_s,
-        frames=out.n_frames,
-    )
+    for what, seconds in (
+        ("render (pose, mj_forward, draw)", out.render_s),
+        ("render + encode", out.total_s),
+    ):
+        res.add(
+            "video",
+            f"{what} 640x480, {kind} replay",
+            None,
+            fps=out.n_frames / seconds,
+            frames=out.n_frames,
+        )
 
 
 def bench_encode(cfg: BenchConfig, res: Results, n_frames: int = 60) -> None:
@@ -981,51 +977,56 @@ def _sweep_spec(cfg: BenchConfig) -> Any:
     return parse_sweep(data, source="bench sweep")
 
 
-def bench_sweep(cfg: BenchConfig, res: Results) -> None:
-    """Runs per second: in-process, 1 and 2 local workers, Dask (2 workers)."""
+def _record_sweep(res: Results, cfg: BenchConfig, label: str, spec: Any, **kwargs: Any) -> None:
     from harness.sweep import run_sweep
 
-    spec = _sweep_spec(cfg)
-    plans: list[tuple[str, dict[str, Any]]] = [
-        ("in process (workers = 0)", {"workers": 0}),
-        ("local, 1 worker", {"workers": 1}),
-        ("local, 2 workers", {"workers": 2}),
-    ]
-    client = cluster = None
-    if cfg.dask:
-        try:
-            from distributed import Client, LocalCluster
+    with tempfile.TemporaryDirectory() as tmp:
+        out = run_sweep(spec, Path(tmp) / "sweep", **kwargs)
+    res.add(
+        "sweep",
+        label,
+        None,
+        runs_per_s=out.throughput,
+        runs=out.finished,
+        failed=out.failed,
+        wall_s=out.wall_time,
+        simulated_s_per_run=cfg.sweep_duration,
+    )
 
-            cluster = LocalCluster(
-                n_workers=2,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",
-                silence_logs=logging.ERROR,
-            )
-            client = Client(cluster)
-            plans.append(("dask LocalCluster, 2 workers", {"scheduler": client}))
-        except Exception as exc:
-            res.add("sweep", "dask LocalCluster", None, error=f"{type(exc).__name__}: {exc}")
+
+def bench_sweep(cfg: BenchConfig, res: Results) -> None:
+    """Runs per second: in process, 1 and 2 local workers, a local Dask cluster of 1 and 2.
+
+    Worker start-up (spawned interpreters importing CasADi, MuJoCo, ...) is part of the figure,
+    as it is part of every sweep.
+    """
+    spec = _sweep_spec(cfg)
+    _record_sweep(res, cfg, "in process (workers = 0)", spec, workers=0)
+    for n in (1, 2):
+        _record_sweep(res, cfg, f"local, {n} worker{'s' if n > 1 else ''}", spec, workers=n)
+    if not cfg.dask:
+        return
     try:
-        for label, kwargs in plans:
-            with tempfile.TemporaryDirectory() as tmp:
-                out = run_sweep(spec, Path(tmp) / "sweep", **kwargs)
-            res.add(
-                "sweep",
-                label,
-                None,
-                runs_per_s=out.throughput,
-                runs=out.finished,
-                failed=out.failed,
-                wall_s=out.wall_time,
-                simulated_s_per_run=cfg.sweep_duration,
-            )
-    finally:
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        from distributed import Client, LocalCluster
+    except ImportError as exc:
+        res.add("sweep", "dask LocalCluster", None, error=f"{type(exc).__name__}: {exc}")
+        return
+    for n in (1, 2):
+        label = f"dask LocalCluster, {n} worker{'s' if n > 1 else ''}"
+        try:
+            with (
+                LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=":0",
+                    silence_logs=logging.ERROR,
+                ) as cluster,
+                Client(cluster) as client,
+            ):
+                _record_sweep(res, cfg, label, spec, scheduler=client)
+        except Exception as exc:  # a cluster that does not start is a result, not a crash
+            res.add("sweep", label, None, error=f"{type(exc).__name__}: {exc}")
 
 
 # ------------------------------------------------------------------------------ targets
