@@ -9,10 +9,18 @@
   the certificate); without certificates, the bound's distribution per mode.
 
 Only runs with ``status = "ok"`` enter the plots.
+
+Campaign tables (:func:`win_table`, :func:`ball_table`, :func:`campaign_report`) answer, per
+grid cell, how often ``corrected`` beats ``unmodified`` on a metric (paired by parameter point
+and seed: both runs see the same disturbance and the same initial state) and how often the
+state ends inside the certificate's ball ``B_r``. ``python -m harness.sweep_plots OUT`` prints
+them as Markdown; ``--figures DIR --prefix P`` also writes the campaign figures there.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -22,6 +30,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 
@@ -39,8 +48,6 @@ def _modes(records: Sequence[Mapping[str, Any]]) -> list[str]:
 
 
 def _point_key(rec: Mapping[str, Any]) -> str:
-    import json
-
     return json.dumps(rec.get("params", {}), sort_keys=True) + f"|{rec.get('seed')}"
 
 
@@ -156,3 +163,265 @@ def write_sweep_plots(out_dir: str | Path, dpi: int = 120) -> dict[str, Path]:
         plt.close(fig)
         paths[name] = path
     return paths
+
+
+# --------------------------------------------------------------------------------------------
+# campaign tables
+# --------------------------------------------------------------------------------------------
+
+
+def grid_axes(records: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The parameter paths that take more than one value over ``records`` (sorted)."""
+    values: dict[str, set[str]] = {}
+    for rec in records:
+        for k, v in rec.get("params", {}).items():
+            values.setdefault(k, set()).add(json.dumps(v))
+    return sorted(k for k, vs in values.items() if len(vs) > 1)
+
+
+def _cell(rec: Mapping[str, Any], axes: Sequence[str]) -> tuple[Any, ...]:
+    return tuple(rec.get("params", {}).get(a) for a in axes)
+
+
+def paired_runs(
+    records: Sequence[Mapping[str, Any]], a: str = "corrected", b: str = "unmodified"
+) -> list[tuple[Mapping[str, Any], Mapping[str, Any]]]:
+    """``(record of mode a, record of mode b)`` for every (parameter point, seed) run in both."""
+    by_mode: dict[str, dict[str, Mapping[str, Any]]] = {a: {}, b: {}}
+    for rec in _ok(records):
+        if rec["mode"] in by_mode:
+            by_mode[rec["mode"]][_point_key(rec)] = rec
+    return [(ra, by_mode[b][k]) for k, ra in by_mode[a].items() if k in by_mode[b]]
+
+
+def win_table(
+    records: Sequence[Mapping[str, Any]],
+    metric: str = "final_error",
+    axes: Sequence[str] | None = None,
+    a: str = "corrected",
+    b: str = "unmodified",
+    reference: str = "ideal",
+) -> list[dict[str, Any]]:
+    """Per grid cell: how often mode ``a`` beats mode ``b`` on ``metric`` (strictly smaller).
+
+    Returns one row per cell (sorted), with the cell's parameter values under their paths and
+    ``n`` (pairs), ``wins``, ``fraction`` (wins / n), ``median_ratio`` (of metric a / metric b),
+    ``bh_median`` (median measured ``b h`` of the ``b`` runs) and ``a_median``, ``b_median``.
+    With ``reference`` runs (default ``ideal``) present, also ``recovered_median``: the median
+    of ``(metric b - metric a) / (metric b - metric reference)``, the share of the delay's
+    penalty that ``a`` removes (1: all of it, 0: none, < 0: ``a`` is worse than ``b``).
+    Runs that are not ``ok`` in either mode are left out of the pairs.
+    """
+    axes = grid_axes(records) if axes is None else list(axes)
+    refs = {_point_key(r): _metric(r, metric) for r in _ok(records) if r["mode"] == reference}
+    cells: dict[tuple[Any, ...], list[tuple[float, float, float, float]]] = {}
+    for ra, rb in paired_runs(records, a, b):
+        va, vb = _metric(ra, metric), _metric(rb, metric)
+        if math.isfinite(va) and math.isfinite(vb):
+            vr = refs.get(_point_key(rb), math.nan)
+            cells.setdefault(_cell(rb, axes), []).append((va, vb, _metric(rb, "bh"), vr))
+    rows = []
+    for key in sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k)):
+        arr = np.array(cells[key])
+        ratio = arr[:, 0] / np.where(arr[:, 1] > 0, arr[:, 1], np.nan)
+        wins = int(np.sum(arr[:, 0] < arr[:, 1]))
+        row = {
+            **dict(zip(axes, key, strict=True)),
+            "n": len(arr),
+            "wins": wins,
+            "fraction": wins / len(arr),
+            "median_ratio": float(np.nanmedian(ratio)),
+            "bh_median": float(np.nanmedian(arr[:, 2])),
+            "a_median": float(np.median(arr[:, 0])),
+            "b_median": float(np.median(arr[:, 1])),
+        }
+        if refs:
+            gap = arr[:, 1] - arr[:, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                share = np.where(gap != 0, (arr[:, 1] - arr[:, 0]) / gap, np.nan)
+            row["recovered_median"] = (
+                float(np.nanmedian(share)) if np.isfinite(share).any() else math.nan
+            )
+        rows.append(row)
+    return rows
+
+
+def ball_table(
+    records: Sequence[Mapping[str, Any]], axes: Sequence[str] | None = None
+) -> list[dict[str, Any]]:
+    """Per grid cell and mode: how often the state ends inside ``B_r`` and the ultimate bound.
+
+    Columns: the cell's parameters, ``mode``, ``n``, ``r`` (the certificate's radius, the same
+    for every run of a cell), ``inside`` (runs with ``|x(t_end)| <= r``), ``fraction``,
+    ``bound_max`` and ``bound_p95`` (of the empirical ultimate bound ``max |x|`` over the last
+    quarter of each run), ``ratio_max = bound_max / r``. Runs without a certificate are skipped.
+    """
+    axes = grid_axes(records) if axes is None else list(axes)
+    cells: dict[tuple[Any, ...], list[tuple[float, float, float]]] = {}
+    for rec in _ok(records):
+        r = _metric(rec, "r_certificate")
+        if not math.isfinite(r):
+            continue
+        key = (*_cell(rec, axes), rec["mode"])
+        cells.setdefault(key, []).append(
+            (r, _metric(rec, "final_error"), _metric(rec, "ultimate_bound"))
+        )
+    rows = []
+    for key in sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k)):
+        arr = np.array(cells[key])
+        inside = int(np.sum(arr[:, 1] <= arr[:, 0]))
+        bound_max = float(np.max(arr[:, 2]))
+        rows.append(
+            {
+                **dict(zip(axes, key[:-1], strict=True)),
+                "mode": key[-1],
+                "n": len(arr),
+                "r": float(np.max(arr[:, 0])),
+                "inside": inside,
+                "fraction": inside / len(arr),
+                "bound_max": bound_max,
+                "bound_p95": float(np.percentile(arr[:, 2], 95)),
+                "ratio_max": bound_max / float(np.max(arr[:, 0])),
+            }
+        )
+    return rows
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], digits: int = 3) -> str:
+    """Rows (same keys) as a GitHub Markdown table; floats to ``digits`` significant digits."""
+    if not rows:
+        return "(no rows)\n"
+    cols = list(rows[0])
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, float) and not float(v).is_integer():
+            return f"{v:.{digits}g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(row[c]) for c in cols) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# campaign figures
+# --------------------------------------------------------------------------------------------
+
+
+def win_fraction_figure(
+    records: Sequence[Mapping[str, Any]], bins: int = 8, a: str = "corrected", b: str = "unmodified"
+) -> Figure:
+    """Fraction of pairs where ``a`` beats ``b`` (final error, cost) against measured ``b h``.
+
+    Pairs are binned by ``b h`` in quantile bins (equal counts); each point is a bin's win
+    fraction with its binomial standard error, plotted at the bin's median ``b h``.
+    """
+    pairs = paired_runs(records, a, b)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
+    bh = np.array([_metric(rb, "bh") for _, rb in pairs])
+    keep = np.isfinite(bh)
+    if keep.sum() >= bins:
+        edges = np.quantile(bh[keep], np.linspace(0.0, 1.0, bins + 1))
+        idx = np.clip(np.searchsorted(edges, bh, side="right") - 1, 0, bins - 1)
+        for metric, style in (("final_error", "o-"), ("integrated_cost", "s--")):
+            win = np.array([_metric(ra, metric) < _metric(rb, metric) for ra, rb in pairs])
+            xs, ys, es = [], [], []
+            for k in range(bins):
+                sel = keep & (idx == k)
+                if sel.any():
+                    frac = float(win[sel].mean())
+                    xs.append(float(np.median(bh[sel])))
+                    ys.append(frac)
+                    es.append(math.sqrt(max(frac * (1 - frac), 1e-12) / sel.sum()))
+            ax.errorbar(xs, ys, yerr=es, fmt=style, ms=4, capsize=2, label=metric)
+        ax.legend()
+    ax.axhline(0.5, color="k", lw=0.8, ls=":")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("b h  (measured max |g| x period h)")
+    ax.set_ylabel(f"fraction of runs where {a} < {b}")
+    ax.set_title(f"{a} vs {b}: win fraction against b h ({len(pairs)} pairs)")
+    return fig
+
+
+def ratio_by_cell_figure(
+    records: Sequence[Mapping[str, Any]],
+    metric: str = "final_error",
+    a: str = "corrected",
+    b: str = "unmodified",
+) -> Figure:
+    """Box plots of ``metric(a) / metric(b)`` per grid cell, labelled by the cell's parameters."""
+    axes = grid_axes(records)
+    cells: dict[tuple[Any, ...], list[float]] = {}
+    for ra, rb in paired_runs(records, a, b):
+        va, vb = _metric(ra, metric), _metric(rb, metric)
+        if math.isfinite(va) and math.isfinite(vb) and vb > 0:
+            cells.setdefault(_cell(rb, axes), []).append(va / vb)
+    keys = sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k))
+    fig, ax = plt.subplots(figsize=(7.2, 4.2), layout="constrained")
+    if keys:
+        short = [ax_name.split(".")[-1] for ax_name in axes]
+        labels = ["\n".join(f"{n}={v}" for n, v in zip(short, k, strict=True)) for k in keys]
+        ax.boxplot([cells[k] for k in keys], tick_labels=labels, showfliers=True)
+        ax.tick_params(axis="x", labelsize=7)
+        if all(v > 0 for k in keys for v in cells[k]):
+            ax.set_yscale("log")
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_ylabel(f"{metric}: {a} / {b}")
+    ax.set_title(f"{metric} ratio {a}/{b} per cell (below 1: {a} better)")
+    return fig
+
+
+def campaign_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
+    """The campaign figures by name (win fraction vs b h, ratios per cell, ultimate bound)."""
+    figs = {
+        "win_fraction_vs_bh": win_fraction_figure(records),
+        "final_error_ratio_by_cell": ratio_by_cell_figure(records, "final_error"),
+        "cost_ratio_by_cell": ratio_by_cell_figure(records, "integrated_cost"),
+    }
+    if any(math.isfinite(_metric(r, "r_certificate")) for r in _ok(records)):
+        figs["ultimate_bound_vs_r"] = ultimate_bound_figure(records)
+    return figs
+
+
+def campaign_report(records: Sequence[Mapping[str, Any]]) -> str:
+    """Markdown: status counts, the win tables (final error, cost) and the ``B_r`` table."""
+    status: dict[str, int] = {}
+    for rec in records:
+        status[str(rec.get("status"))] = status.get(str(rec.get("status")), 0) + 1
+    parts = [f"runs: {len(records)}; status: {json.dumps(status, sort_keys=True)}\n"]
+    for metric in ("final_error", "ultimate_bound", "integrated_cost"):
+        rows = win_table(records, metric)
+        if rows:
+            parts.append(f"\ncorrected beats unmodified on {metric}:\n\n{markdown_table(rows)}")
+    balls = ball_table(records)
+    if balls:
+        parts.append(
+            f"\nending inside B_r, empirical ultimate bound vs r:\n\n{markdown_table(balls)}"
+        )
+    return "".join(parts)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m harness.sweep_plots OUT [--figures DIR --prefix P]``: print the report."""
+    from harness.sweep import load_records
+
+    parser = argparse.ArgumentParser(description="Campaign tables and figures of a sweep folder")
+    parser.add_argument("out", help="sweep folder (holds runs/*.json)")
+    parser.add_argument("--figures", default=None, help="also write the campaign figures here")
+    parser.add_argument("--prefix", default="sweep_", help="file-name prefix of the figures")
+    args = parser.parse_args(argv)
+    records = list(load_records(args.out).values())
+    print(campaign_report(records), end="")
+    if args.figures:
+        folder = Path(args.figures)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, fig in campaign_figures(records).items():
+            path = folder / f"{args.prefix}{name}.png"
+            fig.savefig(path, dpi=110)
+            plt.close(fig)
+            print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -336,3 +336,47 @@ seeds = 1
         )
     with pytest.raises(sw.SweepError, match="expected a list of 2 values"):
         _spec('[sweep]\n[sweep.grid]\n"disturbance.0.amp, run.duration" = [[0.2]]\n')
+
+
+def _record(mode: str, seed: int, amp: float, **metrics: float) -> dict:
+    return {
+        "run_id": sw.run_id({"a": amp}, seed, mode),
+        "mode": mode,
+        "seed": seed,
+        "params": {"a": amp, "fixed": 1},
+        "status": "ok",
+        "metrics": metrics,
+    }
+
+
+def test_campaign_tables_count_paired_wins_and_ball_endings():
+    from harness.sweep_plots import ball_table, grid_axes, markdown_table, win_table
+
+    recs = []
+    # amp 0.1: corrected wins on seeds 0 and 1, loses on seed 2; ideal is the reference.
+    for seed, (corr, unmod, ideal) in enumerate(
+        [(1.0, 2.0, 0.0), (1.0, 3.0, 1.0), (4.0, 3.0, 1.0)]
+    ):
+        recs.append(_record("corrected", seed, 0.1, final_error=corr, bh=0.2, r_certificate=2.5))
+        recs.append(_record("unmodified", seed, 0.1, final_error=unmod, bh=0.2, r_certificate=2.5))
+        recs.append(_record("ideal", seed, 0.1, final_error=ideal, bh=0.1, r_certificate=2.5))
+    # amp 0.2: one pair only (the unmodified run of seed 1 failed and is left out).
+    recs.append(_record("corrected", 0, 0.2, final_error=1.0, bh=0.4))
+    recs.append(_record("unmodified", 0, 0.2, final_error=1.0, bh=0.4))  # a tie is no win
+    recs.append(_record("corrected", 1, 0.2, final_error=1.0, bh=0.4))
+    recs.append({**_record("unmodified", 1, 0.2, final_error=9.0), "status": "failed"})
+    assert grid_axes(recs) == ["a"]  # "fixed" takes one value
+    rows = win_table(recs, "final_error")
+    assert [(r["a"], r["n"], r["wins"]) for r in rows] == [(0.1, 3, 2), (0.2, 1, 0)]
+    assert rows[0]["fraction"] == pytest.approx(2 / 3, rel=1e-12)
+    assert rows[0]["median_ratio"] == pytest.approx(0.5, rel=1e-12)  # of 1/2, 1/3, 4/3
+    # Penalty shares (unmod - corr) / (unmod - ideal): 1/2, 2/2, -1/2 -> median 1/2.
+    assert rows[0]["recovered_median"] == pytest.approx(0.5, rel=1e-12)
+    balls = ball_table(recs)
+    by_mode = {r["mode"]: r for r in balls}
+    assert set(by_mode) == {"corrected", "unmodified", "ideal"}  # amp 0.2 has no certificate
+    assert (by_mode["corrected"]["inside"], by_mode["corrected"]["n"]) == (2, 3)  # 1, 1 <= 2.5
+    assert (by_mode["unmodified"]["inside"], by_mode["ideal"]["inside"]) == (1, 3)  # 2 <= 2.5
+    text = markdown_table(rows)
+    assert text.splitlines()[0].startswith("| a | n | wins | fraction |")
+    assert len(text.splitlines()) == 2 + len(rows)
