@@ -170,6 +170,16 @@ def write_sweep_plots(out_dir: str | Path, dpi: int = 120) -> dict[str, Path]:
 # --------------------------------------------------------------------------------------------
 
 
+AXIS_LABELS = {
+    "controller.period": "h",
+    "disturbance.0.amp": "b",
+    "robustness.b": "b_cert",
+    "plant.params.wheel_friction": "mu",
+    "plant.wheel_friction": "mu",
+}
+"""Short labels of common grid paths in the figures (others: the path's last component)."""
+
+
 def grid_axes(records: Sequence[Mapping[str, Any]]) -> list[str]:
     """The parameter paths that take more than one value over ``records`` (sorted)."""
     values: dict[str, set[str]] = {}
@@ -311,7 +321,7 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], digits: int = 3) -> str:
 def win_fraction_figure(
     records: Sequence[Mapping[str, Any]], bins: int = 8, a: str = "corrected", b: str = "unmodified"
 ) -> Figure:
-    """Fraction of pairs where ``a`` beats ``b`` (final error, cost) against measured ``b h``.
+    """Fraction of pairs where ``a`` beats ``b`` (final error, ultimate bound, cost) vs ``b h``.
 
     Pairs are binned by ``b h`` in quantile bins (equal counts); each point is a bin's win
     fraction with its binomial standard error, plotted at the bin's median ``b h``.
@@ -323,7 +333,11 @@ def win_fraction_figure(
     if keep.sum() >= bins:
         edges = np.quantile(bh[keep], np.linspace(0.0, 1.0, bins + 1))
         idx = np.clip(np.searchsorted(edges, bh, side="right") - 1, 0, bins - 1)
-        for metric, style in (("final_error", "o-"), ("integrated_cost", "s--")):
+        for metric, style in (
+            ("final_error", "o-"),
+            ("ultimate_bound", "^-."),
+            ("integrated_cost", "s--"),
+        ):
             win = np.array([_metric(ra, metric) < _metric(rb, metric) for ra, rb in pairs])
             xs, ys, es = [], [], []
             for k in range(bins):
@@ -336,6 +350,8 @@ def win_fraction_figure(
             ax.errorbar(xs, ys, yerr=es, fmt=style, ms=4, capsize=2, label=metric)
         ax.legend()
     ax.axhline(0.5, color="k", lw=0.8, ls=":")
+    if keep.any() and np.all(bh[keep] > 0):
+        ax.set_xscale("log")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("b h  (measured max |g| x period h)")
     ax.set_ylabel(f"fraction of runs where {a} < {b}")
@@ -357,12 +373,13 @@ def ratio_by_cell_figure(
         if math.isfinite(va) and math.isfinite(vb) and vb > 0:
             cells.setdefault(_cell(rb, axes), []).append(va / vb)
     keys = sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k))
-    fig, ax = plt.subplots(figsize=(7.2, 4.2), layout="constrained")
+    width = max(6.4, 0.6 * len(keys) + 1.5)
+    fig, ax = plt.subplots(figsize=(width, 4.4), layout="constrained")
     if keys:
-        short = [ax_name.split(".")[-1] for ax_name in axes]
+        short = [AXIS_LABELS.get(name, name.split(".")[-1]) for name in axes]
         labels = ["\n".join(f"{n}={v}" for n, v in zip(short, k, strict=True)) for k in keys]
         ax.boxplot([cells[k] for k in keys], tick_labels=labels, showfliers=True)
-        ax.tick_params(axis="x", labelsize=7)
+        ax.tick_params(axis="x", labelsize=8)
         if all(v > 0 for k in keys for v in cells[k]):
             ax.set_yscale("log")
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
@@ -374,7 +391,7 @@ def ratio_by_cell_figure(
 def campaign_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
     """The campaign figures by name (win fraction vs b h, ratios per cell, ultimate bound)."""
     figs = {
-        "win_fraction_vs_bh": win_fraction_figure(records),
+        "win_fraction_vs_bh": win_fraction_figure(records, bins=12),
         "final_error_ratio_by_cell": ratio_by_cell_figure(records, "final_error"),
         "cost_ratio_by_cell": ratio_by_cell_figure(records, "integrated_cost"),
     }
@@ -402,15 +419,18 @@ def campaign_report(records: Sequence[Mapping[str, Any]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m harness.sweep_plots OUT [--figures DIR --prefix P]``: print the report."""
+    """``python -m harness.sweep_plots OUT [OUT ...] [--figures DIR --prefix P]``: the report.
+
+    Records of several folders are pooled (e.g. a sweep and its extension to larger ``b``).
+    """
     from harness.sweep import load_records
 
     parser = argparse.ArgumentParser(description="Campaign tables and figures of a sweep folder")
-    parser.add_argument("out", help="sweep folder (holds runs/*.json)")
+    parser.add_argument("out", nargs="+", help="sweep folder(s) (runs/*.json); records pooled")
     parser.add_argument("--figures", default=None, help="also write the campaign figures here")
     parser.add_argument("--prefix", default="sweep_", help="file-name prefix of the figures")
     args = parser.parse_args(argv)
-    records = list(load_records(args.out).values())
+    records = [rec for out in args.out for rec in load_records(out).values()]
     print(campaign_report(records), end="")
     if args.figures:
         folder = Path(args.figures)
