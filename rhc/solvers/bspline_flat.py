@@ -242,6 +242,7 @@ class BSplineFlatSolver:
             flat = FLAT_PARAMETRIZATIONS[model.name]()
         check_flat_parametrization(model, flat)
         self.ocp = ocp
+        self._nx, self._nu = model.nx, model.nu  # CasADi size queries cost microseconds
         self.flat = flat
         self.n_intervals = n_intervals
         self.qp_backend_name = qp_backend
@@ -343,6 +344,19 @@ class BSplineFlatSolver:
         self._lam_from_x0 = np.einsum("kia,aj->kij", lam_map, self._gain)
         # Propagation of a terminal costate increment: lam(t) += expm(A'(T - t)) dlam_T.
         self._adj_transition = np.stack([sla.expm(a.T * (ocp.horizon - s)) for s in grid])
+        # The plan arrays stacked, [x; u; lam] on the grid = stack @ c, so a plan is one
+        # matrix-vector product (without bounds: stack_from_x0 @ x0, the map folded in).
+        nu = ocp.model.nu
+        k = grid.size
+        self._stack = np.concatenate(
+            [
+                self._x_grid_map.reshape(k * nx, nv),
+                self._u_grid_map.reshape(k * nu, nv),
+                lam_map.reshape(k * nx, nv),
+            ]
+        )
+        self._stack_from_x0 = self._stack @ self._gain
+        self._split = (k * nx, k * (nx + nu))
 
     def _make_qp(self) -> QPBackend:
         nx = self.ocp.model.nx
@@ -417,7 +431,7 @@ class BSplineFlatSolver:
     # ------------------------------------------------------------------ helpers
     def _warm_coefficients(self, warm_start: Plan | None) -> np.ndarray | None:
         """Control points from a previous plan: its own, or a least-squares fit of its outputs."""
-        if warm_start is None or not np.all(np.isfinite(warm_start.x)):
+        if warm_start is None:
             return None
         mult = warm_start.multipliers or {}
         coef = mult.get("spline_coefficients")
@@ -426,7 +440,11 @@ class BSplineFlatSolver:
             and np.shape(coef) == (self.n_var,)
             and abs(warm_start.horizon - self.ocp.horizon) < 1e-9
         ):
-            return np.asarray(coef, dtype=float)
+            # The plan's states are linear (or smooth) in its coefficients: finite together.
+            coef = np.asarray(coef, dtype=float)
+            return coef if np.isfinite(coef).all() else None
+        if not np.isfinite(warm_start.x).all():
+            return None
         n_out, nc = self.flat.n_outputs, self.basis.n_coef
         t_fit = np.linspace(0.0, self.ocp.horizon, 3 * nc)
         y = np.stack(
@@ -455,6 +473,12 @@ class BSplineFlatSolver:
         nu = None if dlam_end is None else dlam_end
         return _adjoint_with_terminal_increment(self.ocp, self.t_grid, x, u, nu)
 
+    def _linear_arrays(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Split ``y = stack @ c`` into ``x (K, nx)``, ``u (K, nu)``, ``lam (K, nx)`` (views)."""
+        i, j = self._split
+        k = self.t_grid.size
+        return y[:i].reshape(k, -1), y[i:j].reshape(k, -1), y[j:].reshape(k, -1)
+
     def _plan(
         self,
         coef: np.ndarray,
@@ -464,9 +488,15 @@ class BSplineFlatSolver:
         start: float,
         dlam_end: np.ndarray | None = None,
         extra: dict | None = None,
+        stacked: np.ndarray | None = None,
     ) -> Plan:
-        x, u = self._trajectory(coef)
-        lam = self._costates(coef, x, u, dlam_end)
+        if self.is_qp:
+            x, u, lam = self._linear_arrays(self._stack @ coef if stacked is None else stacked)
+            if dlam_end is not None:
+                lam = lam + self._adj_transition @ dlam_end
+        else:
+            x, u = self._trajectory(coef)
+            lam = self._costates(coef, x, u, dlam_end)
         mult = {"spline_coefficients": np.array(coef)}
         if extra:
             mult.update(extra)
@@ -487,8 +517,8 @@ class BSplineFlatSolver:
     # ------------------------------------------------------------------ solve
     def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
         """Solve from ``x0`` ``(nx,)``; ``warm_start`` is a previous plan (any solver)."""
-        nx, nu = self.ocp.model.nx, self.ocp.model.nu
         start = time.perf_counter()
+        nx, nu = self._nx, self._nu
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if x0.shape != (nx,):
             raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
@@ -510,6 +540,7 @@ class BSplineFlatSolver:
                     SolveStatus.OPTIMAL,
                     "precomputed unconstrained map",
                     start,
+                    stacked=self._stack_from_x0 @ x0,
                 )
             if self._mode == "qp":
                 return self._solve_qp(x0, warm_start, start)
