@@ -127,6 +127,8 @@ class Hamiltonian:
         self.needs_costates = bool(ca.depends_on(second, lam))
         """True when the second derivatives depend on ``lam`` (nonlinear ``f``)."""
         self._mapped: dict[int, ca.Function] = {}
+        self._sweep_memo: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None
+        """Last sweep's coefficients and results (see :func:`prepare`)."""
 
     def evaluate(self, x: np.ndarray, u: np.ndarray, lam: np.ndarray) -> dict[str, np.ndarray]:
         """Evaluate at ``N`` points: ``x (N, nx)``, ``u (N, nu)``, ``lam (N, nx)``.
@@ -195,7 +197,7 @@ class CorrectionData:
 
     def nodes_until(self, h: float) -> int:
         """Index of the first node at or after plan time ``h`` (clamped to the last node)."""
-        i = int(np.searchsorted(self.t, h - 1e-12, side="left"))
+        i = int(self.t.searchsorted(h - 1e-12, side="left"))
         return min(i, len(self.t) - 1)
 
 
@@ -266,6 +268,8 @@ def _plan_costates(plan: Plan, ham: Hamiltonian) -> np.ndarray:
 
 def _masked_inverse(huu: np.ndarray, free: np.ndarray) -> np.ndarray:
     """``E (E' Huu E)^-1 E'`` per point: ``huu (N, nu, nu)``, ``free (N, nu)`` bool."""
+    if free.all():  # no input held at a bound: the plain inverse (np.unique is slow)
+        return np.linalg.inv(huu)
     out = np.zeros_like(huu)
     patterns, inverse = np.unique(free, axis=0, return_inverse=True)
     for k, pat in enumerate(patterns):
@@ -284,6 +288,60 @@ def _masked_inverse(huu: np.ndarray, free: np.ndarray) -> np.ndarray:
 def _riccati_rhs(s: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """``S' = -(S A + A'S - S B S + C)`` for one point."""
     return -(s @ a + a.T @ s - s @ b @ s + c)
+
+
+def _sweep(
+    coefficients: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    p: np.ndarray,
+    nx: int,
+    m: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Backward Riccati sweep and forward propagators on ``m`` substeps.
+
+    ``coefficients = (A, B, C, hsub)``: ``A, B, C`` ``(3m, nx, nx)`` at substep starts, midpoints
+    and ends (in that order), ``hsub (m,)`` substep lengths in s; ``p`` the terminal weight.
+    Returns ``S (m+1, nx, nx)``, the RK4 step matrices ``M (m, nx, nx)`` of
+    ``dx' = (A - B S) dx`` and their products ``Phi (m+1, nx, nx)``.
+    """
+    a_mat, b_mat, c_mat, hsub = coefficients
+    a0, am, a1 = a_mat[:m], a_mat[m : 2 * m], a_mat[2 * m :]
+    b0, bm, b1 = b_mat[:m], b_mat[m : 2 * m], b_mat[2 * m :]
+    c0, cm, c1 = c_mat[:m], c_mat[m : 2 * m], c_mat[2 * m :]
+    # Backward RK4 sweep, S(T) = 2P.
+    s_nodes = np.empty((m + 1, nx, nx))
+    s_nodes[m] = 2.0 * p
+    for j in range(m - 1, -1, -1):
+        hneg = -hsub[j]
+        s1 = s_nodes[j + 1]
+        k1 = _riccati_rhs(s1, a1[j], b1[j], c1[j])
+        k2 = _riccati_rhs(s1 + 0.5 * hneg * k1, am[j], bm[j], cm[j])
+        k3 = _riccati_rhs(s1 + 0.5 * hneg * k2, am[j], bm[j], cm[j])
+        k4 = _riccati_rhs(s1 + hneg * k3, a0[j], b0[j], c0[j])
+        s0 = s1 + hneg / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        s_nodes[j] = 0.5 * (s0 + s0.T)
+
+    # S at substep starts, midpoints (Hermite with S' from the Riccati equation) and ends.
+    sd0 = np.stack([_riccati_rhs(s_nodes[j], a0[j], b0[j], c0[j]) for j in range(m)])
+    sd1 = np.stack([_riccati_rhs(s_nodes[j + 1], a1[j], b1[j], c1[j]) for j in range(m)])
+    s_mid = 0.5 * (s_nodes[:m] + s_nodes[1:]) + hsub[:, None, None] / 8.0 * (sd0 - sd1)
+    acl0 = a0 - b0 @ s_nodes[:m]
+    aclm = am - bm @ s_mid
+    acl1 = a1 - b1 @ s_nodes[1:]
+    eye = np.eye(nx)
+    hs = hsub[:, None, None]
+    k1m = acl0
+    k2m = aclm @ (eye + 0.5 * hs * k1m)
+    k3m = aclm @ (eye + 0.5 * hs * k2m)
+    k4m = acl1 @ (eye + hs * k3m)
+    propagator = eye + hs / 6.0 * (k1m + 2 * k2m + 2 * k3m + k4m)
+
+    # Products of the RK4 step matrices, Phi_j = M_{j-1} ... M_0, so the forward part is
+    # dx_j = Phi_j dx0 (the same RK4 integration, batched).
+    transition = np.empty((m + 1, nx, nx))
+    transition[0] = eye
+    for j in range(m):
+        transition[j + 1] = propagator[j] @ transition[j]
+    return s_nodes, propagator, transition
 
 
 def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None) -> CorrectionData:
@@ -355,38 +413,22 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     b_mat = fu @ w @ np.transpose(fu, (0, 2, 1))
     c_mat = ev["Hxx"] - hxu @ w @ hux
     c_mat = 0.5 * (c_mat + np.transpose(c_mat, (0, 2, 1)))
-    a0, am, a1 = a_mat[:m], a_mat[m : 2 * m], a_mat[2 * m :]
-    b0, bm, b1 = b_mat[:m], b_mat[m : 2 * m], b_mat[2 * m :]
-    c0, cm, c1 = c_mat[:m], c_mat[m : 2 * m], c_mat[2 * m :]
     hsub = dts[interval] / n_sub[interval]
 
-    # Backward RK4 sweep, S(T) = 2P.
-    s_nodes = np.empty((m + 1, nx, nx))
-    s_nodes[m] = 2.0 * np.asarray(ocp.P, dtype=float)
-    for j in range(m - 1, -1, -1):
-        hneg = -hsub[j]
-        s1 = s_nodes[j + 1]
-        k1 = _riccati_rhs(s1, a1[j], b1[j], c1[j])
-        k2 = _riccati_rhs(s1 + 0.5 * hneg * k1, am[j], bm[j], cm[j])
-        k3 = _riccati_rhs(s1 + 0.5 * hneg * k2, am[j], bm[j], cm[j])
-        k4 = _riccati_rhs(s1 + hneg * k3, a0[j], b0[j], c0[j])
-        s0 = s1 + hneg / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        s_nodes[j] = 0.5 * (s0 + s0.T)
-
-    # S at substep starts, midpoints (Hermite with S' from the Riccati equation) and ends.
-    sd0 = np.stack([_riccati_rhs(s_nodes[j], a0[j], b0[j], c0[j]) for j in range(m)])
-    sd1 = np.stack([_riccati_rhs(s_nodes[j + 1], a1[j], b1[j], c1[j]) for j in range(m)])
-    s_mid = 0.5 * (s_nodes[:m] + s_nodes[1:]) + hsub[:, None, None] / 8.0 * (sd0 - sd1)
-    acl0 = a0 - b0 @ s_nodes[:m]
-    aclm = am - bm @ s_mid
-    acl1 = a1 - b1 @ s_nodes[1:]
-    eye = np.eye(nx)
-    hs = hsub[:, None, None]
-    k1m = acl0
-    k2m = aclm @ (eye + 0.5 * hs * k1m)
-    k3m = aclm @ (eye + 0.5 * hs * k2m)
-    k4m = acl1 @ (eye + hs * k3m)
-    propagator = eye + hs / 6.0 * (k1m + 2 * k2m + 2 * k3m + k4m)
+    # The sweep and the propagators depend only on the coefficients along the substeps. For a
+    # linear model (and an unchanged active set) they are the same for every plan, so the last
+    # result is kept on ``ham`` and reused when the coefficients are bitwise equal.
+    key = (a_mat, b_mat, c_mat, hsub)
+    memo = ham._sweep_memo
+    if memo is not None and all(
+        k.shape == m_.shape and np.array_equal(k, m_) for k, m_ in zip(key, memo[0], strict=True)
+    ):
+        s_nodes, propagator, transition = memo[1]
+    else:
+        s_nodes, propagator, transition = _sweep(key, np.asarray(ocp.P, dtype=float), nx, m)
+        for arr in (s_nodes, propagator, transition):
+            arr.setflags(write=False)
+        ham._sweep_memo = (tuple(np.array(k) for k in key), (s_nodes, propagator, transition))
 
     # Gains at the nodes: node j < M uses the substep-start coefficients, node M the end.
     w_n = np.concatenate([w[:m], w[2 * m + m - 1 : 2 * m + m]])
@@ -396,15 +438,9 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     free_n = np.concatenate([free[:m], free[3 * m - 1 : 3 * m]])
     t_nodes = np.concatenate([t[interval] + frac0 * dts[interval], [t[-1]]])
 
-    # Products of the RK4 step matrices, Phi_j = M_{j-1} ... M_0, so the forward part is
-    # dx_j = Phi_j dx0 (the same RK4 integration, batched).
-    transition = np.empty((m + 1, nx, nx))
-    transition[0] = eye
-    for j in range(m):
-        transition[j + 1] = propagator[j] @ transition[j]
     gain_transition = gain @ transition
 
-    for arr in (t_nodes, s_nodes, gain, propagator, free_n, transition, gain_transition):
+    for arr in (t_nodes, gain, free_n, gain_transition):
         arr.setflags(write=False)
     return CorrectionData(
         plan=plan,
@@ -439,20 +475,22 @@ def correct(data: CorrectionData, dx0: np.ndarray, h: float) -> Correction:
     nx = data.S.shape[1]
     if dx0.shape != (nx,):
         raise ValueError(f"dx0 must have shape ({nx},), got {dx0.shape}")
-    if not np.all(np.isfinite(dx0)):
+    if not np.isfinite(dx0).all():
         raise ValueError(f"dx0 must be finite, got {dx0.tolist()}")
     if not h >= 0:
         raise ValueError(f"correction span h must be >= 0 s, got {h}")
     m = data.nodes_until(h)
-    dx = data.transition[: m + 1] @ dx0
-    du = -(data.gain_transition[: m + 1] @ dx0)
-    zero = not np.any(dx0)
+    # Stacked 2D products (one matrix-vector product each) instead of batched 3D matmuls.
+    nu = data.gain.shape[1]
+    dx = (data.transition[: m + 1].reshape(-1, nx) @ dx0).reshape(m + 1, nx)
+    du = (data.gain_transition[: m + 1].reshape(-1, nx) @ -dx0).reshape(m + 1, nu)
+    zero = not dx0.any()
     if zero:
         du = np.zeros_like(du)
     return Correction(
         data=data,
         dx0=dx0,
-        t=np.array(data.t[: m + 1]),
+        t=data.t[: m + 1],
         dx=dx,
         du=du,
         compute_time=time.perf_counter() - start,

@@ -276,3 +276,41 @@ def test_markdown_table_lists_rows_and_targets() -> None:
     assert "| closed_loop | loop | rtf 12.5 |" in text
     assert "| speed | 80 x | >= 50 x | PASS |" in text
     assert "| rtf | 12.5 x | >= 100 x | MISS |" in text
+
+
+# ------------------------------------------------------------------ fast paths
+def test_sweep_memo_reuses_only_identical_coefficients() -> None:
+    """A memo hit gives the same arrays as a fresh sweep; another active set recomputes."""
+    from rhc import extremal
+
+    prob = thesis_problem()
+    rng = np.random.default_rng(6)
+    for ocp, variant in ((prob.unconstrained, "unconstrained"), (prob.constrained, "active_set")):
+        solver = make_solver("bspline_flat", ocp)
+        settings = extremal.SweepSettings(variant=variant)
+        shared = extremal.Hamiltonian(ocp)
+        for x0 in bench.initial_states(rng, 3):
+            plan = solver.solve(x0)
+            reused = extremal.prepare(plan, shared, settings)
+            fresh = extremal.prepare(plan, extremal.Hamiltonian(ocp), settings)
+            for name in ("S", "gain", "propagator", "transition", "gain_transition", "free"):
+                assert np.array_equal(getattr(reused, name), getattr(fresh, name)), name
+
+
+def test_correct_matches_the_rk4_recursion() -> None:
+    """The on-line part (stacked products) equals stepping dx with the RK4 step matrices."""
+    from rhc import extremal
+
+    prob = thesis_problem()
+    plan = make_solver("bspline_flat", prob.unconstrained).solve(np.array(bench.THESIS_X0))
+    data = extremal.prepare(plan, extremal.Hamiltonian(prob.unconstrained))
+    dx0 = np.array([0.1, -0.2, 0.05, 0.3])
+    corr = extremal.correct(data, dx0, 0.5)
+    dx = [dx0]
+    for step in data.propagator[: len(corr.t) - 1]:
+        dx.append(step @ dx[-1])
+    dx = np.array(dx)
+    # Products reassociated (Phi_j dx0 vs M_j (... M_0 dx0)): round-off on values ~0.3.
+    np.testing.assert_allclose(corr.dx, dx, rtol=0, atol=1e-12)
+    du = -np.einsum("kij,kj->ki", data.gain[: len(corr.t)], dx)
+    np.testing.assert_allclose(corr.du, du, rtol=0, atol=1e-12)
