@@ -32,6 +32,7 @@ has no deadline by definition.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -188,14 +189,37 @@ class ZeroInput:
 
 
 class PlanInput:
-    """``u(tau) = u*(offset + tau)`` of a stored plan (the cheap ``act`` of a nominal plan)."""
+    """``u(tau) = u*(offset + tau)`` of a stored plan (the cheap ``act`` of a nominal plan).
+
+    Called once per physics step, so a linearly interpolated plan is evaluated on Python
+    floats with the arithmetic of ``numpy.interp`` (bisection, then
+    ``slope * (s - t_j) + u_j``): the same values as :meth:`Plan.u_at`, bit for bit, at a
+    fraction of the cost of two ``numpy.interp`` calls on one-element arrays.
+    """
 
     def __init__(self, plan: Plan, offset: float = 0.0) -> None:
         self.plan = plan
         self.offset = float(offset)
+        self._t: list[float] | None = None
+        if plan.u_interp == "linear" and len(plan.t) >= 2:
+            self._t = plan.t.tolist()
+            self._u: list[list[float]] = plan.u.tolist()
 
     def __call__(self, tau: float) -> np.ndarray:
-        return self.plan.u_at(self.offset + tau)
+        t = self._t
+        if t is None:
+            return self.plan.u_at(self.offset + tau)
+        s = self.offset + tau
+        u = self._u
+        if not t[0] < s < t[-1]:  # the ends, outside (clamped) and NaN: the reference path
+            return np.array(u[0]) if s == t[0] else self.plan.u_at(s)
+        j = bisect.bisect_right(t, s) - 1  # t[j] <= s < t[j + 1]
+        if t[j] == s:
+            return np.array(u[j])
+        t0, t1 = t[j], t[j + 1]
+        return np.array(
+            [(b - a) / (t1 - t0) * (s - t0) + a for a, b in zip(u[j], u[j + 1], strict=True)]
+        )
 
 
 class CorrectedInput:

@@ -314,3 +314,19 @@ def test_correct_matches_the_rk4_recursion() -> None:
     np.testing.assert_allclose(corr.dx, dx, rtol=0, atol=1e-12)
     du = -np.einsum("kij,kj->ki", data.gain[: len(corr.t)], dx)
     np.testing.assert_allclose(corr.du, du, rtol=0, atol=1e-12)
+
+
+def test_plan_input_fast_path_is_bitwise_numpy_interp() -> None:
+    """PlanInput evaluates linear plans on floats; it must equal Plan.u_at bit for bit."""
+    from rhc.controller import PlanInput
+
+    prob = thesis_problem()
+    rng = np.random.default_rng(5)
+    solver = make_solver("bspline_flat", prob.constrained)
+    for x0 in bench.initial_states(rng, 3):
+        plan = solver.solve(x0)
+        for offset in (0.0, 0.1, 4.95):
+            schedule = PlanInput(plan, offset)
+            taus = np.concatenate([rng.uniform(-0.2, 0.8, 40), plan.t - offset, [0.0, 9.0]])
+            for tau in taus:
+                assert np.array_equal(schedule(tau), plan.u_at(offset + tau))
