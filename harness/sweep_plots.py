@@ -384,14 +384,16 @@ def ratio_by_cell_figure(
             ax.set_yscale("log")
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     ax.set_ylabel(f"{metric}: {a} / {b}")
-    ax.set_title(f"{metric} ratio {a}/{b} per cell (below 1: {a} better)")
+    ax.set_title(f"{metric}: {a} / {b} per cell (< 1: {a} better)", fontsize=10)
     return fig
 
 
 def campaign_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
     """The campaign figures by name (win fraction vs b h, ratios per cell, ultimate bound)."""
     figs = {
-        "win_fraction_vs_bh": win_fraction_figure(records, bins=12),
+        "win_fraction_vs_bh": win_fraction_figure(
+            records, bins=min(12, max(3, len(paired_runs(records)) // 25))
+        ),
         "final_error_ratio_by_cell": ratio_by_cell_figure(records, "final_error"),
         "cost_ratio_by_cell": ratio_by_cell_figure(records, "integrated_cost"),
     }
@@ -406,6 +408,18 @@ def campaign_report(records: Sequence[Mapping[str, Any]]) -> str:
     for rec in records:
         status[str(rec.get("status"))] = status.get(str(rec.get("status")), 0) + 1
     parts = [f"runs: {len(records)}; status: {json.dumps(status, sort_keys=True)}\n"]
+    axes = grid_axes(records)
+    bad: dict[tuple[Any, ...], int] = {}
+    for rec in records:
+        if rec.get("status") != "ok":
+            key = (*_cell(rec, axes), rec["mode"], rec.get("status"))
+            bad[key] = bad.get(key, 0) + 1
+    if bad:
+        rows = [
+            {**dict(zip(axes, k[:-2], strict=True)), "mode": k[-2], "status": k[-1], "runs": n}
+            for k, n in sorted(bad.items(), key=lambda kv: json.dumps(kv[0]))
+        ]
+        parts.append(f"\nruns that are not ok:\n\n{markdown_table(rows)}")
     for metric in ("final_error", "ultimate_bound", "integrated_cost"):
         rows = win_table(records, metric)
         if rows:

@@ -297,3 +297,17 @@ def test_validation_messages():
         plant.measure()
     with pytest.raises(ValueError, match="shape"):
         plant.reset(np.zeros(3), np.random.default_rng(0))
+
+
+def test_like_mujoco_rover_converts_the_bearing_losses_to_the_ground():
+    p = pr.Params.like_mujoco_rover(
+        actuator_lag=0.03, bearing_damping=2e-3, bearing_frictionloss=0.01
+    )
+    # Viscous: torque c w = c v / r_w at the wheel is the force c v / r_w^2 at the ground.
+    assert p.wheel_damping == pytest.approx(2e-3 / 0.06**2, rel=1e-12)
+    # Coulomb: torque f is the force f / r_w = c_rr N_wheel, N_wheel = M g 0.85 / 2.
+    assert p.rolling_resistance * 4.817 * 9.81 * 0.85 / 2 == pytest.approx(0.01 / 0.06, rel=1e-12)
+    assert (p.actuator_lag, p.nominal_mass, p.nominal_inertia) == (0.03, 4.817, 0.0804)
+    assert pr.Params.like_mujoco_rover(torque_limit=1.0).torque_limit == 1.0
+    with pytest.raises(ValueError, match="bearing_damping must be a number >= 0, got -1"):
+        pr.Params.like_mujoco_rover(bearing_damping=-1.0)
