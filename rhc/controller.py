@@ -188,13 +188,31 @@ class ZeroInput:
         return self._u.copy()
 
 
+def _interp_rows(t: list[float], rows: list[list[float]], s: float) -> np.ndarray:
+    """``numpy.interp(s, t, column)`` for every column of ``rows`` ``(K, n)``, on Python floats.
+
+    The same arithmetic as NumPy's C loop (bisection, ``slope * (s - t_j) + y_j``, the end
+    values outside ``[t_0, t_end]``, NaN for a NaN ``s``), so the results are bit for bit those
+    of ``numpy.interp``, at a fraction of the cost of one call per column on a scalar.
+    """
+    if not t[0] < s < t[-1]:
+        if s != s:
+            return np.full(len(rows[0]), s)
+        return np.array(rows[0] if s <= t[0] else rows[-1])
+    j = bisect.bisect_right(t, s) - 1  # t[j] <= s < t[j + 1]
+    if t[j] == s:
+        return np.array(rows[j])
+    t0, t1 = t[j], t[j + 1]
+    return np.array(
+        [(b - a) / (t1 - t0) * (s - t0) + a for a, b in zip(rows[j], rows[j + 1], strict=True)]
+    )
+
+
 class PlanInput:
     """``u(tau) = u*(offset + tau)`` of a stored plan (the cheap ``act`` of a nominal plan).
 
-    Called once per physics step, so a linearly interpolated plan is evaluated on Python
-    floats with the arithmetic of ``numpy.interp`` (bisection, then
-    ``slope * (s - t_j) + u_j``): the same values as :meth:`Plan.u_at`, bit for bit, at a
-    fraction of the cost of two ``numpy.interp`` calls on one-element arrays.
+    Called once per physics step: a linearly interpolated plan is evaluated by
+    :func:`_interp_rows` (bit for bit :meth:`Plan.u_at`), other plans by ``Plan.u_at``.
     """
 
     def __init__(self, plan: Plan, offset: float = 0.0) -> None:
@@ -206,30 +224,42 @@ class PlanInput:
             self._u: list[list[float]] = plan.u.tolist()
 
     def __call__(self, tau: float) -> np.ndarray:
-        t = self._t
-        if t is None:
+        if self._t is None:
             return self.plan.u_at(self.offset + tau)
-        s = self.offset + tau
-        u = self._u
-        if not t[0] < s < t[-1]:  # the ends, outside (clamped) and NaN: the reference path
-            return np.array(u[0]) if s == t[0] else self.plan.u_at(s)
-        j = bisect.bisect_right(t, s) - 1  # t[j] <= s < t[j + 1]
-        if t[j] == s:
-            return np.array(u[j])
-        t0, t1 = t[j], t[j + 1]
-        return np.array(
-            [(b - a) / (t1 - t0) * (s - t0) + a for a, b in zip(u[j], u[j + 1], strict=True)]
-        )
+        return _interp_rows(self._t, self._u, self.offset + tau)
 
 
 class CorrectedInput:
-    """``u(tau) = u*(tau) + du(tau)`` (clipped for the bound-aware variants)."""
+    """``u(tau) = u*(tau) + du(tau)`` (clipped for the bound-aware variants).
+
+    Evaluates exactly :meth:`rhc.extremal.Correction.u_at` (the nominal input, plus the
+    correction interpolated on its nodes, then the clip), through :func:`_interp_rows` when the
+    plan is linearly interpolated.
+    """
 
     def __init__(self, correction: extremal.Correction) -> None:
         self.correction = correction
+        plan = correction.data.plan
+        self._nominal = PlanInput(plan)
+        self._fast = plan.u_interp == "linear" and len(plan.t) >= 2 and len(correction.t) >= 1
+        if self._fast:
+            self._zero = not correction.dx0.any()
+            self._t = correction.t.tolist()
+            self._du = correction.du.tolist()
+            if len(self._t) == 1:  # a zero-length span: du is held at its one node
+                self._t, self._du = self._t * 2, self._du * 2
+            self._clip = correction.data.variant != "unconstrained"
 
     def __call__(self, tau: float) -> np.ndarray:
-        return self.correction.u_at(tau)
+        if not self._fast:
+            return self.correction.u_at(tau)
+        u_nom = self._nominal(tau)
+        if self._zero:
+            return u_nom
+        u = u_nom + _interp_rows(self._t, self._du, tau)
+        if self._clip:
+            u = np.clip(u, self.correction.data.u_lb, self.correction.data.u_ub)
+        return u
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -330,3 +330,30 @@ def test_plan_input_fast_path_is_bitwise_numpy_interp() -> None:
             taus = np.concatenate([rng.uniform(-0.2, 0.8, 40), plan.t - offset, [0.0, 9.0]])
             for tau in taus:
                 assert np.array_equal(schedule(tau), plan.u_at(offset + tau))
+
+
+def test_corrected_input_fast_path_is_bitwise_correction_u_at() -> None:
+    from rhc import extremal
+    from rhc.controller import CorrectedInput
+
+    prob = thesis_problem()
+    rng = np.random.default_rng(8)
+    for ocp, variant in (
+        (prob.unconstrained, "unconstrained"),
+        (prob.constrained, "saturate"),
+        (prob.constrained, "active_set"),
+    ):
+        plan = make_solver("bspline_flat", ocp).solve(np.array(bench.THESIS_X0))
+        data = extremal.prepare(
+            plan, extremal.Hamiltonian(ocp), extremal.SweepSettings(variant=variant)
+        )
+        for dx0, span in (
+            (rng.normal(0.0, 0.5, 4), 0.5),
+            (np.zeros(4), 0.5),
+            (rng.normal(size=4), 0.0),
+        ):
+            corr = extremal.correct(data, dx0, span)
+            schedule = CorrectedInput(corr)
+            taus = np.concatenate([rng.uniform(-0.1, 0.7, 30), corr.t, [0.0, 6.0]])
+            for tau in taus:
+                assert np.array_equal(schedule(tau), corr.u_at(tau)), (variant, tau)
