@@ -125,7 +125,13 @@ def ultimate_bound_figure(records: Sequence[Mapping[str, Any]]) -> Figure:
                 label=mode,
             )
         hi = max(max(_metric(r, "r_certificate"), _metric(r, "ultimate_bound")) for r in with_r)
-        ax.plot([0, hi], [0, hi], "k--", lw=0.8, label="bound = r")
+        lo = min(min(_metric(r, "r_certificate"), _metric(r, "ultimate_bound")) for r in with_r)
+        if lo > 0 and hi / lo > 20:  # the certificate is far from the data: log-log
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="bound = r")
+        else:
+            ax.plot([0, hi], [0, hi], "k--", lw=0.8, label="bound = r")
         ax.set_xlabel("certificate radius r")
         ax.legend()
         ax.set_title("empirical ultimate bound vs certificate")
@@ -389,14 +395,16 @@ def ratio_by_cell_figure(
 
 
 def campaign_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
-    """The campaign figures by name (win fraction vs b h, ratios per cell, ultimate bound)."""
-    figs = {
-        "win_fraction_vs_bh": win_fraction_figure(
-            records, bins=min(12, max(3, len(paired_runs(records)) // 25))
-        ),
-        "final_error_ratio_by_cell": ratio_by_cell_figure(records, "final_error"),
-        "cost_ratio_by_cell": ratio_by_cell_figure(records, "integrated_cost"),
-    }
+    """The campaign figures by name: win fraction vs b h and ratios per cell (when the records
+    hold corrected/unmodified pairs), ultimate bound vs ``r`` (when they hold certificates)."""
+    figs = {}
+    n_pairs = len(paired_runs(records))
+    if n_pairs:
+        figs["win_fraction_vs_bh"] = win_fraction_figure(
+            records, bins=min(12, max(3, n_pairs // 25))
+        )
+        figs["final_error_ratio_by_cell"] = ratio_by_cell_figure(records, "final_error")
+        figs["cost_ratio_by_cell"] = ratio_by_cell_figure(records, "integrated_cost")
     if any(math.isfinite(_metric(r, "r_certificate")) for r in _ok(records)):
         figs["ultimate_bound_vs_r"] = ultimate_bound_figure(records)
     return figs
