@@ -380,3 +380,15 @@ def test_campaign_tables_count_paired_wins_and_ball_endings():
     text = markdown_table(rows)
     assert text.splitlines()[0].startswith("| a | n | wins | fraction |")
     assert len(text.splitlines()) == 2 + len(rows)
+
+
+def test_cli_unknown_bare_name_exits_2_and_lists_the_library(capsys):
+    import argparse
+
+    args = argparse.Namespace(
+        spec="sweep_no_such_v1", out=None, workers=1, scheduler=None, resume=False, no_plots=True
+    )
+    assert sw.sweep_main(args) == 2
+    err = capsys.readouterr().err
+    assert "no such sweep file" in err
+    assert all(name in err for name in sw.list_sweeps())
