@@ -372,11 +372,14 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     t = np.asarray(plan.t, dtype=float)
     x = np.asarray(plan.x, dtype=float)
     u = np.asarray(plan.u, dtype=float)
-    lam = _plan_costates(plan, ham)
-
-    # Node derivatives for the Hermite interpolation of x and lam.
-    node = ham.evaluate(x, u, lam)
-    xdot, lamdot = node["f"], -node["Hx"]
+    # A linear model with the quadratic cost: every second derivative of H is a constant, the
+    # same at every point of every plan; it is evaluated once, not along the refined grid.
+    constant = ocp.model.is_linear and not ham.needs_costates
+    if not constant:
+        lam = _plan_costates(plan, ham)
+        # Node derivatives for the Hermite interpolation of x and lam.
+        node = ham.evaluate(x, u, lam)
+        xdot, lamdot = node["f"], -node["Hx"]
 
     # Substeps: plan interval i is split into n_i equal parts.
     dts = np.diff(t)
@@ -392,13 +395,17 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     # hold input uses its left limit at the interval end).
     fr = np.concatenate([frac0, 0.5 * (frac0 + frac1), frac1])
     iv = np.tile(interval, 3)
-    xe = _hermite(x[iv], x[iv + 1], xdot[iv], xdot[iv + 1], dts[iv], fr)
-    le = _hermite(lam[iv], lam[iv + 1], lamdot[iv], lamdot[iv + 1], dts[iv], fr)
     if plan.u_interp == "zoh":
         ue = u[iv]
     else:
         ue = u[iv] + fr[:, None] * (u[iv + 1] - u[iv])
-    ev = ham.evaluate(xe, ue, le)
+    if constant:
+        one = ham.evaluate(np.zeros((1, nx)), np.zeros((1, nu)), np.zeros((1, nx)))
+        ev = {k: np.broadcast_to(v, (iv.size, *v.shape[1:])) for k, v in one.items()}
+    else:
+        xe = _hermite(x[iv], x[iv + 1], xdot[iv], xdot[iv + 1], dts[iv], fr)
+        le = _hermite(lam[iv], lam[iv + 1], lamdot[iv], lamdot[iv + 1], dts[iv], fr)
+        ev = ham.evaluate(xe, ue, le)
 
     lb, ub = ocp.lower_bound(), ocp.upper_bound()
     if settings.variant == "active_set":

@@ -357,3 +357,25 @@ def test_corrected_input_fast_path_is_bitwise_correction_u_at() -> None:
             taus = np.concatenate([rng.uniform(-0.1, 0.7, 30), corr.t, [0.0, 6.0]])
             for tau in taus:
                 assert np.array_equal(schedule(tau), corr.u_at(tau)), (variant, tau)
+
+
+def test_sweep_constant_derivatives_match_the_evaluated_ones() -> None:
+    """For a linear model H's derivatives are evaluated once; the same model declared
+    nonlinear takes the general path (evaluated along the refined grid): same sweep."""
+    from dataclasses import replace
+
+    from rhc import extremal
+
+    prob = thesis_problem()
+    for ocp, variant in ((prob.unconstrained, "unconstrained"), (prob.constrained, "active_set")):
+        general = replace(ocp, model=replace(ocp.model, is_linear=False))
+        plan = make_solver("bspline_flat", ocp).solve(np.array(bench.THESIS_X0))
+        settings = extremal.SweepSettings(variant=variant)
+        fast = extremal.prepare(plan, extremal.Hamiltonian(ocp), settings)
+        slow = extremal.prepare(plan, extremal.Hamiltonian(general), settings)
+        for name in ("S", "gain", "transition", "gain_transition", "free"):
+            # Constants evaluated at another point of the grid: equal to round-off (bitwise
+            # in practice, since the derivatives do not depend on the point at all).
+            np.testing.assert_allclose(
+                getattr(fast, name), getattr(slow, name), rtol=1e-12, atol=1e-12
+            )
