@@ -1011,22 +1011,38 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
     except ImportError as exc:
         res.add("sweep", "dask LocalCluster", None, error=f"{type(exc).__name__}: {exc}")
         return
-    for n in (1, 2):
-        label = f"dask LocalCluster, {n} worker{'s' if n > 1 else ''}"
-        try:
-            with (
-                LocalCluster(
-                    n_workers=n,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=":0",
-                    silence_logs=logging.ERROR,
-                ) as cluster,
-                Client(cluster) as client,
-            ):
-                _record_sweep(res, cfg, label, spec, scheduler=client)
-        except Exception as exc:  # a cluster that does not start is a result, not a crash
-            res.add("sweep", label, None, error=f"{type(exc).__name__}: {exc}")
+    logger = logging.getLogger("distributed")
+    level = logger.level
+    logger.setLevel(logging.ERROR)  # the scheduler's INFO lines would drown the report
+    try:
+        for n in (1, 2):
+            _dask_sweep(res, cfg, spec, n, LocalCluster, Client)
+    finally:
+        logger.setLevel(level)
+
+
+def _dask_sweep(
+    res: Results, cfg: BenchConfig, spec: Any, n: int, local_cluster: Any, client_cls: Any
+) -> None:
+    """One Dask measurement; the cluster's start-up is timed apart (a cluster is long-lived)."""
+    label = f"dask LocalCluster, {n} worker{'s' if n > 1 else ''}"
+    start = time.perf_counter()
+    try:
+        with (
+            local_cluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+                silence_logs=logging.ERROR,
+            ) as cluster,
+            client_cls(cluster) as client,
+        ):
+            startup = time.perf_counter() - start
+            _record_sweep(res, cfg, label, spec, scheduler=client)
+            res.rows["sweep"][-1]["cluster_startup_s"] = startup
+    except Exception as exc:  # a cluster that does not start is a result, not a crash
+        res.add("sweep", label, None, error=f"{type(exc).__name__}: {exc}")
 
 
 # ------------------------------------------------------------------------------ targets
