@@ -1274,6 +1274,12 @@ def add_bench_command(subparsers: Any) -> argparse.ArgumentParser:
     return _configure(parser)
 
 
+def register_cli(subparsers: Any, parsers: Any) -> None:
+    """CLI extension hook (see :mod:`harness.cli`): adds the ``bench`` command."""
+    del parsers  # bench adds no options to run/compare
+    add_bench_command(subparsers)
+
+
 def bench_main(args: argparse.Namespace) -> int:
     """Entry point of the ``bench`` command; returns 0 (misses are results, not errors)."""
     cfg = _config_from_args(args)
@@ -1315,6 +1321,7 @@ __all__ = [
     "markdown_table",
     "python_control_flat",
     "python_control_ocp",
+    "register_cli",
     "run_bench",
     "summarize_samples",
     "thesis_problem",

@@ -379,3 +379,11 @@ def test_sweep_constant_derivatives_match_the_evaluated_ones() -> None:
             np.testing.assert_allclose(
                 getattr(fast, name), getattr(slow, name), rtol=1e-12, atol=1e-12
             )
+
+
+def test_rhc_harness_has_the_bench_command() -> None:
+    from harness.cli import build_parser
+
+    args = build_parser().parse_args(["bench", "--quick", "--only", "correction", "--no-dask"])
+    assert args.handler is bench.bench_main
+    assert bench._config_from_args(args).sections == ("correction",)
