@@ -9,12 +9,13 @@ never raises on non-convergence: it returns a :class:`~rhc.plan.Plan` whose
 
 from __future__ import annotations
 
+import time
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from rhc.ocp import OCP
-from rhc.plan import Plan
+from rhc.plan import Plan, failed_plan
 
 
 @runtime_checkable
@@ -27,3 +28,32 @@ class OCPSolver(Protocol):
     def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
         """Solve from initial state ``x0`` ``(nx,)``; ``warm_start`` is a previous plan."""
         ...
+
+
+def checked_initial_state(
+    x0: np.ndarray, ocp: OCP, solver: str, start: float
+) -> tuple[np.ndarray, Plan | None]:
+    """Validate a solve's initial state.
+
+    Args:
+        x0: Initial state, any array-like of ``nx`` numbers.
+        ocp: The solver's problem (for ``nx``, ``nu`` and the horizon).
+        solver: Solver name, for the failure message.
+        start: ``time.perf_counter()`` at the start of the solve (the failure's wall time).
+
+    Returns:
+        ``(x0 as a float (nx,) array, None)``, or ``(x0, failed plan)`` when ``x0`` is not finite
+        (a solve never raises on a bad numerical input).
+
+    Raises:
+        ValueError: ``x0`` has the wrong shape (a programming error, not a numerical failure).
+    """
+    nx, nu = ocp.model.nx, ocp.model.nu
+    x0 = np.asarray(x0, dtype=float).reshape(-1)
+    if x0.shape != (nx,):
+        raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
+    if not np.all(np.isfinite(x0)):
+        elapsed = time.perf_counter() - start
+        message = f"non-finite initial state {x0}"
+        return x0, failed_plan(nx, nu, ocp.horizon, solver, message, elapsed)
+    return x0, None

@@ -20,7 +20,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from rhc.ocp import OCP
-from rhc.plan import Plan, SolveStatus, failed_plan
+from rhc.plan import Plan, SolveStatus
+from rhc.solvers.base import checked_initial_state
 
 RICCATI_RTOL = 1e-11
 """Relative tolerance of the Riccati and closed-loop integrations."""
@@ -128,20 +129,10 @@ class FiniteHorizonLQ:
     def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
         """Optimal plan from ``x0`` ``(nx,)`` on the fixed grid (``warm_start`` is unused)."""
         del warm_start  # the solution is closed-form; nothing to warm-start
-        nx, nu = self.ocp.model.nx, self.ocp.model.nu
         start = time.perf_counter()
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
-        if x0.shape != (nx,):
-            raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
-        if not np.all(np.isfinite(x0)):
-            return failed_plan(
-                nx,
-                nu,
-                self.ocp.horizon,
-                self.name,
-                f"non-finite initial state {x0}",
-                time.perf_counter() - start,
-            )
+        x0, failure = checked_initial_state(x0, self.ocp, self.name, start)
+        if failure is not None:
+            return failure
         x = self._phi_grid @ x0
         u = np.einsum("kij,kj->ki", self._k_grid, x)
         lam = 2.0 * np.einsum("kij,kj->ki", self._s_grid, x)

@@ -29,6 +29,7 @@ import numpy as np
 
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
+from rhc.solvers.base import checked_initial_state
 from rhc.solvers.ipopt_common import ipopt_options, ipopt_status
 
 METHODS = ("multiple_shooting", "collocation")
@@ -235,18 +236,9 @@ class DirectTranscriptionSolver:
         """Solve from ``x0`` ``(nx,)``; ``warm_start`` is a previous plan (any solver)."""
         nx, nu = self.ocp.model.nx, self.ocp.model.nu
         start = time.perf_counter()
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
-        if x0.shape != (nx,):
-            raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
-        if not np.all(np.isfinite(x0)):
-            return failed_plan(
-                nx,
-                nu,
-                self.ocp.horizon,
-                self.name,
-                f"non-finite initial state {x0}",
-                time.perf_counter() - start,
-            )
+        x0, failure = checked_initial_state(x0, self.ocp, self.name, start)
+        if failure is not None:
+            return failure
         try:
             sol = self._solver(
                 x0=self._initial_guess(x0, warm_start),
