@@ -71,6 +71,12 @@ def check_keys(table: Mapping[str, Any], path: str, known: Sequence[str]) -> Non
 
 def require(table: Mapping[str, Any], key: str, path: str, expected: str) -> Any:
     if key not in table:
+        typo = difflib.get_close_matches(key, [str(k) for k in table], n=1, cutoff=0.6)
+        if typo:  # a misspelt required key: name the typo, not only the absence
+            raise FieldError(
+                join_path(path, typo[0]),
+                f"unknown key {typo[0]!r}; did you mean {key!r}? ({key} is required: {expected})",
+            )
         raise FieldError(join_path(path, key), f"missing required field; expected {expected}")
     return table[key]
 

@@ -362,3 +362,13 @@ def test_with_overrides_revalidates():
 def test_library_folder_holds_only_scenarios():
     assert LIBRARY_DIR.is_dir()
     assert all(p.suffix == ".toml" for p in LIBRARY_DIR.iterdir() if p.is_file())
+
+
+def test_misspelt_required_key_names_the_typo_and_the_intended_key(tmp_path):
+    text = (LIBRARY_DIR / "thesis_ch2_double_integrator_v1.toml").read_text(encoding="utf-8")
+    bad = tmp_path / "typo_v1.toml"
+    bad.write_text(text.replace("period =", "perod ="), encoding="utf-8")
+    with pytest.raises(
+        ScenarioError, match=r"controller\.perod: unknown key 'perod'; did you mean 'period'"
+    ):
+        load_scenario(bad)
