@@ -35,23 +35,35 @@ import io
 import json
 import logging
 import math
-import os
-import platform
 import pstats
 import sys
 import tempfile
 import time
-import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from importlib import metadata
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 
+from harness.bench_baselines import (
+    IpoptKnotBaseline,
+    exact_cost,
+    knot_cost_matrix,
+    python_control_flat,
+    python_control_ocp,
+)
+from harness.bench_results import (
+    LOOP_MODES,
+    Results,
+    Stats,
+    evaluate_targets,
+    format_results,
+    machine_info,
+    markdown_table,
+    summarize_samples,
+    time_calls,
+)
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.plan import Plan
@@ -65,16 +77,8 @@ STATE_BOX = (2.0, 1.0, 2.0, 1.0)
 """Half widths of the box around :data:`THESIS_X0` the initial states are drawn from."""
 QP_BACKENDS = ("daqp", "osqp", "qpoases")
 """QP backends of the ``bspline_flat`` solver that are benchmarked."""
-LIBRARIES = ("numpy", "scipy", "casadi", "mujoco", "daqp", "osqp", "control", "pymunk", "av")
-"""Libraries whose versions are recorded with the results."""
-SAME_OPTIMUM_RTOL = 1e-6
-"""Relative cost difference under which two same-parametrisation optima count as equal."""
-U0_MARGIN = 1e-9
-"""How far inside the box python-control's fixed initial input is put (input units)."""
 ROVER_X0 = (1.0, 0.0, -0.8, 0.0)
 """Initial off-axis point state of the rover runs (m, m/s): inside the 4 m arena."""
-LOOP_MODES = ("ideal", "corrected")
-"""Controller modes whose closed-loop real-time factor is measured."""
 
 
 # ------------------------------------------------------------------------------ configuration
@@ -149,145 +153,6 @@ class BenchConfig:
         return cls(**values)
 
 
-# ------------------------------------------------------------------------------ statistics
-@dataclass(frozen=True)
-class Stats:
-    """Summary of samples (seconds, or any unit): count, median, p10, p90, min, max."""
-
-    n: int
-    median: float
-    p10: float
-    p90: float
-    min: float
-    max: float
-
-
-def summarize_samples(samples: Sequence[float]) -> Stats:
-    """Median and spread of ``samples`` (finite values only; NaNs when there are none)."""
-    a = np.asarray(samples, dtype=float).reshape(-1)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        nan = float("nan")
-        return Stats(0, nan, nan, nan, nan, nan)
-    p10, med, p90 = np.percentile(a, [10.0, 50.0, 90.0])
-    return Stats(int(a.size), float(med), float(p10), float(p90), float(a.min()), float(a.max()))
-
-
-def time_calls(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
-    """Fastest wall time in s of ``repeats`` calls of ``fn`` and the last call's result."""
-    best = math.inf
-    out = None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - start)
-    return best, out
-
-
-# ------------------------------------------------------------------------------ exact cost
-def _interval_maps(
-    a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, h: float, ramp: bool
-) -> tuple[np.ndarray, np.ndarray]:
-    """Exact transition and cost of one interval of ``x' = Ax + Bu`` with ``u`` linear in time.
-
-    The augmented state ``z = [x, u, u']`` (``ramp``) or ``z = [x, u]`` (held input) obeys
-    ``z' = F z``; over ``[0, h]``: ``x(h) = (e^{Fh})[:nx] z(0)`` and
-    ``int_0^h (x'Qx + u'Ru) dt = z(0)' W z(0)`` with ``W = int_0^h e^{F's} C e^{Fs} ds`` by Van
-    Loan's block exponential. Returns ``(phi (nx, nz), W (nz, nz))``.
-    """
-    nx, nu = b.shape
-    nz = nx + (2 if ramp else 1) * nu
-    f = np.zeros((nz, nz))
-    f[:nx, :nx] = a
-    f[:nx, nx : nx + nu] = b
-    if ramp:
-        f[nx : nx + nu, nx + nu :] = np.eye(nu)
-    c = np.zeros((nz, nz))
-    c[:nx, :nx] = q
-    c[nx : nx + nu, nx : nx + nu] = r
-    big = np.block([[-f.T, c], [np.zeros((nz, nz)), f]])
-    e = sla.expm(big * h)
-    e_f = e[nz:, nz:]
-    w = e_f.T @ e[:nz, nz:]
-    return e_f[:nx], 0.5 * (w + w.T)
-
-
-def _linear_model(ocp: OCP) -> tuple[np.ndarray, np.ndarray]:
-    if not ocp.model.is_linear:
-        raise ValueError(f"exact cost needs a linear model, got {ocp.model.name!r}")
-    return ocp.model.linearize_origin()
-
-
-def exact_cost(ocp: OCP, x0: np.ndarray, t: np.ndarray, u: np.ndarray, interp: str) -> float:
-    """Cost ``int (x'Qx + u'Ru) dt + x(T)'Px`` of the input ``u`` applied from ``x0``, exactly.
-
-    The state is propagated exactly (matrix exponential) under the input -- the trajectory a
-    solver reports is not used, so this is an independent evaluation of any solver's answer.
-
-    Args:
-        ocp: Problem with a linear model; the cost runs over ``[t[0], t[-1]]``.
-        x0: Initial state ``(nx,)``.
-        t: Input grid ``(K,)`` in s, strictly increasing.
-        u: Inputs ``(K, nu)`` on ``t``.
-        interp: ``"linear"`` (piecewise linear between grid points) or ``"zoh"`` (``u[i]`` held
-            on ``[t[i], t[i+1])``).
-    """
-    if interp not in ("linear", "zoh"):
-        raise ValueError(f"interp must be 'linear' or 'zoh', got {interp!r}")
-    a, b = _linear_model(ocp)
-    q, r, p = np.asarray(ocp.Q), np.asarray(ocp.R), np.asarray(ocp.P)
-    t = np.asarray(t, dtype=float)
-    u = np.asarray(u, dtype=float)
-    if u.shape != (t.size, b.shape[1]):
-        raise ValueError(f"u must have shape ({t.size}, {b.shape[1]}), got {u.shape}")
-    ramp = interp == "linear"
-    cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-    x = np.asarray(x0, dtype=float).reshape(-1)
-    cost = 0.0
-    for i in range(t.size - 1):
-        h = float(t[i + 1] - t[i])
-        key = round(h, 12)
-        if key not in cache:
-            cache[key] = _interval_maps(a, b, q, r, h, ramp)
-        phi, w = cache[key]
-        parts = [x, u[i]] + ([(u[i + 1] - u[i]) / h] if ramp else [])
-        z = np.concatenate(parts)
-        cost += float(z @ w @ z)
-        x = phi @ z
-    return cost + float(x @ p @ x)
-
-
-def knot_cost_matrix(ocp: OCP, knots: np.ndarray) -> np.ndarray:
-    """``M`` with ``J = v' M v``, ``v = [x0, u(knots[0]), ..., u(knots[-1])]``, ``u`` linear.
-
-    The inputs of a C2 cubic flat-output spline of the double integrator are exactly the
-    piecewise-linear functions on its knots, and with ``x(0) = x0`` fixed every such input is
-    one spline: this is the flat B-spline problem written in the knot values of ``u``.
-    Shape ``(nx + K nu, nx + K nu)``.
-    """
-    a, b = _linear_model(ocp)
-    nx, nu = b.shape
-    k = len(knots)
-    nv = nx + k * nu
-    xmap = np.zeros((nx, nv))
-    xmap[:, :nx] = np.eye(nx)
-
-    def sel(i: int) -> np.ndarray:
-        s = np.zeros((nu, nv))
-        s[:, nx + i * nu : nx + (i + 1) * nu] = np.eye(nu)
-        return s
-
-    m = np.zeros((nv, nv))
-    for i in range(k - 1):
-        h = float(knots[i + 1] - knots[i])
-        phi, w = _interval_maps(a, b, np.asarray(ocp.Q), np.asarray(ocp.R), h, True)
-        z = np.vstack([xmap, sel(i), (sel(i + 1) - sel(i)) / h])
-        m += z.T @ w @ z
-        xmap = phi @ z
-    m += xmap.T @ np.asarray(ocp.P) @ xmap
-    return 0.5 * (m + m.T)
-
-
 # ------------------------------------------------------------------------------ problems
 @dataclass(frozen=True)
 class ThesisProblem:
@@ -334,230 +199,6 @@ def closed_loop_states(
         plan = solver.solve(states[-1])
         states.append(plan.x_at(h) + rng.normal(0.0, noise, size=plan.x.shape[1]))
     return states
-
-
-# ------------------------------------------------------------------------------ results
-@dataclass
-class Results:
-    """Everything measured: ``rows`` per section, ``targets``, ``profiles``, ``machine``."""
-
-    machine: dict[str, Any] = field(default_factory=dict)
-    config: dict[str, Any] = field(default_factory=dict)
-    rows: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
-    targets: list[dict[str, Any]] = field(default_factory=list)
-    profiles: dict[str, str] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-
-    def add(self, section: str, name: str, stats: Stats | None = None, **extra: Any) -> None:
-        """Add a row; ``stats`` (seconds) become ``median_s``, ``p10_s``, ``p90_s``, ``n``."""
-        row: dict[str, Any] = {"name": name}
-        if stats is not None:
-            row.update(median_s=stats.median, p10_s=stats.p10, p90_s=stats.p90, n=stats.n)
-        row.update(extra)
-        self.rows.setdefault(section, []).append(row)
-
-    def row(self, section: str, name: str) -> dict[str, Any] | None:
-        """The row called ``name`` in ``section``, or None."""
-        for r in self.rows.get(section, []):
-            if r["name"] == name:
-                return r
-        return None
-
-    def target(self, name: str, value: float, limit: float, kind: str, unit: str = "") -> None:
-        """Record a target: ``kind`` ``">="`` or ``"<="``; NaN values count as MISS."""
-        ok = bool(np.isfinite(value) and (value >= limit if kind == ">=" else value <= limit))
-        self.targets.append(
-            {"name": name, "value": value, "limit": limit, "kind": kind, "unit": unit, "pass": ok}
-        )
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (NaN and inf written as null)."""
-
-        def clean(v: Any) -> Any:
-            if isinstance(v, dict):
-                return {k: clean(x) for k, x in v.items()}
-            if isinstance(v, list | tuple):
-                return [clean(x) for x in v]
-            if isinstance(v, float | np.floating):
-                return float(v) if math.isfinite(v) else None
-            if isinstance(v, np.integer | np.bool_):
-                return v.item()
-            return v
-
-        return clean(
-            {
-                "machine": self.machine,
-                "config": self.config,
-                "rows": self.rows,
-                "targets": self.targets,
-                "profiles": self.profiles,
-                "notes": self.notes,
-            }
-        )
-
-
-def machine_info() -> dict[str, Any]:
-    """CPU model (``/proc/cpuinfo``), core count, platform, Python and library versions."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    versions = {}
-    for lib in LIBRARIES:
-        try:
-            versions[lib] = metadata.version({"control": "control", "av": "av"}.get(lib, lib))
-        except metadata.PackageNotFoundError:
-            versions[lib] = "not installed"
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float("nan")
-    return {
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "load_1min": load,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "versions": versions,
-    }
-
-
-# ------------------------------------------------------------------------------ baselines
-class IpoptKnotBaseline:
-    """CasADi + IPOPT on the flat B-spline problem written in the knot values of ``u``.
-
-    Decision ``U = [u(knots)]`` (``K nu``), parameter ``x0``; objective ``v'Mv`` from
-    :func:`knot_cost_matrix` (the exact cost), the box as variable bounds. Same feasible set and
-    objective as the project's QP, so the same optimum. Built once; a solve sets ``x0``.
-    """
-
-    def __init__(self, ocp: OCP, knots: np.ndarray, tol: float = 1e-10) -> None:
-        from rhc.solvers.ipopt_common import ipopt_options
-
-        nx, nu = ocp.model.nx, ocp.model.nu
-        self.knots = np.asarray(knots, dtype=float)
-        self.nu = nu
-        n_u = self.knots.size * nu
-        m = knot_cost_matrix(ocp, self.knots)
-        uvar = ca.SX.sym("U", n_u)
-        x0 = ca.SX.sym("x0", nx)
-        v = ca.vertcat(x0, uvar)
-        nlp = {"x": uvar, "p": x0, "f": ca.bilin(ca.DM(m), v, v)}
-        self._solver = ca.nlpsol("bench_knot_ipopt", "ipopt", nlp, ipopt_options(200, tol))
-        self._lbx = np.tile(ocp.lower_bound(), self.knots.size)
-        self._ubx = np.tile(ocp.upper_bound(), self.knots.size)
-
-    def solve(self, x0: np.ndarray, warm: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
-        """Knot inputs ``(K, nu)`` and IPOPT's success flag."""
-        args: dict[str, Any] = {"p": x0, "lbx": self._lbx, "ubx": self._ubx}
-        if warm is not None:
-            args["x0"] = warm.reshape(-1)
-        sol = self._solver(**args)
-        ok = bool(self._solver.stats().get("success", False))
-        return np.asarray(sol["x"], dtype=float).reshape(-1, self.nu), ok
-
-
-def _flat_double_integrator() -> Any:
-    import control.flatsys as fs
-
-    def forward(x: np.ndarray, u: np.ndarray, params: Any = None) -> list[np.ndarray]:
-        return [np.array([x[0], x[1], u[0]]), np.array([x[2], x[3], u[1]])]
-
-    def reverse(z: Sequence[np.ndarray], params: Any = None) -> tuple[np.ndarray, np.ndarray]:
-        return (
-            np.array([z[0][0], z[0][1], z[1][0], z[1][1]]),
-            np.array([z[0][2], z[1][2]]),
-        )
-
-    return fs.FlatSystem(forward, reverse, inputs=2, states=4, name="double_integrator_flat")
-
-
-class _WeightedStageCost:
-    """Stage cost reweighted so python-control's left Riemann sum is a Gauss-Legendre rule.
-
-    ``solve_flat_optimal`` sums ``cost(x(t_i), u(t_i)) (t_{i+1} - t_i)`` over its ``timepts``
-    in order; calling it with ``weight_i / (t_{i+1} - t_i)`` applied makes the sum exact for the
-    piecewise-polynomial integrand (4 Gauss points per piece; weight 0 at the knots, which are
-    in ``timepts`` for the input box).
-    """
-
-    def __init__(self, q: np.ndarray, r: np.ndarray, scale: np.ndarray) -> None:
-        self.q, self.r, self.scale = q, r, scale
-        self.i = 0
-
-    def __call__(self, x: np.ndarray, u: np.ndarray) -> float:
-        value = float(x @ self.q @ x + u @ self.r @ u) * self.scale[self.i]
-        self.i = (self.i + 1) % self.scale.size
-        return value
-
-
-def python_control_flat(ocp: OCP, knots: np.ndarray, x0: np.ndarray, u0: np.ndarray) -> Any:
-    """``control.flatsys.solve_flat_optimal`` on the project's B-spline basis, exact quadrature.
-
-    python-control fixes the initial input; ``u0`` is the project optimum's ``u*(0)`` so the
-    feasible set contains that optimum. Returns the ``SystemTrajectory``.
-    """
-    import control.flatsys as fs
-    import scipy.optimize as so
-
-    xi, wi = np.polynomial.legendre.leggauss(4)
-    lo, hi = knots[:-1, None], knots[1:, None]
-    nodes = (0.5 * (hi - lo) * xi + 0.5 * (lo + hi)).reshape(-1)
-    weights = (0.5 * (hi - lo) * wi).reshape(-1)
-    timepts = np.union1d(knots, nodes)
-    w = np.zeros(timepts.size)
-    w[np.searchsorted(timepts, nodes)] = weights
-    cost = _WeightedStageCost(np.asarray(ocp.Q), np.asarray(ocp.R), w[:-1] / np.diff(timepts))
-    basis = fs.BSplineFamily(knots, 3, smoothness=2, vars=2)
-    sel = np.hstack([np.zeros((2, 4)), np.eye(2)])
-    cons = [(so.LinearConstraint, sel, ocp.lower_bound(), ocp.upper_bound())]
-    p = np.asarray(ocp.P)
-    # An input exactly at a bound at t = 0 (fixed by u0, so the box row there has a zero
-    # gradient) makes SLSQP report "incompatible constraints"; keep u0 a hair inside the box.
-    lb, ub = ocp.lower_bound(), ocp.upper_bound()
-    u0 = np.clip(np.asarray(u0, dtype=float), lb + U0_MARGIN, ub - U0_MARGIN)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return fs.solve_flat_optimal(
-            _flat_double_integrator(),
-            timepts,
-            x0,
-            u0,
-            cost,
-            basis=basis,
-            terminal_cost=lambda x, u: float(x @ p @ x),
-            trajectory_constraints=cons,
-            minimize_method="SLSQP",
-            minimize_options={"ftol": 1e-12, "maxiter": 500},
-        )
-
-
-def python_control_ocp(ocp: OCP, knots: np.ndarray, x0: np.ndarray) -> Any:
-    """``control.optimal.solve_optimal_trajectory`` (shooting; inputs on ``knots``, linear)."""
-    import control
-    import control.optimal as opt
-
-    a, b = _linear_model(ocp)
-    sys_ = control.ss(a, b, np.eye(a.shape[0]), 0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return opt.solve_optimal_trajectory(
-            sys_,
-            knots,
-            x0,
-            opt.quadratic_cost(sys_, np.asarray(ocp.Q), np.asarray(ocp.R)),
-            trajectory_constraints=[
-                opt.input_range_constraint(sys_, ocp.lower_bound(), ocp.upper_bound())
-            ],
-            terminal_cost=opt.quadratic_cost(sys_, np.asarray(ocp.P), None),
-            print_summary=False,
-        )
 
 
 # ------------------------------------------------------------------------------ solvers
@@ -1045,73 +686,6 @@ def _dask_sweep(
         res.add("sweep", label, None, error=f"{type(exc).__name__}: {exc}")
 
 
-# ------------------------------------------------------------------------------ targets
-def evaluate_targets(res: Results) -> None:
-    """The performance targets, each a ratio or median measured in this run."""
-    qp = res.row("solvers", "bspline_flat QP daqp (box, cold)")
-    qp_warm = res.row("solvers", "bspline_flat QP daqp (box, closed-loop warm)")
-    um = res.row("solvers", "bspline_flat map (no box)")
-    ip = res.row("solvers", "CasADi+IPOPT same B-spline problem (box, cold)")
-    tr = res.row("solvers", "CasADi+IPOPT transcription multiple_shooting N=50 (box)")
-    pc = res.row("solvers", "python-control flatsys.solve_flat_optimal, same B-spline basis (box)")
-    if qp and ip:
-        res.target(
-            "flat QP vs IPOPT same problem (speed-up)",
-            ip["median_s"] / qp["median_s"],
-            50.0,
-            ">=",
-            "x",
-        )
-        res.target(
-            "IPOPT same problem: cost rel. difference",
-            ip["max_rel_cost_vs_qp"],
-            SAME_OPTIMUM_RTOL,
-            "<=",
-        )
-    if qp and tr:
-        res.target(
-            "flat QP vs IPOPT transcription (speed-up)",
-            tr["median_s"] / qp["median_s"],
-            50.0,
-            ">=",
-            "x",
-        )
-    if qp and pc:
-        res.target(
-            "flat QP vs python-control flat (speed-up)",
-            pc["median_s"] / qp["median_s"],
-            1000.0,
-            ">=",
-            "x",
-        )
-        res.target(
-            "python-control flat: cost rel. difference",
-            pc["max_rel_cost_vs_qp"],
-            SAME_OPTIMUM_RTOL,
-            "<=",
-        )
-    if qp:
-        res.target("constrained solve median (cold)", qp["median_s"] * 1e6, 50.0, "<=", "us")
-    if qp_warm:
-        res.target("constrained solve median (warm)", qp_warm["median_s"] * 1e6, 50.0, "<=", "us")
-    if um:
-        res.target("unconstrained solve median", um["median_s"] * 1e6, 10.0, "<=", "us")
-    for label in ("no box, unconstrained", "box, active_set"):
-        row = res.row("correction", f"extremal.correct on-line part ({label})")
-        if row:
-            res.target(f"correction on-line / solve ({label})", row["ratio_to_solve"], 0.10, "<=")
-    for row in res.rows.get("closed_loop", []):
-        for mode in LOOP_MODES:
-            if row["name"].startswith(f"mujoco_rover closed loop ({mode},") and "rtf" in row:
-                res.target(
-                    f"MuJoCo closed loop real-time factor ({mode}, no video)",
-                    row["rtf"],
-                    100.0,
-                    ">=",
-                    "x",
-                )
-
-
 # ------------------------------------------------------------------------------ running
 def run_bench(cfg: BenchConfig, progress: Callable[[str], None] | None = None) -> Results:
     """Run the configured sections and evaluate the targets."""
@@ -1135,99 +709,6 @@ def run_bench(cfg: BenchConfig, progress: Callable[[str], None] | None = None) -
         bench_sweep(cfg, res)
     evaluate_targets(res)
     return res
-
-
-def _fmt_time(s: float) -> str:
-    if not isinstance(s, float | int) or not math.isfinite(s):
-        return "-"
-    if s < 1e-3:
-        return f"{s * 1e6:.1f} us"
-    if s < 1.0:
-        return f"{s * 1e3:.2f} ms"
-    return f"{s:.2f} s"
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return "-"
-        return f"{v:.3g}"
-    return str(v)
-
-
-def format_results(res: Results) -> str:
-    """Human-readable report: machine, one table per section, targets with PASS / MISS."""
-    m = res.machine
-    lines = [
-        f"rhc-testbed bench  {m.get('date', '')}",
-        f"cpu: {m.get('cpu')}  cores: {m.get('cores')}  load(1 min): {_fmt(m.get('load_1min'))}",
-        f"platform: {m.get('platform')}  python {m.get('python')}",
-        "versions: " + ", ".join(f"{k} {v}" for k, v in m.get("versions", {}).items()),
-    ]
-    for section, rows in res.rows.items():
-        lines += ["", f"== {section} =="]
-        for row in rows:
-            if "median_s" in row:
-                head = (
-                    f"  {row['name']:<66} median {_fmt_time(row['median_s']):>10}  "
-                    f"p10 {_fmt_time(row['p10_s']):>10}  p90 {_fmt_time(row['p90_s']):>10}  "
-                    f"n {row['n']}"
-                )
-            else:
-                head = f"  {row['name']}"
-            rest = {
-                k: v for k, v in row.items() if k not in ("name", "median_s", "p10_s", "p90_s", "n")
-            }
-            lines.append(head)
-            if rest:
-                lines.append("      " + "  ".join(f"{k}={_fmt(v)}" for k, v in rest.items()))
-    lines += ["", "== targets =="]
-    for t in res.targets:
-        lines.append(
-            f"  {'PASS' if t['pass'] else 'MISS'}  {t['name']:<52} {_fmt(t['value'])} {t['unit']}"
-            f"  (target {t['kind']} {_fmt(t['limit'])} {t['unit']})"
-        )
-    for name, text in res.profiles.items():
-        lines += ["", f"== profile: {name} ==", text]
-    return "\n".join(lines)
-
-
-def _cell(row: dict[str, Any]) -> str:
-    if row.get("median_s") is not None:
-        return (
-            f"{_fmt_time(row['median_s'])} (p10 {_fmt_time(row['p10_s'])}, "
-            f"p90 {_fmt_time(row['p90_s'])}, n {row['n']})"
-        )
-    keys = ("rtf", "fps", "runs_per_s", "steps_per_s", "value_s", "error")
-    parts = [f"{k} {_fmt(row[k])}" for k in keys if k in row and row[k] is not None]
-    return ", ".join(parts) or "-"
-
-
-def markdown_table(data: dict[str, Any]) -> str:
-    """Markdown of a saved result (:meth:`Results.to_json`): machine line, rows, targets."""
-    m = data.get("machine", {})
-    versions = ", ".join(f"{k} {v}" for k, v in m.get("versions", {}).items())
-    quick = " (quick)" if data.get("config", {}).get("n_states", 200) < 200 else ""
-    lines = [
-        f"### {m.get('date', '')}{quick}",
-        "",
-        f"{m.get('cpu')}, {m.get('cores')} cores, load {_fmt(m.get('load_1min'))}; "
-        f"{m.get('platform')}; Python {m.get('python')}; {versions}",
-        "",
-        "| section | measurement | result |",
-        "|---|---|---|",
-    ]
-    for section, rows in data.get("rows", {}).items():
-        for row in rows:
-            lines.append(f"| {section} | {row['name']} | {_cell(row)} |")
-    lines += ["", "| target | value | criterion | |", "|---|---|---|---|"]
-    for t in data.get("targets", []):
-        value = "-" if t["value"] is None else f"{_fmt(float(t['value']))} {t['unit']}"
-        lines.append(
-            f"| {t['name']} | {value} | {t['kind']} {_fmt(float(t['limit']))} {t['unit']} "
-            f"| {'PASS' if t['pass'] else 'MISS'} |"
-        )
-    return "\n".join(lines) + "\n"
 
 
 def _config_from_args(args: argparse.Namespace) -> BenchConfig:

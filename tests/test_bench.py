@@ -25,6 +25,7 @@ from harness.bench import (
     thesis_problem,
     time_calls,
 )
+from harness.bench_results import SAME_OPTIMUM_RTOL
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.solvers import make_solver
@@ -164,7 +165,7 @@ def test_python_control_flat_reaches_the_qp_optimum_on_a_small_problem() -> None
     u = np.asarray(traj.eval(knots)[1]).T
     # Same basis and exact quadrature: the criterion the benchmark itself uses.
     assert exact_cost(ocp, x0, knots, u, "linear") == pytest.approx(
-        plan.cost, rel=bench.SAME_OPTIMUM_RTOL
+        plan.cost, rel=SAME_OPTIMUM_RTOL
     )
 
 
