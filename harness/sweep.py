@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import contextlib
 import copy
 import csv
 import hashlib
@@ -49,7 +50,7 @@ import sys
 import time
 import tomllib
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -778,13 +779,50 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+WORKER_THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+"""Thread-count variables set to 1 for local worker processes (unless already set).
+
+Each run does many small matrix operations; with a multi-threaded BLAS in every worker, N
+workers on N cores oversubscribe them. Measured on 2 shared cores (108 ODE runs, 2 workers,
+three interleaved pairs): 6.5, 8.9, 6.6 runs/s with two BLAS threads per worker against
+11.8, 11.6, 7.1 runs/s with one. Dask's nanny sets the same variables for its workers.
+"""
+
+
+@contextlib.contextmanager
+def single_threaded_children() -> Iterator[None]:
+    """Within the block, processes started inherit ``WORKER_THREAD_ENV`` = 1 (user values kept).
+
+    The parent's own environment is restored on exit; its already loaded libraries are not
+    affected.
+    """
+    saved = {name: os.environ.get(name) for name in WORKER_THREAD_ENV}
+    for name in WORKER_THREAD_ENV:
+        os.environ.setdefault(name, "1")
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def _iter_local(tasks: Sequence[RunTask], workers: int, out_dir: str) -> Any:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
     try:
-        futures = {pool.submit(execute_run, task, out_dir): task for task in tasks}
+        with single_threaded_children():  # spawn-context workers start during submit
+            futures = {pool.submit(execute_run, task, out_dir): task for task in tasks}
         for fut in cf.as_completed(futures):
             yield fut.result()
     finally:

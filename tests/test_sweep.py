@@ -392,3 +392,14 @@ def test_cli_unknown_bare_name_exits_2_and_lists_the_library(capsys):
     err = capsys.readouterr().err
     assert "no such sweep file" in err
     assert all(name in err for name in sw.list_sweeps())
+
+
+def test_local_workers_get_single_threaded_math_libraries(monkeypatch):
+    for name in sw.WORKER_THREAD_ENV:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")  # a user's choice is kept
+    with sw.single_threaded_children():
+        assert os.environ["OMP_NUM_THREADS"] == os.environ["OPENBLAS_NUM_THREADS"] == "1"
+        assert os.environ["MKL_NUM_THREADS"] == "3"
+    assert not {"OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"} & set(os.environ)  # restored
+    assert os.environ["MKL_NUM_THREADS"] == "3"
