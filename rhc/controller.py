@@ -380,10 +380,11 @@ class _DeferredController(_BaseController):
         super().reset()
         self._pending = None
 
-    def _take_pending(self, t: float) -> tuple[_Pending | None, InputSchedule | None, str | None]:
-        """Check the plan meant for this period: ``(pending, fallback schedule, reason)``.
+    def _take_pending(self, t: float) -> tuple[_Pending | None, InputSchedule, str | None]:
+        """Check the plan meant for this period: ``(pending, schedule, reason)``.
 
-        A usable pending plan is returned with a ``None`` schedule; otherwise the fallback.
+        A usable pending plan is returned with its nominal schedule and no reason; otherwise
+        ``None``, the fallback schedule and the reason for it.
         """
         pending = self._pending
         if pending is None:
@@ -392,7 +393,7 @@ class _DeferredController(_BaseController):
             return None, self._fallback(t), "deadline missed"
         if not pending.plan.success:
             return None, self._fallback(t), _failure_reason(pending.plan)
-        return pending, None, None
+        return pending, PlanInput(pending.plan), None
 
     def _missed(self, busy_time: float) -> bool:
         return self.settings.delay_source == "measured" and busy_time > self.period
@@ -440,9 +441,9 @@ class PredictAheadController(_DeferredController):
         if pending is not None:
             self._applied = _Applied(pending.plan, t)
             schedule = PlanInput(pending.plan)
-            if self.corrects and pending.data is None:
+            if self.corrects and (pending.data is None or pending.x_pred is None):
                 reason = f"sweep failed, nominal input applied: {pending.sweep_error}"
-            elif self.corrects:
+            elif self.corrects and pending.data is not None and pending.x_pred is not None:
                 start = time.perf_counter()
                 corr = extremal.correct(pending.data, x - pending.x_pred, self.period)
                 info["correction_time"] = time.perf_counter() - start
@@ -457,7 +458,7 @@ class PredictAheadController(_DeferredController):
         plan, elapsed = self._solve(x_pred)
         busy = elapsed
         data, sweep_error = None, None
-        if self.corrects and plan.success:
+        if self.hamiltonian is not None and plan.success:  # set exactly when correcting
             start = time.perf_counter()
             try:
                 data = extremal.prepare(plan, self.hamiltonian, self._sweep_settings)

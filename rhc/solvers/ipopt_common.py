@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 from rhc.plan import SolveStatus
 
@@ -11,7 +12,7 @@ _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed", "Not_Enough_
 _MAX_ITER = {"Maximum_Iterations_Exceeded", "Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded"}
 
 
-def ipopt_options(max_iter: int, tol: float) -> dict:
+def ipopt_options(max_iter: int, tol: float) -> dict[str, Any]:
     """``nlpsol`` options: silent IPOPT (no banner, no timing print), given limits."""
     return {
         "print_time": False,

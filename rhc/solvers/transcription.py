@@ -137,7 +137,7 @@ class DirectTranscriptionSolver:
         lbw, ubw = [], []
         lb, ub = ocp.lower_bound(), ocp.upper_bound()
         self._x_idx, self._u_idx, self._cont_rows = [], [], [np.arange(nx)]
-        cost = 0
+        cost: ca.MX = ca.MX(0)
         offset_w, offset_g = 0, nx
 
         def add_w(v: ca.MX, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -216,20 +216,20 @@ class DirectTranscriptionSolver:
     def _initial_guess(self, x0: np.ndarray, warm_start: Plan | None) -> np.ndarray:
         """Primal guess: the previous plan sampled on this grid, else ``x0`` held, ``u = 0``."""
         w0 = np.zeros(self._n_w)
-        ok = warm_start is not None and np.all(np.isfinite(warm_start.x))
+        guess = warm_start if warm_start is not None and np.all(np.isfinite(warm_start.x)) else None
         lb, ub = self.ocp.lower_bound(), self.ocp.upper_bound()
         for k, idx in enumerate(self._x_idx):
-            w0[idx] = warm_start.x_at(self.t_grid[k]) if ok else x0
+            w0[idx] = guess.x_at(self.t_grid[k]) if guess is not None else x0
         h = self.ocp.horizon / self.n_intervals
         for k, idx in enumerate(self._u_idx):
-            u = warm_start.u_at(self.t_grid[k] + 0.5 * h) if ok else np.zeros(idx.size)
+            u = guess.u_at(self.t_grid[k] + 0.5 * h) if guess is not None else np.zeros(idx.size)
             w0[idx] = np.clip(u, lb, ub)
         if self.method == "collocation":
             tau = _radau_coefficients(self.collocation_degree)[0]
             for k, group in enumerate(self._colloc_idx):
                 for j, idx in enumerate(group, start=1):
                     tk = self.t_grid[k] + tau[j] * h
-                    w0[idx] = warm_start.x_at(tk) if ok else x0
+                    w0[idx] = guess.x_at(tk) if guess is not None else x0
         return w0
 
     def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
