@@ -21,6 +21,7 @@ shape. :func:`casadi_flat_functions` gives the same maps as named CasADi functio
 
 from __future__ import annotations
 
+import math
 import numbers
 from dataclasses import dataclass
 from types import ModuleType
@@ -161,6 +162,28 @@ def flat_input_to_wrench(u: np.ndarray, s: np.ndarray, params: FlatParams) -> np
         raise ValueError(f"u and s batch sizes differ: {ub.shape[0]} vs {sb.shape[0]}")
     out = _input_to_wrench(np, *ub.T, *sb[:, 2:5].T, params.mass, params.inertia, params.la)
     return _out(np.column_stack(out), single_u and single_s)
+
+
+def flat_input_to_wrench_scalar(
+    u1: float, u2: float, th: float, v: float, w: float, mass: float, inertia: float, la: float
+) -> tuple[float, float]:
+    """:func:`flat_input_to_wrench` for one state on Python floats (a plant's physics step).
+
+    The same arithmetic in the same order as the vectorised map, so the result is
+    bit-identical to it; about 20 times cheaper than the numpy call on ``(2,)`` arrays.
+
+    Args:
+        u1, u2: ``u = p''`` in m/s^2.
+        th, v, w: Heading (rad), forward speed (m/s), yaw rate (rad/s).
+        mass, inertia, la: ``M`` (kg), ``J`` (kg m^2), ``La`` (m), e.g. from :class:`FlatParams`.
+
+    Returns:
+        ``(F, tau)`` in N and N m.
+    """
+    c, s = math.cos(th), math.sin(th)
+    a_long = la * (w * w) + c * u1 + s * u2
+    a_lat = -v * w - s * u1 + c * u2
+    return mass * a_long, inertia * a_lat / la
 
 
 def wrench_to_flat_input(wrench: np.ndarray, s: np.ndarray, params: FlatParams) -> np.ndarray:

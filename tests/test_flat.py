@@ -10,6 +10,7 @@ from rhc.flat import (
     FlatParams,
     casadi_flat_functions,
     flat_input_to_wrench,
+    flat_input_to_wrench_scalar,
     flat_to_unicycle,
     unicycle_to_flat,
     wrench_to_flat_input,
@@ -151,3 +152,32 @@ def test_params_from_model_and_validation() -> None:
         unicycle_to_flat(np.zeros(4), PARAMS)
     with pytest.raises(ValueError, match="batch sizes differ"):
         flat_input_to_wrench(np.zeros((3, 2)), np.zeros((2, 5)), PARAMS)
+
+
+def test_scalar_input_map_is_bit_identical_to_the_vectorised_map() -> None:
+    """The per-physics-step scalar map must give exactly the numpy map's numbers (a plant
+    switching between them must not change a single logged value): equality, no tolerance."""
+    rng = np.random.default_rng(7)
+    n = 5000
+    u = rng.normal(scale=[2.0, 2.0], size=(n, 2))
+    s = np.column_stack(
+        [
+            np.zeros((n, 2)),
+            np.concatenate([rng.uniform(-4, 4, n // 2), rng.uniform(-300, 300, n - n // 2)]),
+            rng.normal(scale=1.5, size=n),
+            rng.normal(scale=3.0, size=n),
+        ]
+    )
+    m, j, la = PARAMS.mass, PARAMS.inertia, PARAMS.la
+    scalar = np.array(
+        [
+            flat_input_to_wrench_scalar(float(a), float(b), float(th), float(v), float(w), m, j, la)
+            for (a, b), (th, v, w) in zip(u, s[:, 2:], strict=True)
+        ]
+    )
+    single = np.array([flat_input_to_wrench(u[i], s[i], PARAMS) for i in range(200)])
+    np.testing.assert_array_equal(scalar[:200], single)  # the (2,) call a plant used to make
+    np.testing.assert_array_equal(scalar, flat_input_to_wrench(u, s, PARAMS))
+    # and it is the right map: p'' = u through the forward map (round-off only)
+    back = wrench_to_flat_input(scalar, s, PARAMS)
+    np.testing.assert_allclose(back, u, rtol=0, atol=1e-9)

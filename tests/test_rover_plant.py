@@ -288,3 +288,53 @@ def test_chassis_spin_is_detected() -> None:
     seg = plant.advance(lambda tau: np.zeros(2), 250)
     assert seg.failure is not None and "chassis spinning" in seg.failure.cause
     assert seg.failure.time == pytest.approx(0.1, abs=2 * plant.dt)
+
+
+def _reads_from_python(plant: MujocoRoverPlant) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """``x``, heading, yaw rate and wheel slip read with one MuJoCo call per quantity."""
+    import mujoco
+
+    m, d, idx = plant.model, plant.data, plant.index
+    vel = np.zeros(6)
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, idx.offaxis_site, vel, 0)
+    p = d.site_xpos[idx.offaxis_site]
+    x = np.array([p[0], vel[3], p[1], vel[4]])
+    xm = d.xmat[idx.chassis_body]
+    th = math.atan2(xm[3], xm[0])
+    w = float(vel[2])
+    e = np.array([math.cos(th), math.sin(th)])
+    slip = np.empty(2)
+    for k, (body, dof) in enumerate(zip(idx.wheel_bodies, idx.wheel_dofs, strict=True)):
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)
+        slip[k] = d.qvel[dof] * plant.constants.wheel_radius - float(e @ vel[3:5])
+    return x, th, w, slip
+
+
+def test_per_step_reads_equal_direct_mujoco_queries_bit_for_bit() -> None:
+    """The plant reads its state through frame sensors evaluated inside mj_step1; they must
+    equal mj_objectVelocity / site_xpos / xmat queried from Python exactly (no tolerance),
+    so that every logged channel is the one a direct read would give."""
+    plant = _plant(actuator_lag=0.05, wheel_damping=1e-3, wheel_frictionloss=5e-3)
+    plant.reset(X0, np.random.default_rng(3))
+    for k in range(60):
+        plant.measure()  # mj_step1 of this step (the advance reuses it)
+        x, th, w, slip = _reads_from_python(plant)
+        seg = plant.advance(lambda tau, k=k: _u_smooth(k * plant.dt + tau) * 4.0, 1)
+        np.testing.assert_array_equal(seg.x[0], x)
+        assert seg.extra["heading"][0] == th and seg.extra["yaw_rate"][0] == w
+        np.testing.assert_array_equal(seg.extra["wheel_slip"][0], slip)
+    # one long segment equals the same steps taken one at a time
+    a, b = _plant(), _plant()
+    a.reset(X0, np.random.default_rng(0))
+    b.reset(X0, np.random.default_rng(0))
+    long = a.advance(lambda tau: _u_smooth(tau), 40)
+    short = [b.advance(lambda tau, k=k: _u_smooth(k * b.dt + tau), 1) for k in range(40)]
+    np.testing.assert_array_equal(
+        long.x, np.concatenate([short[0].x[:1]] + [s.x[1:] for s in short])
+    )
+    for key in ("wheel_slip", "qpos", "heading"):
+        whole = np.concatenate([short[0].extra[key][:1]] + [s.extra[key][1:] for s in short])
+        np.testing.assert_array_equal(long.extra[key], whole)
+    np.testing.assert_array_equal(
+        long.extra["wheel_torque"], np.concatenate([s.extra["wheel_torque"] for s in short])
+    )

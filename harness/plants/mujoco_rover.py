@@ -9,7 +9,10 @@ range -> MuJoCo (optional first-order lag, bearing losses, friction, contacts).
 
 Measurement: the off-axis site's position and velocity, ``[p_x, v_x, p_y, v_y]`` (m, m/s),
 read between ``mj_step1`` and ``mj_step2`` so that the state and the input computed from
-it belong to the same instant (reading after ``mj_step`` is one step stale).
+it belong to the same instant (reading after ``mj_step`` is one step stale). The plant reads
+it, the heading and the wheel velocities from frame sensors it adds to the scene
+(:data:`_SENSORS`, evaluated inside ``mj_step1``), and runs each physics step on Python
+floats; the failure checks run at every step.
 
 Per-step channels in :attr:`PlantSegment.extra`:
 
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -44,8 +48,11 @@ from harness.rover_model import (
     rover_constants,
     rover_index,
 )
-from rhc.flat import FlatParams, flat_input_to_wrench
+from rhc.flat import FlatParams, flat_input_to_wrench_scalar
 from rhc.models import NominalModel
+
+if TYPE_CHECKING:
+    from dm_control import mjcf
 
 HEADING_POLICIES = ("from_velocity", "given")
 """``from_velocity``: heading along the initial velocity, or toward the target when the
@@ -54,6 +61,21 @@ velocity is zero; ``given``: ``initial_heading``."""
 _NAME = "rover"
 _NODE_CHANNELS = ("qpos", "heading", "yaw_rate", "wheel_slip")  # (n+1)-row channels
 _VEL_EPS = 1e-9  # m/s: below this the initial velocity counts as zero
+_SENSORS = (
+    # (name, sensor, objtype, element kind, element): each 3 values, world frame
+    ("offaxis_pos", "framepos", "site", "site", "offaxis_point"),
+    ("offaxis_linvel", "framelinvel", "site", "site", "offaxis_point"),
+    ("offaxis_angvel", "frameangvel", "site", "site", "offaxis_point"),
+    ("chassis_xaxis", "framexaxis", "xbody", "body", "chassis"),
+    ("chassis_zaxis", "framezaxis", "xbody", "body", "chassis"),
+    ("right_wheel_linvel", "framelinvel", "body", "body", "right_wheel"),
+    ("left_wheel_linvel", "framelinvel", "body", "body", "left_wheel"),
+)
+"""What the plant reads every physics step, as MuJoCo frame sensors (computed inside
+``mj_step1`` by the same ``mj_objectVelocity`` and copies of ``site_xpos`` / ``xmat`` that a
+read from Python would use, so the values are identical, without a call per quantity).
+Named ``"rover_<name>"``; ``"body"`` is the inertial frame (as ``mjOBJ_BODY``), ``"xbody"``
+the body frame (``xmat``)."""
 
 
 @dataclass(frozen=True)
@@ -173,6 +195,7 @@ class MujocoRoverPlant:
             dt=params.dt,
             arena_half_size=params.arena_half_size,
         )
+        _add_sensors(scene)
         self.model = compile_scene(scene)
         self.data = mujoco.MjData(self.model)
         self._warn_numbers = self.data.warning.number  # a live view of the counters
@@ -186,11 +209,13 @@ class MujocoRoverPlant:
         )
         self._gear_nominal = params.gear * params.nominal_gear_factor
         self._ctrl_lim = params.torque_limit / params.gear
-        self._vel6 = np.zeros(6)
+        self._heading_dir = np.zeros(2)  # [cos th, sin th] for the slip projection
+        self._bind_views()
         self._time = 0.0
         self._fresh = False
         self._warnings = 0
-        self._slip_time = np.zeros(2)
+        self._warn_seen = (b"", False)  # (counter bytes, their verdict): see _warned
+        self._slip_time = [0.0, 0.0]  # s above slip_speed, (right, left)
         self._spin_time = 0.0
         self.failure: PlantFailure | None = None
         self._x = np.zeros(4)
@@ -198,44 +223,86 @@ class MujocoRoverPlant:
 
     # -- reading the truth ------------------------------------------------------------
 
+    def _bind_views(self) -> None:
+        """Views into ``self.data`` used every physics step (MjData never reallocates)."""
+        d, idx = self.data, self.index
+        self._sensordata = d.sensordata
+        adr = {name: int(self.model.sensor(_NAME + "_" + name).adr[0]) for name, *_ in _SENSORS}
+        self._adr = adr
+        w_r, w_l = adr["right_wheel_linvel"], adr["left_wheel_linvel"]
+        self._wheel_lin = (d.sensordata[w_r : w_r + 2], d.sensordata[w_l : w_l + 2])
+        self._qpos_rover = d.qpos[idx.qpos_adr : idx.qpos_adr + ROVER_NQ]  # (9,)
+        self._qvel = d.qvel  # (nv,)
+        self._ctrl = d.ctrl  # (nu,)
+        self._qfrc_actuator = d.qfrc_actuator  # (nv,)
+
+    def _read_scalars(self) -> tuple[float, float, float, float, float, float, float, float]:
+        """``(p_x, v_x, p_y, v_y, th, v, w, c33)`` as floats from the step1-consistent data.
+
+        ``c33`` is the z component of the chassis z axis (the cosine of its tilt).
+        """
+        sd, adr = self._sensordata.tolist(), self._adr
+        px, py = sd[adr["offaxis_pos"]], sd[adr["offaxis_pos"] + 1]
+        vx, vy = sd[adr["offaxis_linvel"]], sd[adr["offaxis_linvel"] + 1]
+        w = sd[adr["offaxis_angvel"] + 2]
+        th = math.atan2(sd[adr["chassis_xaxis"] + 1], sd[adr["chassis_xaxis"]])
+        v = math.cos(th) * vx + math.sin(th) * vy
+        return px, vx, py, vy, th, v, w, sd[adr["chassis_zaxis"] + 2]
+
     def _read(self) -> tuple[np.ndarray, float, float, float]:
         """``(x (4,), th, v, w)`` from the current (step1-consistent) data."""
-        d, idx = self.data, self.index
-        mujoco.mj_objectVelocity(
-            self.model, d, mujoco.mjtObj.mjOBJ_SITE, idx.offaxis_site, self._vel6, 0
-        )
-        p = d.site_xpos[idx.offaxis_site]
-        xm = d.xmat[idx.chassis_body]
-        th = math.atan2(xm[3], xm[0])
-        vx, vy = self._vel6[3], self._vel6[4]
-        v = math.cos(th) * vx + math.sin(th) * vy
-        w = float(self._vel6[2])
-        return np.array([p[0], vx, p[1], vy]), th, v, w
+        px, vx, py, vy, th, v, w, _ = self._read_scalars()
+        return np.array([px, vx, py, vy]), th, v, w
 
     def _warning_count(self) -> int:
         return int(self._warn_numbers.sum())
+
+    def _warned(self) -> bool:
+        """True when MuJoCo's warning counters exceed those at reset.
+
+        The verdict is memoised on the counters' bytes: unchanged counters (every step of a
+        healthy run) cost one byte comparison instead of a reduction.
+        """
+        raw = self._warn_numbers.tobytes()
+        seen, verdict = self._warn_seen
+        if raw != seen:
+            verdict = self._warning_count() > self._warnings
+            self._warn_seen = (raw, verdict)
+        return verdict
 
     def _warning_cause(self) -> str:
         names = [mujoco.mjtWarning(i).name for i in np.flatnonzero(self._warn_numbers)]
         return "MuJoCo warning " + ", ".join(names) + " (MuJoCo reset or zeroed part of its state)"
 
     def _wheel_slip(self, th: float) -> np.ndarray:
-        d, idx = self.data, self.index
-        e = np.array([math.cos(th), math.sin(th)])
+        """Rim speed minus wheel-centre forward speed ``(2,)`` m/s, (right, left)."""
+        return np.array(self._wheel_slip_scalars(th))
+
+    def _wheel_slip_scalars(self, th: float) -> tuple[float, float]:
+        e, (lin_r, lin_l) = self._heading_dir, self._wheel_lin
+        e[0] = math.cos(th)
+        e[1] = math.sin(th)
         r = self.constants.wheel_radius
-        slip = np.empty(2)
-        for k, (body, dof) in enumerate(zip(idx.wheel_bodies, idx.wheel_dofs, strict=True)):
-            mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_BODY, body, self._vel6, 0)
-            slip[k] = d.qvel[dof] * r - float(e @ self._vel6[3:5])
-        return slip
+        dof_r, dof_l = self.index.wheel_dofs
+        qvel = self._qvel
+        # the projection stays a numpy dot (BLAS rounding), as every slip value ever logged
+        return float(qvel[dof_r] * r - e.dot(lin_r)), float(qvel[dof_l] * r - e.dot(lin_l))
 
     def _wheel_torques(self, force: float, torque: float) -> np.ndarray:
         r, b = self.constants.wheel_radius, self.constants.half_track
         return np.array([0.5 * r * (force + torque / b), 0.5 * r * (force - torque / b)])
 
     def _set_ctrl(self, wheel_torque: np.ndarray) -> None:
-        ctrl = np.clip(wheel_torque / self._gear_nominal, -self._ctrl_lim, self._ctrl_lim)
-        self.data.ctrl[list(self.index.actuators)] = ctrl
+        self._set_ctrl_scalars(float(wheel_torque[0]), float(wheel_torque[1]))
+
+    def _set_ctrl_scalars(self, torque_r: float, torque_l: float) -> None:
+        """Motor commands ``tau_wheel / gear`` clipped to the actuator range (NaN passes)."""
+        lim, gear = self._ctrl_lim, self._gear_nominal
+        act_r, act_l = self.index.actuators
+        c = torque_r / gear
+        self._ctrl[act_r] = lim if c > lim else -lim if c < -lim else c
+        c = torque_l / gear
+        self._ctrl[act_l] = lim if c > lim else -lim if c < -lim else c
 
     # -- Plant protocol ---------------------------------------------------------------
 
@@ -342,7 +409,7 @@ class MujocoRoverPlant:
         d.time = 0.0
         self._time = 0.0
         self._fresh = False
-        self._slip_time[:] = 0.0
+        self._slip_time = [0.0, 0.0]
         self._spin_time = 0.0
         self._step1()
         x, th, _, w = self._read()
@@ -355,6 +422,7 @@ class MujocoRoverPlant:
             "wheel_slip": self._wheel_slip(th),
         }
         self._warnings = self._warning_count()
+        self._warn_seen = (b"", False)
         if self.failure is None and self._warnings > 0:
             self.failure = PlantFailure(0.0, self._warning_cause() + " during reset")
 
@@ -374,80 +442,139 @@ class MujocoRoverPlant:
             self.failure = PlantFailure(0.0, "alignment phase diverged: " + self._warning_cause())
 
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
-        """Run ``n_steps`` physics steps applying ``schedule(tau)`` (held over each step)."""
+        """Run ``n_steps`` physics steps applying ``schedule(tau)`` (held over each step).
+
+        Every step works on Python floats and preallocated views of the MuJoCo data (the
+        per-step cost is a few microseconds besides ``mj_step1`` / ``mj_step2``); every
+        failure condition is checked at the step it occurs.
+        """
         if not (isinstance(n_steps, int | np.integer) and n_steps >= 1):
             raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
         n = int(n_steps)
         d, m, idx = self.data, self.model, self.index
-        nq = ROVER_NQ
-        t = np.empty(n + 1)
-        xs = np.empty((n + 1, 4))
+        p, dt = self.params, self.dt
+        # per-step rows collected as tuples of floats, stacked once after the loop
+        t: list[float] = []
+        xs: list[tuple[float, float, float, float]] = []
         us = np.empty((n, 2))
-        qpos = np.empty((n + 1, nq))
-        heading = np.empty(n + 1)
-        yaw_rate = np.empty(n + 1)
-        torque = np.empty((n, 2))
-        slip = np.empty((n + 1, 2))
+        qpos: list[list[float]] = []
+        heading: list[float] = []
+        yaw_rate: list[float] = []
+        torque: list[tuple[float, float]] = []
+        slip: list[tuple[float, float]] = []
         fext = np.zeros((n, 2))
-        q0, dofs = idx.qpos_adr, list(idx.wheel_dofs)
+        dof_r, dof_l = idx.wheel_dofs
         chassis, site = idx.chassis_body, idx.offaxis_site
         m_eff = self.constants.m_eff
+        mass, inertia, la = self.flat.mass, self.flat.inertia, self.flat.la
+        radius = self.constants.wheel_radius
+        half_r, half_track = 0.5 * radius, self.constants.half_track
+        qvel, qpos_rover, qfrc = self._qvel, self._qpos_rover, self._qfrc_actuator
+        sensordata, adr = self._sensordata, self._adr
+        a_pos, a_vel, a_ang = adr["offaxis_pos"], adr["offaxis_linvel"], adr["offaxis_angvel"]
+        a_xax, a_zax = adr["chassis_xaxis"], adr["chassis_zaxis"]
+        e, (lin_r, lin_l) = self._heading_dir, self._wheel_lin
+        max_tilt, spin_rate, spin_duration = p.max_tilt, p.spin_rate, p.spin_duration
+        slip_speed, slip_duration = p.slip_speed, p.slip_duration
+        disturbance = self.disturbance
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        cos, sin, atan2, acos, isfinite = math.cos, math.sin, math.atan2, math.acos, math.isfinite
         t0 = self._time
         failure = self.failure
         last = -1  # index of the last good state
         for i in range(n + 1):
-            self._step1()
-            ti = t0 + i * self.dt
-            if self._warning_count() > self._warnings:
+            if not self._fresh:
+                step1(m, d)
+                self._fresh = True
+            ti = t0 + i * dt
+            if self._warned():
                 failure = PlantFailure(ti, self._warning_cause())
                 break
-            x, th, v, w = self._read()
-            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(d.qvel))):
+            # the measurement, as in _read_scalars
+            sd = sensordata.tolist()
+            px, py, vx, vy = sd[a_pos], sd[a_pos + 1], sd[a_vel], sd[a_vel + 1]
+            w, tilt_cos = sd[a_ang + 2], sd[a_zax + 2]
+            th = atan2(sd[a_xax + 1], sd[a_xax])
+            c, s = cos(th), sin(th)
+            v = c * vx + s * vy
+            qv = qvel.tolist()
+            # a finite sum has finite terms; only a non-finite sum needs the elementwise test
+            if not isfinite(sum(qv, px + vx + py + vy)) and not (
+                all(map(isfinite, (px, vx, py, vy))) and all(map(isfinite, qv))
+            ):
                 failure = PlantFailure(ti, "non-finite rover state")
                 break
-            t[i], xs[i], heading[i], yaw_rate[i] = ti, x, th, w
-            qpos[i] = d.qpos[q0 : q0 + nq]
-            slip[i] = self._wheel_slip(th)
+            t.append(ti)
+            xs.append((px, vx, py, vy))
+            heading.append(th)
+            yaw_rate.append(w)
+            qpos.append(qpos_rover.tolist())
+            # wheel slip, as in _wheel_slip_scalars (the projection a numpy dot, BLAS rounding)
+            e[0] = c
+            e[1] = s
+            slip_r = float(qv[dof_r] * radius - e.dot(lin_r))
+            slip_l = float(qv[dof_l] * radius - e.dot(lin_l))
+            slip.append((slip_r, slip_l))
             last = i
             if failure is not None:  # a failure carried over from reset
                 break
-            cause = self._physical_failure(th, w, slip[i], i > 0)
-            if cause is not None:
-                failure = PlantFailure(ti, cause)
+            # physical failures: flip, wheels spinning in place, chassis spinning
+            tilt = acos(max(-1.0, min(1.0, tilt_cos)))
+            if tilt > max_tilt:
+                failure = PlantFailure(ti, _flip_cause(tilt, max_tilt))
+                break
+            st_r, st_l = self._slip_time
+            if i > 0:
+                st_r = st_r + dt if abs(slip_r) > slip_speed else 0.0
+                st_l = st_l + dt if abs(slip_l) > slip_speed else 0.0
+                self._slip_time = [st_r, st_l]
+                self._spin_time = self._spin_time + dt if abs(w) > spin_rate else 0.0
+            if st_r > slip_duration or st_l > slip_duration:
+                failure = PlantFailure(ti, _slip_cause(max(abs(slip_r), abs(slip_l)), p))
+                break
+            if self._spin_time > spin_duration:
+                failure = PlantFailure(ti, _spin_cause(w, p))
                 break
             if i == n:
                 break
-            u = np.asarray(schedule(i * self.dt), dtype=float).reshape(2)
+            u = schedule(i * dt)
+            if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (2,)):
+                u = np.asarray(u, dtype=float).reshape(2)
             us[i] = u
-            s = np.array([0.0, 0.0, th, v, w])
-            force, tq = flat_input_to_wrench(u, s, self.flat)
-            self._set_ctrl(self._wheel_torques(force, tq))
-            if self.disturbance is not None:
-                g = np.asarray(self.disturbance(ti, x, u), dtype=float).reshape(4)
+            u1, u2 = u.tolist()
+            force, tq = flat_input_to_wrench_scalar(u1, u2, th, v, w, mass, inertia, la)
+            self._set_ctrl_scalars(
+                half_r * (force + tq / half_track), half_r * (force - tq / half_track)
+            )
+            if disturbance is not None:
+                x = np.array([px, vx, py, vy])
+                g = np.asarray(disturbance(ti, x, u), dtype=float).reshape(4)
                 f = np.array([m_eff * g[1], m_eff * g[3], 0.0])
                 arm = d.site_xpos[site] - d.xipos[chassis]
                 d.xfrc_applied[chassis, :3] = f
                 d.xfrc_applied[chassis, 3:] = np.cross(arm, f)
                 fext[i] = f[:2]
-            mujoco.mj_step2(m, d)
+            step2(m, d)
             self._fresh = False
-            torque[i] = d.qfrc_actuator[dofs]
+            torque.append((float(qfrc[dof_r]), float(qfrc[dof_l])))
         k = last + 1  # number of good states
-        self._time = t0 + max(last, 0) * self.dt
+        nu = max(k - 1, 0)
+        t_arr = np.array(t[:k], dtype=float)
+        x_arr = np.array(xs[:k], dtype=float).reshape(k, 4)
+        self._time = t0 + max(last, 0) * dt
         if failure is not None:
             self.failure = failure
-            self._x = xs[last] if last >= 0 else self._x
-        vel = xs[:k, [1, 3]]
-        accel = np.diff(vel, axis=0) / self.dt
-        nu = max(k - 1, 0)
+            self._x = x_arr[last] if last >= 0 else self._x
+        vel = x_arr[:, [1, 3]]
+        accel = np.diff(vel, axis=0) / dt
         extra = {
             "accel": accel,
             "g": accel - us[:nu],
-            "qpos": qpos[:k].copy(),
-            "heading": heading[:k].copy(),
-            "yaw_rate": yaw_rate[:k].copy(),
-            "wheel_torque": torque[:nu].copy(),
-            "wheel_slip": slip[:k].copy(),
+            "qpos": np.array(qpos[:k], dtype=float).reshape(k, ROVER_NQ),
+            "heading": np.array(heading[:k], dtype=float),
+            "yaw_rate": np.array(yaw_rate[:k], dtype=float),
+            "wheel_torque": np.array(torque[:nu], dtype=float).reshape(nu, 2),
+            "wheel_slip": np.array(slip[:k], dtype=float).reshape(k, 2),
             "external_force": fext[:nu].copy(),
         }
         if k == 0:  # nothing valid this segment: repeat the last known state, no steps
@@ -460,34 +587,39 @@ class MujocoRoverPlant:
                 failure=failure,
             )
         self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
-        self._x = xs[last].copy()
-        return PlantSegment(
-            t=t[:k].copy(), x=xs[:k].copy(), u=us[:nu].copy(), extra=extra, failure=failure
-        )
+        self._x = x_arr[last].copy()
+        return PlantSegment(t=t_arr, x=x_arr, u=us[:nu].copy(), extra=extra, failure=failure)
 
-    def _physical_failure(self, th: float, w: float, slip: np.ndarray, count: bool) -> str | None:
-        p, d = self.params, self.data
-        tilt = math.acos(max(-1.0, min(1.0, float(d.xmat[self.index.chassis_body][8]))))
-        if tilt > p.max_tilt:
-            return (
-                f"chassis flipped: tilt {math.degrees(tilt):.0f} deg > max_tilt "
-                f"{math.degrees(p.max_tilt):.0f} deg"
-            )
-        if count:
-            over = np.abs(slip) > p.slip_speed
-            self._slip_time = np.where(over, self._slip_time + self.dt, 0.0)
-            self._spin_time = self._spin_time + self.dt if abs(w) > p.spin_rate else 0.0
-        if np.any(self._slip_time > p.slip_duration):
-            return (
-                f"wheels spinning in place: slip {np.max(np.abs(slip)):.2f} m/s > "
-                f"slip_speed {p.slip_speed} m/s for over {p.slip_duration} s"
-            )
-        if self._spin_time > p.spin_duration:
-            return (
-                f"chassis spinning: yaw rate {abs(w):.1f} rad/s > spin_rate {p.spin_rate} "
-                f"rad/s for over {p.spin_duration} s"
-            )
-        return None
+
+def _add_sensors(scene: mjcf.RootElement) -> None:
+    """Add the :data:`_SENSORS` of rover ``_NAME`` to ``scene`` (they do not act on the
+    dynamics)."""
+    for name, kind, objtype, element, target in _SENSORS:
+        obj = scene.find(element, f"{_NAME}/{target}")
+        if obj is None:
+            raise ValueError(f"the rover model has no {element} named {target!r}")
+        scene.sensor.add(kind, name=f"{_NAME}_{name}", objtype=objtype, objname=obj)
+
+
+def _flip_cause(tilt: float, max_tilt: float) -> str:
+    return (
+        f"chassis flipped: tilt {math.degrees(tilt):.0f} deg > max_tilt "
+        f"{math.degrees(max_tilt):.0f} deg"
+    )
+
+
+def _slip_cause(slip: float, p: Params) -> str:
+    return (
+        f"wheels spinning in place: slip {slip:.2f} m/s > "
+        f"slip_speed {p.slip_speed} m/s for over {p.slip_duration} s"
+    )
+
+
+def _spin_cause(w: float, p: Params) -> str:
+    return (
+        f"chassis spinning: yaw rate {abs(w):.1f} rad/s > spin_rate {p.spin_rate} "
+        f"rad/s for over {p.spin_duration} s"
+    )
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
