@@ -68,6 +68,44 @@ class Plan:
         if self.u_interp not in ("linear", "zoh"):
             raise ValueError(f"Plan.u_interp must be 'linear' or 'zoh', got {self.u_interp!r}")
 
+    @classmethod
+    def _trusted(
+        cls,
+        t: np.ndarray,
+        x: np.ndarray,
+        u: np.ndarray,
+        lam: np.ndarray | None,
+        cost: float,
+        status: SolveStatus,
+        message: str,
+        solve_time: float,
+        solver: str,
+        u_interp: str = "linear",
+        multipliers: dict | None = None,
+    ) -> Plan:
+        """A plan from arrays a solver guarantees to be float64 and read-only, with no
+        writable alias anywhere (e.g. read-only views of one fresh, read-only array), and a
+        valid ``u_interp``: the copies and checks of ``__post_init__`` are skipped.
+
+        Internal to the solvers of this package; the result is indistinguishable from
+        ``Plan(...)`` with the same arguments (same fields, same values, read-only arrays).
+        """
+        plan = object.__new__(cls)
+        plan.__dict__.update(
+            t=t,
+            x=x,
+            u=u,
+            lam=lam,
+            cost=cost,
+            status=status,
+            message=message,
+            solve_time=solve_time,
+            solver=solver,
+            u_interp=u_interp,
+            multipliers=multipliers,
+        )
+        return plan
+
     @property
     def success(self) -> bool:
         """True when the solver reported an optimum."""

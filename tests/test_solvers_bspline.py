@@ -230,3 +230,36 @@ def test_flat_parametrisation_is_checked_against_the_model():
         make_solver("bspline_flat", ocp)
     with pytest.raises(ValueError, match="qp_backend"):
         make_solver("bspline_flat", _di(np.eye(4)), {"qp_backend": "gurobi"})
+
+
+@pytest.mark.parametrize("boxed", [False, True])
+def test_plans_are_immutable_and_equal_to_the_public_constructor(p_are, boxed):
+    """The solver builds its plans without the defensive copies (read-only views of one fresh
+    array): they must be indistinguishable from ``Plan(...)`` with the same fields, read-only
+    for good, and not alias each other or the solver."""
+    from dataclasses import fields
+
+    from rhc.plan import Plan
+
+    solver = make_solver("bspline_flat", _di(p_are, **(BOX if boxed else {})))
+    first = solver.solve(X0)
+    kept = {name: np.array(getattr(first, name)) for name in ("t", "x", "u", "lam")}
+    public = Plan(**{f.name: getattr(first, f.name) for f in fields(Plan)})
+    for f in fields(Plan):
+        a, b = getattr(first, f.name), getattr(public, f.name)
+        if isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b)
+            assert a.dtype == np.float64 and a.flags.c_contiguous
+            assert not a.flags.writeable
+            with pytest.raises(ValueError):
+                a.flags.writeable = True  # its memory is read-only at the source
+        elif f.name != "multipliers":
+            assert a == b
+    second = solver.solve(-0.5 * X0)  # a second solve leaves the first plan as it was
+    for name, value in kept.items():
+        np.testing.assert_array_equal(getattr(first, name), value)
+    assert not np.array_equal(second.x, first.x)
+    # the unconstrained map: c = G x0 is the KKT solution of min c'Hc s.t. A_eq c = x0
+    coef = first.multipliers["spline_coefficients"]
+    np.testing.assert_allclose(solver._a_eq @ coef, X0, atol=1e-9)  # 1e-9: LU round-off
+    assert first.cost == pytest.approx(coef @ solver._hess @ coef, rel=1e-9)

@@ -31,6 +31,7 @@ model it is linear in the control points and precomputed once; otherwise
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ DEGREE = 3
 """Polynomial degree of the flat-output splines (cubic)."""
 GAUSS_POINTS_LINEAR = 4
 """Gauss-Legendre points per piece for the linear case: exact up to degree 7 (integrand: 6)."""
+_OPTIMAL = SolveStatus.OPTIMAL
 
 
 @dataclass(frozen=True)
@@ -254,6 +256,8 @@ class BSplineFlatSolver:
 
         k = n_intervals * samples_per_interval + 1
         self.t_grid = np.linspace(0.0, ocp.horizon, k)
+        # shared by every plan: a view of a read-only copy, so it can never be made writable
+        self._t_plan = _read_only(self.t_grid.copy())[:]
         self._z_grid = self.basis.z_matrix(self.t_grid, n_out)  # (K, nz, n_var)
 
         self._sx = _linear_map(flat.state_map, flat.nz)
@@ -490,16 +494,30 @@ class BSplineFlatSolver:
         extra: dict | None = None,
         stacked: np.ndarray | None = None,
     ) -> Plan:
-        if self.is_qp:
-            x, u, lam = self._linear_arrays(self._stack @ coef if stacked is None else stacked)
-            if dlam_end is not None:
-                lam = lam + self._adj_transition @ dlam_end
-        else:
-            x, u = self._trajectory(coef)
-            lam = self._costates(coef, x, u, dlam_end)
         mult = {"spline_coefficients": np.array(coef)}
         if extra:
             mult.update(extra)
+        if self.is_qp:
+            # one fresh array, made read-only before its views are taken: no copies needed
+            y = _read_only(self._stack @ coef if stacked is None else stacked)
+            x, u, lam = self._linear_arrays(y)
+            if dlam_end is not None:
+                lam = _read_only(lam + self._adj_transition @ dlam_end)[:]
+            return Plan._trusted(
+                self._t_plan,
+                x,
+                u,
+                lam,
+                float(cost),
+                status,
+                message,
+                time.perf_counter() - start,
+                self.name,
+                "linear",
+                mult,
+            )
+        x, u = self._trajectory(coef)
+        lam = self._costates(coef, x, u, dlam_end)
         return Plan(
             t=self.t_grid,
             x=x,
@@ -519,10 +537,12 @@ class BSplineFlatSolver:
         """Solve from ``x0`` ``(nx,)``; ``warm_start`` is a previous plan (any solver)."""
         start = time.perf_counter()
         nx, nu = self._nx, self._nu
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
-        if x0.shape != (nx,):
-            raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
-        if not np.all(np.isfinite(x0)):
+        if not (type(x0) is np.ndarray and x0.shape == (nx,) and x0.dtype == np.float64):
+            x0 = np.asarray(x0, dtype=float).reshape(-1)
+            if x0.shape != (nx,):
+                raise ValueError(f"x0 must have shape ({nx},), got {x0.shape}")
+        # a finite sum has finite terms; only a non-finite sum needs the elementwise test
+        if not math.isfinite(sum(x0.tolist())) and not np.all(np.isfinite(x0)):
             return failed_plan(
                 nx,
                 nu,
@@ -533,15 +553,7 @@ class BSplineFlatSolver:
             )
         try:
             if self._mode == "map":
-                coef = self._gain @ x0
-                return self._plan(
-                    coef,
-                    x0 @ self._cost_from_x0 @ x0,
-                    SolveStatus.OPTIMAL,
-                    "precomputed unconstrained map",
-                    start,
-                    stacked=self._stack_from_x0 @ x0,
-                )
+                return self._solve_map(x0, start)
             if self._mode == "qp":
                 return self._solve_qp(x0, warm_start, start)
             return self._solve_nlp(x0, self._warm_coefficients(warm_start), start)
@@ -554,6 +566,26 @@ class BSplineFlatSolver:
                 f"{type(exc).__name__}: {exc}",
                 time.perf_counter() - start,
             )
+
+    def _solve_map(self, x0: np.ndarray, start: float) -> Plan:
+        """The unconstrained optimum ``c = G x0``: three matrix-vector products."""
+        y = self._stack_from_x0 @ x0
+        y.flags.writeable = False
+        i, j = self._split
+        k = self._t_plan.size
+        return Plan._trusted(
+            self._t_plan,
+            y[:i].reshape(k, -1),
+            y[i:j].reshape(k, -1),
+            y[j:].reshape(k, -1),
+            float(x0 @ self._cost_from_x0 @ x0),
+            _OPTIMAL,
+            "precomputed unconstrained map",
+            time.perf_counter() - start,
+            self.name,
+            "linear",
+            {"spline_coefficients": self._gain @ x0},
+        )
 
     def _solve_qp(self, x0: np.ndarray, warm_start: Plan | None, start: float) -> Plan:
         warm = self._warm_coefficients(warm_start)
@@ -625,6 +657,13 @@ class BSplineFlatSolver:
             dlam_end=dlam,
             extra=extra,
         )
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a`` itself, marked read-only (for arrays nothing else references); views taken
+    from it afterwards can never be made writable."""
+    a.flags.writeable = False
+    return a
 
 
 def _adjoint_with_terminal_increment(
