@@ -263,3 +263,31 @@ def test_plans_are_immutable_and_equal_to_the_public_constructor(p_are, boxed):
     coef = first.multipliers["spline_coefficients"]
     np.testing.assert_allclose(solver._a_eq @ coef, X0, atol=1e-9)  # 1e-9: LU round-off
     assert first.cost == pytest.approx(coef @ solver._hess @ coef, rel=1e-9)
+
+
+def test_daqp_warm_active_set_is_the_rows_at_a_bound(p_are):
+    """DAQP's initial active set from a warm start: rows within ACTIVE_TOL of a bound
+    (upper 1, lower 3, equality 5), against the plain definition, on warm starts with and
+    without active rows; the cold-start array is never modified."""
+    from rhc.solvers.qp_backends import ACTIVE_TOL
+
+    solver = make_solver("bspline_flat", _di(p_are, **BOX))
+    qp = solver._qp
+    cold = qp._cold.copy()
+    a_in, n_eq = qp._a[qp._n_eq :], qp._n_eq
+    lo, hi = qp._lb[n_eq:], qp._ub[n_eq:]
+    rng = np.random.default_rng(5)
+    warms = [solver.solve(X0 * s).multipliers["spline_coefficients"] for s in (0.2, 1.0, 2.0)]
+    warms += [rng.normal(size=solver.n_var) for _ in range(20)]
+    n_active = 0
+    for warm in warms:
+        ax = a_in @ warm
+        expect = cold.copy()
+        at_hi = np.abs(ax - hi) <= ACTIVE_TOL
+        at_lo = (np.abs(ax - lo) <= ACTIVE_TOL) & ~at_hi
+        expect[n_eq:][at_hi] = 1
+        expect[n_eq:][at_lo] = 3
+        np.testing.assert_array_equal(qp._sense_from(warm), expect)
+        n_active += int(np.count_nonzero(expect[n_eq:]))
+    np.testing.assert_array_equal(qp._cold, cold)
+    assert n_active > 0  # the boxed optima from 1x and 2x X0 saturate the input

@@ -446,7 +446,8 @@ class BSplineFlatSolver:
         ):
             # The plan's states are linear (or smooth) in its coefficients: finite together.
             coef = np.asarray(coef, dtype=float)
-            return coef if np.isfinite(coef).all() else None
+            # a finite sum has finite terms; only a non-finite sum needs the elementwise test
+            return coef if math.isfinite(sum(coef.tolist())) or np.isfinite(coef).all() else None
         if not np.isfinite(warm_start.x).all():
             return None
         n_out, nc = self.flat.n_outputs, self.basis.n_coef

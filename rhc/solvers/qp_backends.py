@@ -75,6 +75,9 @@ class DaqpBackend:
         self._lb = np.concatenate([np.zeros(n_eq), np.clip(lb, -BIG, BIG)])
         self._ub = np.concatenate([np.zeros(n_eq), np.clip(ub, -BIG, BIG)])
         self._cold = np.concatenate([np.full(n_eq, 5), np.zeros(a.shape[0] - n_eq)]).astype(np.intc)
+        # the inequality rows and their (fixed) bounds, for the warm start's active set
+        self._a_in = self._a[n_eq:]
+        self._in_bounds = np.stack([self._lb[n_eq:], self._ub[n_eq:]])  # (2, n_in)
         self._model = daqp.Model()
         flag, _ = self._model.setup(
             np.ascontiguousarray(hess, dtype=float),
@@ -88,13 +91,17 @@ class DaqpBackend:
             raise ValueError(f"DAQP setup failed with exit flag {flag}")
         self._model.settings = {"iter_limit": int(max_iter)}
 
-    def _sense_from(self, warm: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    def _sense_from(self, warm: np.ndarray) -> np.ndarray:
+        """DAQP's initial active set: the inequality rows ``warm`` has at a bound.
+
+        Upper bound: 1, lower bound: 3 (upper wins when both hold), equalities 5, others 0.
+        Returns the cold-start array itself (never modified) when no row is active.
+        """
+        near = np.abs(self._a_in @ warm - self._in_bounds) <= ACTIVE_TOL  # (2, n_in)
+        if not near.any():
+            return self._cold
+        at_lo, at_hi = near
         sense = self._cold.copy()
-        ax = self._a[self._n_eq :] @ warm
-        lo = lb[self._n_eq :]
-        hi = ub[self._n_eq :]
-        at_lo = np.abs(ax - lo) <= ACTIVE_TOL
-        at_hi = np.abs(ax - hi) <= ACTIVE_TOL
         sense[self._n_eq :][at_hi] = 1
         sense[self._n_eq :][at_lo & ~at_hi] = 3  # active at the lower bound
         return sense
@@ -103,7 +110,7 @@ class DaqpBackend:
         lb, ub = self._lb.copy(), self._ub.copy()
         lb[: self._n_eq] = b_eq
         ub[: self._n_eq] = b_eq
-        sense = self._cold if warm is None else self._sense_from(warm, lb, ub)
+        sense = self._cold if warm is None else self._sense_from(warm)
         self._model.update(bupper=ub, blower=lb, sense=sense.copy())
         x, _, flag, info = self._model.solve()
         if flag < 0 and warm is not None:  # a bad initial active set: start cold
