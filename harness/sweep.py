@@ -47,11 +47,13 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 import tomllib
 import traceback
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -560,11 +562,69 @@ def _certificate_radius(scenario: Any) -> float:
         return math.nan
     key = _digest(scenario.resolved())
     if key not in _RADIUS_CACHE:
-        from harness.experiment import build_setup, robustness_certificate
+        from harness.experiment import robustness_certificate
 
-        cert = robustness_certificate(build_setup(scenario))
+        cert = robustness_certificate(cached_setup(scenario))
         _RADIUS_CACHE[key] = math.nan if cert is None else float(cert.r)
     return _RADIUS_CACHE[key]
+
+
+SETUP_CACHE_SIZE = 16
+"""Setups kept per worker thread (least recently used dropped first)."""
+_SETUP_SECTIONS = ("model", "ocp", "solver")
+"""The sections of a resolved scenario that :func:`harness.experiment.build_setup` reads."""
+_SETUPS = threading.local()
+
+
+def history_free(scenario: Any) -> bool:
+    """Whether the scenario's solver gives the same plan for the same ``(x0, warm start)``
+    whatever it solved before, so that one solver object can serve many runs.
+
+    Measured bit-for-bit (a solver after a sequence of warm-started solves against a fresh
+    one on the same problem): ``lq_exact``, ``transcription`` (IPOPT) and ``bspline_flat``
+    with DAQP (or its precomputed map). qpOASES through CasADi keeps state between calls and
+    OSQP adapts its step size across solves, so those, and the methods not measured, are
+    built per run.
+    """
+    name = scenario.solver.name
+    if name == "bspline_flat":
+        return getattr(scenario.solver.settings, "qp_backend", None) == "daqp"
+    return name in ("lq_exact", "transcription")
+
+
+def cached_setup(scenario: Any) -> Any:
+    """``harness.experiment.build_setup(scenario)``, built once per worker thread and setup.
+
+    The key is the digest of the resolved scenario's ``model``, ``ocp`` and ``solver``
+    sections (what ``build_setup`` reads), so the seeds, modes and plant or disturbance
+    variations of a sweep share one setup (the terminal ingredients, spline matrices and
+    costate maps take 0.1-0.5 s; a 2 s run about 0.05 s). The returned setup carries
+    ``scenario`` itself. Solvers that are not :func:`history_free` are built fresh.
+    Per thread, because a solver's workspace is not safe to share between threads.
+    """
+    from harness.experiment import build_setup
+
+    if not history_free(scenario):
+        return build_setup(scenario)
+    resolved = scenario.resolved()
+    key = _digest({name: resolved[name] for name in _SETUP_SECTIONS})
+    cache: OrderedDict[str, Any] | None = getattr(_SETUPS, "cache", None)
+    if cache is None:
+        cache = _SETUPS.cache = OrderedDict()
+    setup = cache.get(key)
+    if setup is None:
+        setup = build_setup(scenario)
+        cache[key] = setup
+        while len(cache) > SETUP_CACHE_SIZE:
+            cache.popitem(last=False)
+    else:
+        cache.move_to_end(key)
+    return replace(setup, scenario=scenario)
+
+
+def clear_setup_cache() -> None:
+    """Forget this thread's cached setups."""
+    _SETUPS.cache = OrderedDict()
 
 
 def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
@@ -588,11 +648,11 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
         "worker_pid": os.getpid(),
     }
     try:
-        from harness.experiment import run_scenario
+        from harness.experiment import run_mode
         from harness.scenario import parse_scenario
 
         scenario = parse_scenario(task.scenario, source=f"sweep run {task.run_id}")
-        log = run_scenario(scenario, task.mode, task.seed)
+        log = run_mode(cached_setup(scenario), task.mode, task.seed)
         metrics = core_metrics(log, scenario.controller.period)
         radius = _certificate_radius(scenario)
         try:

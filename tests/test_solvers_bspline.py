@@ -291,3 +291,26 @@ def test_daqp_warm_active_set_is_the_rows_at_a_bound(p_are):
         n_active += int(np.count_nonzero(expect[n_eq:]))
     np.testing.assert_array_equal(qp._cold, cold)
     assert n_active > 0  # the boxed optima from 1x and 2x X0 saturate the input
+
+
+@pytest.mark.parametrize("boxed", [False, True])
+def test_a_solve_does_not_depend_on_what_the_solver_solved_before(p_are, boxed):
+    """One solver object may serve many closed-loop runs (a sweep worker keeps it): the plan
+    for (x0, warm start) must be bit-for-bit that of a fresh solver, after any history."""
+    ocp = _di(p_are, **(BOX if boxed else {}))
+    used = make_solver("bspline_flat", ocp)
+    rng = np.random.default_rng(11)
+    states = [X0 * rng.uniform(0.2, 2.0) + rng.normal(size=4) for _ in range(6)]
+    plans, prev = [], None
+    for x0 in states:
+        prev = used.solve(x0, prev)
+        plans.append(prev)
+    if boxed:  # warm starts with active bounds (DAQP's initial active set not empty)
+        assert sum(int(np.any(np.abs(p.u) >= 1.0 - 1e-9)) for p in plans) > 2
+    for k in (1, 3, 5):
+        fresh = make_solver("bspline_flat", ocp).solve(states[k], plans[k - 1])
+        again = used.solve(states[k], plans[k - 1])
+        for plan in (fresh, again):
+            for name in ("x", "u", "lam"):
+                np.testing.assert_array_equal(getattr(plan, name), getattr(plans[k], name))
+            assert plan.cost == plans[k].cost
