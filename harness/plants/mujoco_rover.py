@@ -270,6 +270,13 @@ class MujocoRoverPlant:
             self._warn_seen = (raw, verdict)
         return verdict
 
+    def _warned_bytes(self) -> bytes:
+        """Counter bytes for which :meth:`_warned` is known to be False (b"" if none): while
+        the counters keep these bytes, no step needs to ask."""
+        self._warned()
+        raw, verdict = self._warn_seen
+        return b"" if verdict else raw
+
     def _warning_cause(self) -> str:
         names = [mujoco.mjtWarning(i).name for i in np.flatnonzero(self._warn_numbers)]
         return "MuJoCo warning " + ", ".join(names) + " (MuJoCo reset or zeroed part of its state)"
@@ -456,7 +463,7 @@ class MujocoRoverPlant:
         # per-step rows collected as tuples of floats, stacked once after the loop
         t: list[float] = []
         xs: list[tuple[float, float, float, float]] = []
-        us = np.empty((n, 2))
+        us: list[tuple[float, float]] = []
         qpos: list[list[float]] = []
         heading: list[float] = []
         yaw_rate: list[float] = []
@@ -478,6 +485,10 @@ class MujocoRoverPlant:
         slip_speed, slip_duration = p.slip_speed, p.slip_duration
         disturbance = self.disturbance
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        ctrl, (act_r, act_l) = self._ctrl, idx.actuators
+        lim, gear = self._ctrl_lim, self._gear_nominal
+        warn_numbers = self._warn_numbers
+        warn_bytes = self._warned_bytes()
         cos, sin, atan2, acos, isfinite = math.cos, math.sin, math.atan2, math.acos, math.isfinite
         t0 = self._time
         failure = self.failure
@@ -487,7 +498,7 @@ class MujocoRoverPlant:
                 step1(m, d)
                 self._fresh = True
             ti = t0 + i * dt
-            if self._warned():
+            if warn_numbers.tobytes() != warn_bytes and self._warned():  # as _warned, inlined
                 failure = PlantFailure(ti, self._warning_cause())
                 break
             # the measurement, as in _read_scalars
@@ -540,12 +551,14 @@ class MujocoRoverPlant:
             u = schedule(i * dt)
             if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (2,)):
                 u = np.asarray(u, dtype=float).reshape(2)
-            us[i] = u
             u1, u2 = u.tolist()
+            us.append((u1, u2))
             force, tq = flat_input_to_wrench_scalar(u1, u2, th, v, w, mass, inertia, la)
-            self._set_ctrl_scalars(
-                half_r * (force + tq / half_track), half_r * (force - tq / half_track)
-            )
+            # motor commands as in _set_ctrl_scalars: tau_wheel / gear, clipped (NaN passes)
+            c = half_r * (force + tq / half_track) / gear
+            ctrl[act_r] = lim if c > lim else -lim if c < -lim else c
+            c = half_r * (force - tq / half_track) / gear
+            ctrl[act_l] = lim if c > lim else -lim if c < -lim else c
             if disturbance is not None:
                 x = np.array([px, vx, py, vy])
                 g = np.asarray(disturbance(ti, x, u), dtype=float).reshape(4)
@@ -556,7 +569,8 @@ class MujocoRoverPlant:
                 fext[i] = f[:2]
             step2(m, d)
             self._fresh = False
-            torque.append((float(qfrc[dof_r]), float(qfrc[dof_l])))
+            qf = qfrc.tolist()
+            torque.append((qf[dof_r], qf[dof_l]))
         k = last + 1  # number of good states
         nu = max(k - 1, 0)
         t_arr = np.array(t[:k], dtype=float)
@@ -565,11 +579,12 @@ class MujocoRoverPlant:
         if failure is not None:
             self.failure = failure
             self._x = x_arr[last] if last >= 0 else self._x
+        u_arr = np.array(us[:nu], dtype=float).reshape(nu, 2)
         vel = x_arr[:, [1, 3]]
         accel = np.diff(vel, axis=0) / dt
         extra = {
             "accel": accel,
-            "g": accel - us[:nu],
+            "g": accel - u_arr,
             "qpos": np.array(qpos[:k], dtype=float).reshape(k, ROVER_NQ),
             "heading": np.array(heading[:k], dtype=float),
             "yaw_rate": np.array(yaw_rate[:k], dtype=float),
@@ -588,7 +603,7 @@ class MujocoRoverPlant:
             )
         self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
         self._x = x_arr[last].copy()
-        return PlantSegment(t=t_arr, x=x_arr, u=us[:nu].copy(), extra=extra, failure=failure)
+        return PlantSegment(t=t_arr, x=x_arr, u=u_arr, extra=extra, failure=failure)
 
 
 def _add_sensors(scene: mjcf.RootElement) -> None:
