@@ -582,9 +582,9 @@ def history_free(scenario: Any) -> bool:
 
     Measured bit-for-bit (a solver after a sequence of warm-started solves against a fresh
     one on the same problem): ``lq_exact``, ``transcription`` (IPOPT) and ``bspline_flat``
-    with DAQP (or its precomputed map). qpOASES through CasADi keeps state between calls and
-    OSQP adapts its step size across solves, so those, and the methods not measured, are
-    built per run.
+    with DAQP (or its precomputed map). qpOASES through CasADi gave different plans after a
+    history and OSQP keeps its adapted step size between solves, so those, and the methods
+    not measured, are built per run.
     """
     name = scenario.solver.name
     if name == "bspline_flat":
