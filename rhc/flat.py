@@ -25,7 +25,7 @@ import math
 import numbers
 from dataclasses import dataclass
 from types import ModuleType
-from typing import NamedTuple
+from typing import NamedTuple, TypeAlias
 
 import casadi as ca
 import numpy as np
@@ -50,7 +50,9 @@ class FlatParams:
     def __post_init__(self) -> None:
         for name in ("mass", "inertia", "la"):
             value = getattr(self, name)
-            if not (isinstance(value, numbers.Real) and np.isfinite(value) and value > 0):
+            if not (
+                isinstance(value, numbers.Real) and math.isfinite(float(value)) and float(value) > 0
+            ):
                 raise ValueError(f"FlatParams.{name} must be a finite number > 0, got {value!r}")
 
     @classmethod
@@ -84,15 +86,23 @@ def _out(a: np.ndarray, single: bool) -> np.ndarray:
 
 
 # The formulas, written once for numpy arrays and CasADi symbols alike (``xp`` is the
-# module providing cos and sin). Each takes and returns lists of scalar-like columns.
+# module providing cos and sin). Each takes scalar-like columns (numpy ``(K,)`` arrays or
+# CasADi ``SX`` scalars) and physical parameters (floats) and returns a tuple of columns.
+
+_Col: TypeAlias = np.ndarray | ca.SX
+"""One column of a batch: a numpy ``(K,)`` array or a CasADi ``SX`` scalar."""
 
 
-def _state_to_flat(xp: ModuleType, x, y, th, v, w, la):
+def _state_to_flat(
+    xp: ModuleType, x: _Col, y: _Col, th: _Col, v: _Col, w: _Col, la: float
+) -> tuple[_Col, _Col, _Col, _Col]:
     c, s = xp.cos(th), xp.sin(th)
     return (x + la * c, c * v - s * la * w, y + la * s, s * v + c * la * w)
 
 
-def _flat_to_state(xp: ModuleType, px, dpx, py, dpy, th, la):
+def _flat_to_state(
+    xp: ModuleType, px: _Col, dpx: _Col, py: _Col, dpy: _Col, th: _Col, la: float
+) -> tuple[_Col, _Col, _Col, _Col, _Col]:
     c, s = xp.cos(th), xp.sin(th)
     # [v, La w] = R(th)^T p'
     v = c * dpx + s * dpy
@@ -100,7 +110,9 @@ def _flat_to_state(xp: ModuleType, px, dpx, py, dpy, th, la):
     return (px - la * c, py - la * s, th, v, w)
 
 
-def _input_to_wrench(xp: ModuleType, u1, u2, th, v, w, m, j, la):
+def _input_to_wrench(
+    xp: ModuleType, u1: _Col, u2: _Col, th: _Col, v: _Col, w: _Col, m: float, j: float, la: float
+) -> tuple[_Col, _Col]:
     c, s = xp.cos(th), xp.sin(th)
     # [F/M, La tau/J] = [La w^2, -v w] + R(th)^T u
     a_long = la * w**2 + c * u1 + s * u2
@@ -108,7 +120,17 @@ def _input_to_wrench(xp: ModuleType, u1, u2, th, v, w, m, j, la):
     return (m * a_long, j * a_lat / la)
 
 
-def _wrench_to_input(xp: ModuleType, force, torque, th, v, w, m, j, la):
+def _wrench_to_input(
+    xp: ModuleType,
+    force: _Col,
+    torque: _Col,
+    th: _Col,
+    v: _Col,
+    w: _Col,
+    m: float,
+    j: float,
+    la: float,
+) -> tuple[_Col, _Col]:
     c, s = xp.cos(th), xp.sin(th)
     # p'' = R(th) [F/M - La w^2, La tau/J + v w]
     b1 = force / m - la * w**2
@@ -122,7 +144,8 @@ def unicycle_to_flat(s: np.ndarray, params: FlatParams) -> np.ndarray:
     Returns ``(4,)`` or ``(K, 4)`` in m and m/s.
     """
     sb, single = _as_batch(s, 5, "unicycle state s")
-    z = _state_to_flat(np, *sb.T, params.la)
+    x, y, th, v, w = sb.T
+    z = _state_to_flat(np, x, y, th, v, w, params.la)
     return _out(np.column_stack(z), single)
 
 
@@ -140,7 +163,8 @@ def flat_to_unicycle(z: np.ndarray, th: np.ndarray | float, params: FlatParams) 
     """
     zb, single = _as_batch(z, 4, "flat state z")
     thb = np.broadcast_to(np.asarray(th, dtype=float).reshape(-1), (zb.shape[0],))
-    s = _flat_to_state(np, *zb.T, thb, params.la)
+    px, dpx, py, dpy = zb.T
+    s = _flat_to_state(np, px, dpx, py, dpy, thb, params.la)
     return _out(np.column_stack(s), single)
 
 
@@ -160,7 +184,9 @@ def flat_input_to_wrench(u: np.ndarray, s: np.ndarray, params: FlatParams) -> np
     sb, single_s = _as_batch(s, 5, "unicycle state s")
     if ub.shape[0] != sb.shape[0]:
         raise ValueError(f"u and s batch sizes differ: {ub.shape[0]} vs {sb.shape[0]}")
-    out = _input_to_wrench(np, *ub.T, *sb[:, 2:5].T, params.mass, params.inertia, params.la)
+    u1, u2 = ub.T
+    th, v, w = sb[:, 2:5].T
+    out = _input_to_wrench(np, u1, u2, th, v, w, params.mass, params.inertia, params.la)
     return _out(np.column_stack(out), single_u and single_s)
 
 
@@ -204,7 +230,9 @@ def wrench_to_flat_input(wrench: np.ndarray, s: np.ndarray, params: FlatParams) 
     sb, single_s = _as_batch(s, 5, "unicycle state s")
     if fb.shape[0] != sb.shape[0]:
         raise ValueError(f"wrench and s batch sizes differ: {fb.shape[0]} vs {sb.shape[0]}")
-    out = _wrench_to_input(np, *fb.T, *sb[:, 2:5].T, params.mass, params.inertia, params.la)
+    force, torque = fb.T
+    th, v, w = sb[:, 2:5].T
+    out = _wrench_to_input(np, force, torque, th, v, w, params.mass, params.inertia, params.la)
     return _out(np.column_stack(out), single_f and single_s)
 
 
@@ -232,10 +260,13 @@ def casadi_flat_functions(params: FlatParams) -> FlatFunctions:
     u = ca.SX.sym("u", 2)
     wr = ca.SX.sym("wrench", 2)
     m, j, la = params.mass, params.inertia, params.la
-    cols_s = [s[i] for i in range(5)]
     return FlatFunctions(
         state_to_flat=ca.Function(
-            "state_to_flat", [s], [ca.vertcat(*_state_to_flat(ca, *cols_s, la))], ["s"], ["z"]
+            "state_to_flat",
+            [s],
+            [ca.vertcat(*_state_to_flat(ca, s[0], s[1], s[2], s[3], s[4], la))],
+            ["s"],
+            ["z"],
         ),
         flat_to_state=ca.Function(
             "flat_to_state",

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg as sla
 from scipy.integrate import solve_ivp
 from scipy.interpolate import BSpline
@@ -158,7 +159,7 @@ class _SplineBasis:
         """Basis values ``(len(t), N + 3)`` of derivative order ``deriv`` at times ``t``."""
         return np.atleast_2d(self._spl(np.asarray(t, dtype=float), nu=deriv))
 
-    def z_matrix(self, t: np.ndarray, n_out: int) -> np.ndarray:
+    def z_matrix(self, t: npt.ArrayLike, n_out: int) -> np.ndarray:
         """``Z (len(t), 3 n_out, n_out (N + 3))`` with ``z(t_i) = Z[i] @ c``.
 
         ``c`` stacks the control points output by output.
@@ -260,14 +261,15 @@ class BSplineFlatSolver:
         self._t_plan = _read_only(self.t_grid.copy())[:]
         self._z_grid = self.basis.z_matrix(self.t_grid, n_out)  # (K, nz, n_var)
 
-        self._sx = _linear_map(flat.state_map, flat.nz)
-        self._su = _linear_map(flat.input_map, flat.nz)
-        self.is_qp = self._sx is not None and self._su is not None and model.is_linear
+        sx = _linear_map(flat.state_map, flat.nz)
+        su = _linear_map(flat.input_map, flat.nz)
+        self._sx, self._su = sx, su
+        self.is_qp = sx is not None and su is not None and model.is_linear
         self._lb, self._ub = ocp.lower_bound(), ocp.upper_bound()
         self._box_rows = np.flatnonzero(np.isfinite(self._lb) | np.isfinite(self._ub))
 
-        if self.is_qp:
-            self._build_linear(samples_per_interval)
+        if sx is not None and su is not None and self.is_qp:
+            self._build_linear(sx, su, samples_per_interval)
             self._mode = (
                 "nlp"
                 if ocp.terminal_constraint is not None
@@ -279,15 +281,21 @@ class BSplineFlatSolver:
                 self._qp = self._make_qp()
         else:
             self._mode = "nlp"
-        self._nlp = None
+        self._nlp: ca.Function | None = None
         if self._mode == "nlp" or ocp.terminal_alpha is not None:
             self._build_nlp(n_quad)
 
     # ------------------------------------------------------------------ construction
-    def _build_linear(self, samples_per_interval: int) -> None:
+    def _build_linear(self, sx: np.ndarray, su: np.ndarray, samples_per_interval: int) -> None:
+        """The QP data, the unconstrained map and the costate maps.
+
+        Args:
+            sx: Constant state map ``x = sx @ z``, ``(nx, nz)``.
+            su: Constant input map ``u = su @ z``, ``(nu, nz)``.
+            samples_per_interval: Plan grid points per spline interval.
+        """
         ocp, basis = self.ocp, self.basis
         n_out = self.flat.n_outputs
-        sx, su = self._sx, self._su
         q, r, p = np.array(ocp.Q), np.array(ocp.R), np.array(ocp.P)
         tq, wq = basis.gauss(GAUSS_POINTS_LINEAR)
         xq = sx @ basis.z_matrix(tq, n_out)  # (nq, nx, n_var)
@@ -411,14 +419,14 @@ class BSplineFlatSolver:
             lbg.append(np.tile(self._lb[rows], box_t.size))
             ubg.append(np.tile(self._ub[rows], box_t.size))
         n_g = sum(np.size(v) for v in lbg)
-        self._nlp_alpha_row = None
+        self._nlp_alpha_row: int | None = None
         if ocp.terminal_alpha is not None:
             g.append(ca.bilin(ca.DM(ocp.P), x_end, x_end))
-            lbg.append([-np.inf])
-            ubg.append([float(ocp.terminal_alpha)])
+            lbg.append(np.array([-np.inf]))
+            ubg.append(np.array([float(ocp.terminal_alpha)]))
             self._nlp_alpha_row = n_g
             n_g += 1
-        self._nlp_psi_rows = None
+        self._nlp_psi_rows: np.ndarray | None = None
         if ocp.terminal_constraint is not None:
             psi = ocp.terminal_constraint(x_end)
             g.append(psi)
@@ -621,8 +629,11 @@ class BSplineFlatSolver:
         args = {"p": x0, "lbg": self._lbg, "ubg": self._ubg}
         if warm is not None:
             args["x0"] = warm
-        sol = self._nlp(**args)
-        stats = self._nlp.stats()
+        nlp = self._nlp
+        if nlp is None:  # only reachable if a mode is added without building the NLP
+            raise RuntimeError(f"{self.name}: no NLP was built (mode {self._mode!r})")
+        sol = nlp(**args)
+        stats = nlp.stats()
         status, text = ipopt_status(stats)
         nx, nu = self.ocp.model.nx, self.ocp.model.nu
         if status is not SolveStatus.OPTIMAL:

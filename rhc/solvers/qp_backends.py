@@ -209,7 +209,13 @@ class QpoasesBackend:
         lb, ub = self._lb.copy(), self._ub.copy()
         lb[: self._n_eq] = b_eq
         ub[: self._n_eq] = b_eq
-        args = {"h": self._h, "a": self._a, "lba": lb, "uba": ub, "g": np.zeros(self._n)}
+        args: dict[str, ca.DM | np.ndarray] = {
+            "h": self._h,
+            "a": self._a,
+            "lba": lb,
+            "uba": ub,
+            "g": np.zeros(self._n),
+        }
         if warm is not None:
             args["x0"] = warm
         sol = self._solver(**args)
@@ -225,7 +231,11 @@ class QpoasesBackend:
         return QPResult(np.full(self._n, np.nan), status, text, iters)
 
 
-QP_BACKENDS = {"daqp": DaqpBackend, "osqp": OsqpBackend, "qpoases": QpoasesBackend}
+QP_BACKENDS: dict[str, type[DaqpBackend] | type[OsqpBackend] | type[QpoasesBackend]] = {
+    "daqp": DaqpBackend,
+    "osqp": OsqpBackend,
+    "qpoases": QpoasesBackend,
+}
 """QP backends by name."""
 
 
