@@ -187,6 +187,10 @@ class ZeroInput:
     def __call__(self, tau: float) -> np.ndarray:
         return self._u.copy()
 
+    def sample(self, taus: np.ndarray) -> np.ndarray:
+        """``u(taus[i])`` for every ``i``: zeros ``(n, nu)`` for ``taus`` ``(n,)`` in s."""
+        return np.zeros((len(_as_taus(taus)), len(self._u)))
+
 
 def _interp_rows(t: list[float], rows: list[list[float]], s: float) -> np.ndarray:
     """``numpy.interp(s, t, column)`` for every column of ``rows`` ``(K, n)``, on Python floats.
@@ -208,6 +212,46 @@ def _interp_rows(t: list[float], rows: list[list[float]], s: float) -> np.ndarra
     )
 
 
+def _as_taus(taus: np.ndarray) -> np.ndarray:
+    """``taus`` as a float64 ``(n,)`` array; raises ValueError for any other shape."""
+    arr = np.asarray(taus, dtype=float)
+    if arr.ndim != 1:
+        raise ValueError(f"taus must be a 1-D array of times in s, got shape {arr.shape}")
+    return arr
+
+
+def _interp_rows_many(t: np.ndarray, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """:func:`_interp_rows` at every ``s[i]``: ``(n, ncol)`` for ``s (n,)``, ``t (K,)``, ``rows
+    (K, ncol)`` (``K >= 2``, ``t`` non-decreasing).
+
+    Element by element the same IEEE operations in the same order (the bisection as
+    ``searchsorted(side="right")``, the end values outside ``(t_0, t_end)``, exact grid hits,
+    ``(b - a) / (t1 - t0) * (s - t0) + a`` between), so row ``i`` is bit for bit
+    ``_interp_rows(t, rows, s[i])``.
+    """
+    n = len(s)
+    out = np.empty((n, rows.shape[1]))
+    nan = s != s
+    inside = (t[0] < s) & (s < t[-1])
+    low = ~inside & (s <= t[0])
+    high = ~(inside | low | nan)
+    out[nan] = s[nan, None]  # the NaN itself, as _interp_rows returns it
+    out[low] = rows[0]
+    out[high] = rows[-1]
+    idx = np.flatnonzero(inside)
+    if idx.size:
+        si = s[idx]
+        j = np.searchsorted(t, si, side="right") - 1  # t[j] <= s < t[j + 1]
+        t0 = t[j]
+        hit = t0 == si
+        out[idx[hit]] = rows[j[hit]]
+        between = ~hit
+        jb, sb, t0b = j[between], si[between], t0[between]
+        a, b = rows[jb], rows[jb + 1]
+        out[idx[between]] = (b - a) / (t[jb + 1] - t0b)[:, None] * (sb - t0b)[:, None] + a
+    return out
+
+
 class PlanInput:
     """``u(tau) = u*(offset + tau)`` of a stored plan (the cheap ``act`` of a nominal plan).
 
@@ -227,6 +271,21 @@ class PlanInput:
         if self._t is None:
             return self.plan.u_at(self.offset + tau)
         return _interp_rows(self._t, self._u, self.offset + tau)
+
+    def sample(self, taus: np.ndarray) -> np.ndarray:
+        """``u(taus[i])`` for every ``i``: ``(n, nu)`` for ``taus`` ``(n,)`` in s since the
+        period start; row ``i`` is bit for bit ``self(taus[i])``."""
+        s = self.offset + _as_taus(taus)
+        plan = self.plan
+        if self._t is not None:
+            return _interp_rows_many(plan.t, plan.u, s)
+        if plan.u_interp == "zoh":  # Plan.u_at's zero-order hold, elementwise
+            k = len(plan.t)
+            i = np.searchsorted(plan.t, np.clip(s, plan.t[0], plan.t[-1]), side="right") - 1
+            return np.array(plan.u[np.minimum(np.maximum(i, 0), k - 1)], dtype=float)
+        return np.array([plan.u_at(si) for si in s.tolist()], dtype=float).reshape(
+            len(s), plan.u.shape[1]
+        )
 
 
 class CorrectedInput:
@@ -259,6 +318,25 @@ class CorrectedInput:
         u = u_nom + _interp_rows(self._t, self._du, tau)
         if self._clip:
             u = np.clip(u, self.correction.data.u_lb, self.correction.data.u_ub)
+        return u
+
+    def sample(self, taus: np.ndarray) -> np.ndarray:
+        """``u(taus[i])`` for every ``i``: ``(n, nu)`` for ``taus`` ``(n,)`` in s since the
+        period start; row ``i`` is bit for bit ``self(taus[i])``."""
+        s = _as_taus(taus)
+        corr = self.correction
+        if not self._fast:
+            return np.array([corr.u_at(si) for si in s.tolist()], dtype=float).reshape(
+                len(s), corr.data.plan.u.shape[1]
+            )
+        u = self._nominal.sample(s)
+        if self._zero:
+            return u
+        t = corr.t if len(corr.t) >= 2 else np.repeat(corr.t, 2)
+        du = corr.du if len(corr.t) >= 2 else np.repeat(corr.du, 2, axis=0)
+        u = u + _interp_rows_many(t, du, s)
+        if self._clip:
+            u = np.clip(u, corr.data.u_lb, corr.data.u_ub)
         return u
 
 

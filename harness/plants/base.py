@@ -18,7 +18,58 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 InputSchedule = Callable[[float], np.ndarray]
-"""``u(tau)``: the nominal input ``(nu,)`` at time ``tau`` s since the period's start."""
+"""``u(tau)``: the nominal input ``(nu,)`` at time ``tau`` s since the period's start.
+
+A schedule may also offer the optional vectorised form of :class:`SampledSchedule`,
+``sample(taus) -> (n, nu)``, with ``sample(taus)[i]`` bit for bit equal to ``schedule(taus[i])``.
+A period's schedule is open loop (it does not depend on the plant state), so a plant may
+sample all ``n`` physics steps of :meth:`Plant.advance` at the start of the segment; for a
+plain callable it calls ``schedule(tau)`` once per step. The controller's schedules
+(``rhc.controller.ZeroInput``, ``PlanInput``, ``CorrectedInput``) implement ``sample``.
+"""
+
+
+@runtime_checkable
+class SampledSchedule(Protocol):
+    """An :data:`InputSchedule` that can also be evaluated at many times in one call."""
+
+    def __call__(self, tau: float) -> np.ndarray: ...
+
+    def sample(self, taus: np.ndarray) -> np.ndarray:
+        """Inputs ``(n, nu)`` at ``taus`` ``(n,)`` (s since the period's start); row ``i`` is
+        bit for bit ``self(taus[i])``."""
+        ...
+
+
+def sample_schedule(schedule: InputSchedule, n_steps: int, dt: float, nu: int) -> np.ndarray | None:
+    """The inputs of physics steps ``0..n_steps-1``, ``schedule.sample(np.arange(n_steps) * dt)``.
+
+    The step times are the per-step loop's ``i * dt`` (the same float product), so the rows
+    are the values ``schedule(i * dt)`` would give.
+
+    Args:
+        schedule: The period's input schedule.
+        n_steps: Number of physics steps (>= 0).
+        dt: Physics step in s.
+        nu: Input dimension.
+
+    Returns:
+        A float64 ``(n_steps, nu)`` array, or None when ``schedule`` has no ``sample`` method
+        (the caller then evaluates ``schedule(tau)`` per step).
+
+    Raises:
+        ValueError: ``sample`` returned an array of another shape.
+    """
+    sample = getattr(schedule, "sample", None)
+    if not callable(sample):
+        return None
+    u = np.asarray(sample(np.arange(n_steps) * dt), dtype=float)
+    if u.shape != (n_steps, nu):
+        raise ValueError(
+            f"schedule.sample returned shape {u.shape} for {n_steps} step times, "
+            f"expected ({n_steps}, {nu})"
+        )
+    return u
 
 
 @dataclass(frozen=True)

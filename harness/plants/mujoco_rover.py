@@ -38,7 +38,13 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from harness.plants.base import Disturbance, InputSchedule, PlantFailure, PlantSegment
+from harness.plants.base import (
+    Disturbance,
+    InputSchedule,
+    PlantFailure,
+    PlantSegment,
+    sample_schedule,
+)
 from harness.rover_model import (
     ROVER_NQ,
     RoverGeometry,
@@ -451,6 +457,10 @@ class MujocoRoverPlant:
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
         """Run ``n_steps`` physics steps applying ``schedule(tau)`` (held over each step).
 
+        A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
+        at all step times ``i * dt`` in one call before the first step; a plain callable is
+        called at each step.
+
         Every step works on Python floats and preallocated views of the MuJoCo data (the
         per-step cost is a few microseconds besides ``mj_step1`` / ``mj_step2``); every
         failure condition is checked at the step it occurs.
@@ -492,6 +502,9 @@ class MujocoRoverPlant:
         cos, sin, atan2, acos, isfinite = math.cos, math.sin, math.atan2, math.acos, math.isfinite
         t0 = self._time
         failure = self.failure
+        # an open-loop schedule with ``sample`` is evaluated for the whole segment at once
+        u_all = sample_schedule(schedule, n, dt, 2)
+        sampled = None if u_all is None else u_all.tolist()
         last = -1  # index of the last good state
         for i in range(n + 1):
             if not self._fresh:
@@ -548,10 +561,13 @@ class MujocoRoverPlant:
                 break
             if i == n:
                 break
-            u = schedule(i * dt)
-            if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (2,)):
-                u = np.asarray(u, dtype=float).reshape(2)
-            u1, u2 = u.tolist()
+            if sampled is None:
+                u = schedule(i * dt)
+                if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (2,)):
+                    u = np.asarray(u, dtype=float).reshape(2)
+                u1, u2 = u.tolist()
+            else:
+                u1, u2 = sampled[i]
             us.append((u1, u2))
             force, tq = flat_input_to_wrench_scalar(u1, u2, th, v, w, mass, inertia, la)
             # motor commands as in _set_ctrl_scalars: tau_wheel / gear, clipped (NaN passes)
@@ -560,6 +576,8 @@ class MujocoRoverPlant:
             c = half_r * (force - tq / half_track) / gear
             ctrl[act_l] = lim if c > lim else -lim if c < -lim else c
             if disturbance is not None:
+                if sampled is not None:
+                    u = np.array([u1, u2])
                 x = np.array([px, vx, py, vy])
                 g = np.asarray(disturbance(ti, x, u), dtype=float).reshape(4)
                 f = np.array([m_eff * g[1], m_eff * g[3], 0.0])
