@@ -45,7 +45,13 @@ from dataclasses import dataclass, fields
 import numpy as np
 import pymunk
 
-from harness.plants.base import Disturbance, InputSchedule, PlantFailure, PlantSegment
+from harness.plants.base import (
+    Disturbance,
+    InputSchedule,
+    PlantFailure,
+    PlantSegment,
+    sample_schedule,
+)
 from rhc.models import NominalModel
 
 _INF = math.inf
@@ -351,6 +357,9 @@ class PymunkRoverPlant:
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
         """Run ``n_steps`` physics steps, ``u = schedule(i dt)`` held over step ``i``.
 
+        A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
+        at all step times in one call before the first step; a plain callable per step.
+
         Returns the segment; on divergence (non-finite state, runaway speed) or a spin in place
         the arrays end at the last good step and ``failure`` says when and why.
         """
@@ -371,13 +380,21 @@ class PymunkRoverPlant:
         pose[0] = (*body.position, body.angle)
         failure: PlantFailure | None = None
         done = 0
+        # an open-loop schedule with ``sample`` is evaluated for the whole segment at once
+        u_all = sample_schedule(schedule, n_steps, dt, 2)
+        sampled = None if u_all is None else u_all.tolist()
         for i in range(n_steps):
-            ui = np.asarray(schedule(i * dt), dtype=float).reshape(-1)
-            if ui.shape != (2,):
-                raise ValueError(f"pymunk_rover schedule must return shape (2,), got {ui.shape}")
-            u1, u2 = float(ui[0]), float(ui[1])
+            if sampled is None:
+                ui = np.asarray(schedule(i * dt), dtype=float).reshape(-1)
+                if ui.shape != (2,):
+                    raise ValueError(
+                        f"pymunk_rover schedule must return shape (2,), got {ui.shape}"
+                    )
+                u1, u2 = float(ui[0]), float(ui[1])
+            else:
+                u1, u2 = sampled[i]
             if not (math.isfinite(u1) and math.isfinite(u2)):
-                failure = PlantFailure(self.time, f"non-finite input u = {ui.tolist()}")
+                failure = PlantFailure(self.time, f"non-finite input u = {[u1, u2]}")
                 break
             self._apply_forces(u1, u2, x[i])
             tq = self._torque
