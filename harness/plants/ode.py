@@ -36,13 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from harness.plants.base import (
-    Disturbance,
-    InputSchedule,
-    PlantFailure,
-    PlantSegment,
-    sample_schedule,
-)
+from harness.plants.base import Disturbance, InputSchedule, PlantFailure, PlantSegment
 from rhc.models import NominalModel
 
 INTEGRATORS = ("rk4", "dop853")
@@ -152,9 +146,6 @@ class OdePlant:
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
         """Run ``n_steps`` physics steps; ``u = schedule(i dt)`` is held over step ``i``.
 
-        A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
-        at all step times in one call before the first step; a plain callable per step.
-
         Returns a segment with ``t (m+1,)``, ``x (m+1, nx)``, ``u (m, nu)`` and
         ``extra["g"] (m, nx)``; ``m = n_steps`` unless the state diverged.
 
@@ -177,10 +168,8 @@ class OdePlant:
         us: list[np.ndarray] = []
         gs: list[np.ndarray] = []
         failure = None
-        # an open-loop schedule with ``sample`` is evaluated for the whole segment at once
-        u_all = sample_schedule(schedule, n_steps, dt, self.nu)
         for i in range(n_steps):
-            u = np.asarray(schedule(i * dt), dtype=float).reshape(-1) if u_all is None else u_all[i]
+            u = np.asarray(schedule(i * dt), dtype=float).reshape(-1)
             if u.shape != (self.nu,):
                 raise ValueError(
                     f"input schedule returned shape {u.shape} at tau = {i * dt:.6g} s, "
