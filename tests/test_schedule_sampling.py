@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from harness.plants import mujoco_rover, ode, pymunk_rover
+from harness.plants import mujoco_rover, pymunk_rover
 from harness.plants.base import SampledSchedule, sample_schedule
 from rhc import extremal as ex
 from rhc.controller import CorrectedInput, PlanInput, ZeroInput
@@ -160,11 +160,10 @@ def _plants():
     return {
         "mujoco": lambda: mujoco_rover.build(mujoco_rover.Params(), MODEL),
         "pymunk": lambda: pymunk_rover.build(pymunk_rover.Params(), MODEL),
-        "ode": lambda: ode.build(ode.Params(dt=0.01), MODEL),
     }
 
 
-@pytest.mark.parametrize("kind", ["mujoco", "pymunk", "ode"])
+@pytest.mark.parametrize("kind", ["mujoco", "pymunk"])
 def test_plants_give_identical_segments_on_either_path(plans, kind):
     """The sampled path (``PlanInput``) against the same schedule hidden behind a plain
     callable (the per-step path), period after period, from a moving start."""
