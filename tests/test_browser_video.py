@@ -1,6 +1,7 @@
 """The MP4 the testbed writes plays in a real browser (headless Chromium via Playwright).
 
-Skipped where no Chromium is installed at /usr/bin/chromium (Debian package ``chromium``).
+Skipped where no Chromium is installed at /usr/bin/chromium (Debian package ``chromium``),
+except under CI, which installs it: there its absence fails the test.
 """
 
 from __future__ import annotations
@@ -14,12 +15,17 @@ import numpy as np
 import pytest
 
 from harness.video import VideoWriter
+from tests.conftest import skip_or_fail_in_ci
 
 CHROMIUM = Path("/usr/bin/chromium")
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="no Chromium at /usr/bin/chromium"),
-]
+pytestmark = [pytest.mark.browser]
+
+
+@pytest.fixture(autouse=True)
+def _chromium_present():
+    if not CHROMIUM.exists():
+        skip_or_fail_in_ci(f"no Chromium at {CHROMIUM}")
+
 
 WIDTH, HEIGHT, FPS, N_FRAMES = 320, 240, 30, 45  # 1.5 s of video
 
@@ -58,7 +64,10 @@ def served(tmp_path):
 
 
 def test_chromium_plays_the_mp4_to_the_end(served):
-    sync_api = pytest.importorskip("playwright.sync_api")
+    try:
+        from playwright import sync_api
+    except ImportError:
+        skip_or_fail_in_ci("playwright is not installed")
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(
             executable_path=str(CHROMIUM),

@@ -31,6 +31,7 @@ from harness.video import (
     render_snapshots,
     world_to_pixel,
 )
+from tests.conftest import skip_or_fail_in_ci
 
 BOX_HALF = (0.2, 0.15, 0.04)
 BOX_Z = 0.05  # chassis centre height, m
@@ -108,7 +109,7 @@ def backend():
     try:
         return render.select_backend()
     except RendererUnavailable as err:
-        pytest.skip(f"no offscreen GL on this machine: {err}")
+        skip_or_fail_in_ci(f"no offscreen GL on this machine: {err}")
 
 
 def decode(path):
