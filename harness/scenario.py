@@ -54,6 +54,7 @@ from harness.typed_toml import (
     describe,
     drop_none,
     join_path,
+    library_path,
     plain,
     require,
 )
@@ -819,10 +820,7 @@ def list_scenarios() -> list[str]:
 
 def scenario_path(path_or_name: str | Path) -> Path:
     """Resolve a file path, or a bare library name (``thesis_ch4_delay_v1``), to a path."""
-    candidate = Path(path_or_name)
-    if candidate.suffix == ".toml" or candidate.exists() or len(candidate.parts) > 1:
-        return candidate
-    return LIBRARY_DIR / f"{path_or_name}.toml"
+    return library_path(path_or_name, LIBRARY_DIR)
 
 
 def load_scenario(path_or_name: str | Path) -> Scenario:

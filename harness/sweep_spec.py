@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from harness.typed_toml import library_path
+
 SWEEP_KEYS = (
     "name",
     "scenario",
@@ -451,10 +453,7 @@ def list_sweeps() -> list[str]:
 
 def sweep_path(path_or_name: str | Path) -> Path:
     """A sweep file's path from a path, or from a bare library name (``sweep_..._v1``)."""
-    candidate = Path(path_or_name)
-    if candidate.suffix == ".toml" or candidate.exists() or len(candidate.parts) > 1:
-        return candidate
-    return SWEEP_DIR / f"{path_or_name}.toml"
+    return library_path(path_or_name, SWEEP_DIR)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:

@@ -18,6 +18,7 @@ import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -325,3 +326,15 @@ def to_toml(data: Mapping[str, Any]) -> str:
 
     emit(data, "")
     return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def library_path(path_or_name: str | Path, directory: Path) -> Path:
+    """Resolve a file path, or a bare library name (``thesis_ch4_delay_v1``), to a path.
+
+    Anything with a ``.toml`` suffix, a folder part, or that exists is taken as a path; a bare
+    name resolves to ``directory / f"{name}.toml"``.
+    """
+    candidate = Path(path_or_name)
+    if candidate.suffix == ".toml" or candidate.exists() or len(candidate.parts) > 1:
+        return candidate
+    return directory / f"{path_or_name}.toml"

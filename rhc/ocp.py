@@ -15,15 +15,8 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from rhc.arrays import readonly_copy
 from rhc.models import NominalModel
-
-
-def _frozen(a: np.ndarray | None) -> np.ndarray | None:
-    if a is None:
-        return None
-    out = np.array(a, dtype=float)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -60,7 +53,7 @@ class OCP:
                 raise ValueError(f"OCP.{name} must have shape {shape}, got {mat.shape}")
             if not np.allclose(mat, mat.T, atol=1e-12):
                 raise ValueError(f"OCP.{name} must be symmetric, got {mat.tolist()}")
-            object.__setattr__(self, name, _frozen(mat))
+            object.__setattr__(self, name, readonly_copy(mat))
         if np.linalg.eigvalsh(self.R).min() <= 0:
             raise ValueError(f"OCP.R must be positive definite, got {self.R.tolist()}")
         if np.linalg.eigvalsh(self.Q).min() < -1e-12:
@@ -73,7 +66,7 @@ class OCP:
                 b = np.asarray(b, dtype=float).reshape(-1)
                 if b.shape != (nu,):
                     raise ValueError(f"OCP.{name} must have shape ({nu},), got {b.shape}")
-                object.__setattr__(self, name, _frozen(b))
+                object.__setattr__(self, name, readonly_copy(b))
         if self.u_lb is not None and self.u_ub is not None and np.any(self.u_lb > self.u_ub):
             raise ValueError(f"OCP input box is empty: u_lb={self.u_lb} > u_ub={self.u_ub}")
 

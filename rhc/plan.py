@@ -12,6 +12,8 @@ from enum import StrEnum
 
 import numpy as np
 
+from rhc.arrays import readonly_copy
+
 
 class SolveStatus(StrEnum):
     """Outcome of a solve. Only ``OPTIMAL`` counts as success."""
@@ -20,14 +22,6 @@ class SolveStatus(StrEnum):
     MAX_ITER = "max_iter"
     INFEASIBLE = "infeasible"
     FAILED = "failed"
-
-
-def _ro(a: np.ndarray | None) -> np.ndarray | None:
-    if a is None:
-        return None
-    out = np.array(a, dtype=float)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -64,7 +58,7 @@ class Plan:
 
     def __post_init__(self) -> None:
         for name in ("t", "x", "u", "lam"):
-            object.__setattr__(self, name, _ro(getattr(self, name)))
+            object.__setattr__(self, name, readonly_copy(getattr(self, name)))
         if self.u_interp not in ("linear", "zoh"):
             raise ValueError(f"Plan.u_interp must be 'linear' or 'zoh', got {self.u_interp!r}")
 
