@@ -386,7 +386,11 @@ class NominalPredictor:
 
     def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray:
         """Predicted ``x(h)`` ``(nx,)`` from ``x0 (nx,)`` under ``schedule``."""
-        u = np.column_stack([schedule(tau) for tau in self.taus])
+        sample = getattr(schedule, "sample", None)  # vectorised, bit for bit the per-tau call
+        if sample is not None:
+            u = np.ascontiguousarray(sample(self.taus).T)
+        else:
+            u = np.column_stack([schedule(tau) for tau in self.taus])
         xs = np.asarray(self._run(x0, u), dtype=float)
         return xs[:, -1].reshape(self.nx)
 
