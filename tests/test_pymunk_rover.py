@@ -9,7 +9,6 @@ import pytest
 
 from harness.plants import pymunk_rover as pr
 from harness.plants.base import Plant
-from rhc.flat import FlatParams, flat_input_to_wrench
 from rhc.models import double_integrator_2d, van_der_pol
 
 NOMINAL = double_integrator_2d()
@@ -30,17 +29,6 @@ def test_is_a_plant_and_reports_nominal_coordinates():
     plant = _plant(pr.Params.ideal())
     assert isinstance(plant, Plant)
     np.testing.assert_allclose(plant.measure(), [0.0, 1.0, 0.0, 0.0], atol=1e-12)
-
-
-def test_flat_map_helper_matches_rhc_flat():
-    # Independent implementation of the same map: agreement to rounding.
-    rng = np.random.default_rng(3)
-    fp = FlatParams(mass=4.2, inertia=0.11, la=0.15)
-    for _ in range(20):
-        th, v, w, u1, u2 = rng.normal(size=5)
-        ref = flat_input_to_wrench(np.array([u1, u2]), np.array([0.0, 0.0, th, v, w]), fp)
-        got = pr._flat_force_torque(th, v, w, u1, u2, fp.mass, fp.inertia, fp.la)
-        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
 
 
 def test_ideal_rover_measured_acceleration_equals_command():

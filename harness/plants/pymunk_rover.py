@@ -52,6 +52,7 @@ from harness.plants.base import (
     PlantSegment,
     sample_schedule,
 )
+from rhc.flat import flat_input_to_wrench_scalar
 from rhc.models import NominalModel
 
 _INF = math.inf
@@ -238,20 +239,6 @@ class Params:
     def nominal_inertia(self) -> float:
         """``J`` in kg m^2 the flat map uses."""
         return self.nominal_inertia_scale * self.inertia
-
-
-def _flat_force_torque(
-    th: float, v: float, w: float, u1: float, u2: float, mass: float, inertia: float, la: float
-) -> tuple[float, float]:
-    """Flat map: force ``F`` (N) and torque ``tau`` (N m) that give ``p'' = (u1, u2)``.
-
-    ``[F/M, La tau/J] = [La w^2, -v w] + R(th)^T u`` for the unicycle with heading ``th`` (rad),
-    axle speed ``v`` (m/s) and yaw rate ``w`` (rad/s).
-    """
-    c, s = math.cos(th), math.sin(th)
-    a_long = la * w * w + c * u1 + s * u2
-    a_lat = -v * w - s * u1 + c * u2
-    return mass * a_long, inertia * a_lat / la
 
 
 class PymunkRoverPlant:
@@ -467,7 +454,9 @@ class PymunkRoverPlant:
         body = self._body
         th, v, w = self._heading_speed_rate()
         c, s = math.cos(th), math.sin(th)
-        f_cmd, tau_cmd = _flat_force_torque(th, v, w, u1, u2, self._m_nom, self._j_nom, p.la)
+        f_cmd, tau_cmd = flat_input_to_wrench_scalar(
+            u1, u2, th, v, w, self._m_nom, self._j_nom, p.la
+        )
         b, rw = p.half_track, p.wheel_radius
         lim = p.torque_limit
         tq = self._torque
