@@ -1,19 +1,21 @@
 """The ``rhc-harness`` command line (also ``python -m harness``).
 
-Subcommands: ``list``, ``show``, ``run``, ``compare``, ``regress``, ``overlay``; further ones are
-registered from other modules (see :data:`EXTENSION_MODULES`).
+Subcommands: ``list``, ``show``, ``run``, ``compare``, ``regress``, ``overlay`` (here), and the
+leaf packages' commands named in :data:`LEAF_COMMANDS` (``sweep``, ``bench``) and run/compare
+options in :data:`RUN_OPTIONS` (``--video``, ``--snapshot``).
 
 Exit codes: :data:`EXIT_OK` 0 success; :data:`EXIT_FAILED` 1 a run failed or a
 regression mismatched; :data:`EXIT_USAGE` 2 bad usage or a bad scenario (one message on
 stderr, no traceback); :data:`EXIT_INTERRUPTED` 130 on Ctrl-C (run folders are written
 atomically, so nothing is left half-written).
 
-Extending: a module listed in :data:`EXTENSION_MODULES` defines
-``register_cli(subparsers, parsers)``; ``subparsers`` is argparse's subparsers object
-(add a command with ``subparsers.add_parser(...)`` and ``set_defaults(handler=fn)``, where
-``fn(args) -> int``), ``parsers`` maps ``"run"`` and ``"compare"`` to their parsers so
-options such as ``--video`` can be added to them, with :func:`add_post_run_hook` to act
-on the finished runs.
+Layers: this module is the only core module that imports the leaf packages
+(``harness.sweeps``, ``harness.video``, ``harness.bench``; ruff's TID251 enforces it), and it
+imports them through the two tables below, each module when the parser is built. A leaf
+command module defines ``add_command(subparsers) -> parser``; a run-option module defines
+``add_options(parser)`` (called for ``run`` and ``compare``) and
+``after_run(args, scenario, logs, out_dir) -> exit code``, called after the run folder is
+written (so a missing renderer never costs the other artifacts).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from harness import tables
 from harness.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
 
 EXIT_OK = 0
@@ -38,44 +41,15 @@ EXIT_INTERRUPTED = 130
 
 PROG = "rhc-harness"
 
-EXTENSION_MODULES = ("harness.sweep", "harness.bench", "harness.video_cli")
-"""Modules that may add subcommands/options through ``register_cli(subparsers, parsers)``;
-one that does not exist, or whose source defines no ``register_cli``, is not imported."""
+LEAF_COMMANDS: tuple[str, ...] = ("harness.sweeps.cli", "harness.bench.cli")
+"""Modules whose ``add_command(subparsers)`` adds a subcommand (``sweep``, ``bench``)."""
+
+RUN_OPTIONS: tuple[str, ...] = ("harness.video.cli",)
+"""Modules whose ``add_options(parser)`` extends ``run`` / ``compare`` and whose
+``after_run(args, scenario, logs, out_dir)`` acts on the finished run folder."""
 
 DEFAULT_RUNS_DIR = Path("runs")
 """Default root of run folders: ``runs/<scenario>/<mode>_seed<S>`` or ``compare_seed<S>``."""
-
-TABLE_KEYS = (
-    "final_state_error",
-    "integrated_cost",
-    "iae_total",
-    "peak_norm_tail",
-    "time_to_ball",
-    "fraction_in_ball",
-    "solve_time_median",
-    "solve_time_p95",
-    "solve_time_max",
-    "deadline_misses",
-    "fallback_count",
-    "dx0_norm_max",
-    "du_max_max",
-)
-"""Metrics shown in the printed table when present (all are written to the run folder)."""
-
-TAIL_SECONDS = 10.0
-"""Length in s of the "last part" of the results table's tail metrics (``..._last_10s``)."""
-
-WINDOW_SECONDS = 5.0
-"""Length in s of the windows of the oscillation-amplitude / cost table (``windows.csv``)."""
-
-RESULT_KEYS = ("final_state_error", "integrated_cost", "rms_state_last_10s")
-"""Leading columns of ``results_table.md`` / ``.csv``; ``peak_abs_<x>_last_10s`` per state
-follows."""
-
-PostRunHook = Callable[[argparse.Namespace, Scenario, Mapping[str, Any], Path], int | None]
-"""``hook(args, scenario, logs, out_dir) -> exit code or None``, after a run folder is written."""
-
-CommandRegistrar = Callable[[Any], None]
 
 
 class UsageError(Exception):
@@ -89,13 +63,6 @@ class UsageError(Exception):
 
 def _err(message: str) -> None:
     print(f"{PROG}: error: {message}", file=sys.stderr)
-
-
-def add_post_run_hook(parser: argparse.ArgumentParser, hook: PostRunHook) -> None:
-    """Call ``hook`` after ``run`` / ``compare`` (whichever ``parser`` is) wrote its folder."""
-    hooks = list(parser.get_default("post_run_hooks") or [])
-    hooks.append(hook)
-    parser.set_defaults(post_run_hooks=hooks)
 
 
 def _load(name: str) -> Scenario:
@@ -144,37 +111,6 @@ def _progress_factory(quiet: bool, duration: float) -> Callable[[str], Any]:
     return factory
 
 
-def format_table(metrics: Mapping[str, Mapping[str, float]], keys: Sequence[str] = ()) -> str:
-    """A fixed-width table: one row per run (mode), one column per metric."""
-    if not metrics:
-        return "(no runs)"
-    present = [k for k in (keys or TABLE_KEYS) if any(k in m for m in metrics.values())]
-    if not present:
-        present = sorted({k for m in metrics.values() for k in m})
-    width = max(12, *(len(k) for k in present))
-    head = f"{'mode':<12}" + "".join(f" {k:>{width}}" for k in present)
-    lines = [head, "-" * len(head)]
-    for mode, row in metrics.items():
-        cells = []
-        for k in present:
-            v = row.get(k, math.nan)
-            cells.append(f" {_fmt(v):>{width}}")
-        lines.append(f"{mode:<12}" + "".join(cells))
-    return "\n".join(lines)
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, bool):
-        return str(value)
-    if isinstance(value, int):
-        return str(value)
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    return "nan" if math.isnan(v) else f"{v:.6g}"
-
-
 def run_metrics(scenario: Scenario, log: Any, r: float | None = None) -> dict[str, float]:
     """All metrics of one run (:func:`harness.metrics.summarize` with the scenario's weights).
 
@@ -218,63 +154,6 @@ def _figures(scenario: Scenario, logs: Mapping[str, Any], r: float | None = None
     return figs
 
 
-def results_rows(
-    logs: Mapping[str, Any], metrics: Mapping[str, Mapping[str, float]]
-) -> tuple[list[str], list[list[Any]]]:
-    """Header and rows of the results table: one row per mode, :data:`RESULT_KEYS` and
-    ``peak_abs_<x>_last_10s`` per state."""
-    from harness.metrics import seconds_label
-
-    first = next(iter(logs.values()))
-    tag = seconds_label(TAIL_SECONDS)
-    keys = [*RESULT_KEYS, *(f"peak_abs_{n}_last_{tag}" for n in first.state_names)]
-    rows = [[mode, *(metrics[mode].get(k, math.nan) for k in keys)] for mode in logs]
-    return ["mode", *keys], rows
-
-
-def window_rows(logs: Mapping[str, Any], Q: Any, R: Any) -> tuple[list[str], list[list[Any]]]:
-    """Header and rows of the per-window table: for every mode and :data:`WINDOW_SECONDS`
-    window, the oscillation amplitude (half peak-to-peak) of each state and the window's
-    integrated cost."""
-    from harness import metrics as mt
-
-    first = next(iter(logs.values()))
-    head = ["mode", "window", *(f"amp_{n}" for n in first.state_names), "cost"]
-    rows: list[list[Any]] = []
-    q, r = Q, R
-    for mode, log in logs.items():
-        edges, amp = mt.window_amplitudes(log.t, log.x, WINDOW_SECONDS)
-        cost = mt.window_costs(log.t, log.x, log.u, q, r, WINDOW_SECONDS)
-        for k in range(len(edges) - 1):
-            rows.append([mode, f"{edges[k]:g}-{edges[k + 1]:g} s", *amp[k], cost[k]])
-    return head, rows
-
-
-def markdown_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A GitHub-flavoured Markdown table (numbers to 6 significant digits)."""
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
-
-
-def csv_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """Comma-separated values, full precision (``repr`` of each float), header first."""
-
-    def cell(v: Any) -> str:
-        return repr(float(v)) if isinstance(v, float) else str(v)
-
-    return "\n".join([",".join(head), *(",".join(cell(v) for v in row) for row in rows)]) + "\n"
-
-
-def _plain_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    width = [max(len(h), *(len(_fmt(r[i])) for r in rows)) for i, h in enumerate(head)]
-    lines = ["  ".join(f"{h:>{w}}" for h, w in zip(head, width, strict=True))]
-    lines.append("-" * len(lines[0]))
-    for row in rows:
-        lines.append("  ".join(f"{_fmt(v):>{w}}" for v, w in zip(row, width, strict=True)))
-    return "\n".join(lines)
-
-
 def _tables(
     title: str,
     logs: Mapping[str, Any],
@@ -283,26 +162,26 @@ def _tables(
     R: Any,
 ) -> dict[str, str]:
     """Print the results and per-window tables; return them as run-folder files."""
-    rh, rr = results_rows(logs, metrics)
-    wh, wr = window_rows(logs, Q, R)
-    print(f"\nresults (tail metrics over the last {TAIL_SECONDS:g} s):")
-    print(_plain_table(rh, rr))
+    rh, rr = tables.results_rows(logs, metrics)
+    wh, wr = tables.window_rows(logs, Q, R)
+    print(f"\nresults (tail metrics over the last {tables.TAIL_SECONDS:g} s):")
+    print(tables.plain_table(rh, rr))
     print(
-        f"\noscillation amplitude (half peak-to-peak) per {WINDOW_SECONDS:g} s window and "
+        f"\noscillation amplitude (half peak-to-peak) per {tables.WINDOW_SECONDS:g} s window and "
         "the cost in it:"
     )
-    print(_plain_table(wh, wr))
+    print(tables.plain_table(wh, wr))
     md = (
         f"# {title}\n\n"
-        f"Tail metrics over the last {TAIL_SECONDS:g} s of the run.\n\n"
-        + markdown_table(rh, rr)
-        + f"\nOscillation amplitude (half peak-to-peak) per {WINDOW_SECONDS:g} s window and "
-        "the integrated cost in the window.\n\n" + markdown_table(wh, wr)
+        f"Tail metrics over the last {tables.TAIL_SECONDS:g} s of the run.\n\n"
+        + tables.markdown_table(rh, rr)
+        + f"\nOscillation amplitude (half peak-to-peak) per {tables.WINDOW_SECONDS:g} s window and "
+        "the integrated cost in the window.\n\n" + tables.markdown_table(wh, wr)
     )
     return {
         "results_table.md": md,
-        "results_table.csv": csv_table(rh, rr),
-        "windows.csv": csv_table(wh, wr),
+        "results_table.csv": tables.csv_table(rh, rr),
+        "windows.csv": tables.csv_table(wh, wr),
     }
 
 
@@ -334,11 +213,11 @@ def _finish(
     r = None if cert is None or not math.isfinite(cert.r) else float(cert.r)
     metrics = {mode: run_metrics(scenario, log, r) for mode, log in logs.items()}
     for mode, log in logs.items():
-        metrics[mode].update(tail_metrics(log.t, log.x, log.state_names, TAIL_SECONDS))
+        metrics[mode].update(tail_metrics(log.t, log.x, log.state_names, tables.TAIL_SECONDS))
     if cert is not None:
         for row in metrics.values():
             row.update(certificate_K_J=float(cert.K_J), certificate_r=float(cert.r))
-    print(format_table(metrics))
+    print(tables.format_table(metrics))
     files = _tables(
         f"{scenario.name}, seed {scenario.seed}",
         logs,
@@ -365,8 +244,8 @@ def _finish(
         if log.failure is not None:
             _err(f"run {mode!r} failed at t = {log.failure.time:.3f} s: {log.failure.cause}")
             code = EXIT_FAILED
-    for hook in getattr(args, "post_run_hooks", None) or []:
-        result = hook(args, scenario, logs, out)
+    for module_name in RUN_OPTIONS:
+        result = importlib.import_module(module_name).after_run(args, scenario, logs, out)
         if result:
             code = max(code, int(result))
     return code
@@ -474,9 +353,9 @@ def _cmd_overlay(args: argparse.Namespace) -> int:
         log = run_scenario(scenario, mode, seed, progress=factory(label))
         logs[label] = log
         metrics[label] = run_metrics(scenario, log)
-        metrics[label].update(tail_metrics(log.t, log.x, log.state_names, TAIL_SECONDS))
+        metrics[label].update(tail_metrics(log.t, log.x, log.state_names, tables.TAIL_SECONDS))
         runs.append({"label": label, "scenario": name, "mode": mode, "seed": seed})
-    print(format_table(metrics))
+    print(tables.format_table(metrics))
     title = "overlay: " + ", ".join(f"{r['label']} = {r['scenario']}:{r['mode']}" for r in runs)
     files = _tables(title, logs, metrics, first.ocp.Q_array, first.ocp.R_array)
     from harness import plots
@@ -575,7 +454,7 @@ def _register_run(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser("run", help="run one controller mode and write a run folder")
     _add_run_options(p)
     p.add_argument("--mode", default=None, help="controller mode (default: the scenario's first)")
-    p.set_defaults(handler=_cmd_run, post_run_hooks=[])
+    p.set_defaults(handler=_cmd_run)
     return p
 
 
@@ -587,7 +466,7 @@ def _register_compare(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--modes", default=None, help="comma-separated modes (default: the scenario's modes)"
     )
-    p.set_defaults(handler=_cmd_compare, post_run_hooks=[])
+    p.set_defaults(handler=_cmd_compare)
     return p
 
 
@@ -603,8 +482,8 @@ def _register_regress(subparsers: Any) -> None:
     p.set_defaults(handler=_cmd_regress)
 
 
-def build_parser(extensions: Sequence[str] = EXTENSION_MODULES) -> argparse.ArgumentParser:
-    """The argument parser with the core commands and those of the extension modules."""
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser: the core commands, :data:`LEAF_COMMANDS` and :data:`RUN_OPTIONS`."""
     parser = argparse.ArgumentParser(
         prog=PROG, description="Receding horizon control testbed: scenarios, runs, goldens."
     )
@@ -612,36 +491,16 @@ def build_parser(extensions: Sequence[str] = EXTENSION_MODULES) -> argparse.Argu
     subparsers.required = True
     _register_list(subparsers)
     _register_show(subparsers)
-    parsers = {"run": _register_run(subparsers), "compare": _register_compare(subparsers)}
+    run_parsers = (_register_run(subparsers), _register_compare(subparsers))
     _register_regress(subparsers)
     _register_overlay(subparsers)
-    for module_name in extensions:
-        if not _provides_register_cli(module_name):
-            continue
+    for module_name in LEAF_COMMANDS:
+        importlib.import_module(module_name).add_command(subparsers)
+    for module_name in RUN_OPTIONS:
         module = importlib.import_module(module_name)
-        register = getattr(module, "register_cli", None)
-        if register is not None:
-            register(subparsers, parsers)
+        for run_parser in run_parsers:
+            module.add_options(run_parser)
     return parser
-
-
-def _provides_register_cli(module_name: str) -> bool:
-    """True when the module exists and its source defines ``register_cli``.
-
-    Read from the source rather than imported, so that modules with heavy imports (MuJoCo,
-    video codecs) that add nothing to the command line cost nothing at start-up.
-    """
-    try:
-        spec = importlib.util.find_spec(module_name)
-    except ModuleNotFoundError:
-        return False
-    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
-        return spec is not None
-    try:
-        source = Path(spec.origin).read_text(encoding="utf-8")
-    except OSError:
-        return False
-    return "def register_cli(" in source
 
 
 def main(argv: Sequence[str] | None = None) -> int:

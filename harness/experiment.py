@@ -119,7 +119,7 @@ def build_disturbance(scenario: Scenario) -> Disturbance | None:
     """The scenario's disturbances as one Disturbance (a sum when several), or None."""
     if not scenario.disturbances:
         return None
-    from harness.disturbances import DisturbanceSum, make_disturbance
+    from harness.plants.disturbances import DisturbanceSum, make_disturbance
 
     parts = [make_disturbance(d.kind, d.params) for d in scenario.disturbances]
     if len(parts) == 1:

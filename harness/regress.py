@@ -15,13 +15,14 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from harness import metrics
 from harness.scenario import Scenario, load_scenario
 
-GOLDENS_DIR = Path(__file__).resolve().parent / "goldens"
+GOLDENS_DIR = Path(str(resources.files("harness") / "goldens"))
 """Folder of the golden files (``<scenario name>.json``)."""
 
 QUANTITIES = ("final_state_error", "integrated_cost")

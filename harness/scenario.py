@@ -40,6 +40,7 @@ import types
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -60,8 +61,8 @@ from harness.typed_toml import (
 )
 from harness.typed_toml import to_toml as _to_toml
 
-LIBRARY_DIR = Path(__file__).resolve().parent / "scenarios"
-"""Folder of the versioned scenario library (``<name>.toml``)."""
+LIBRARY_DIR = Path(str(resources.files("harness") / "scenarios"))
+"""Folder of the versioned scenario library (``<name>.toml``; package data of ``harness``)."""
 
 NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]*_v[0-9]+$")
 """Scenario names are lower-case identifiers ending in a version suffix ``_vN``."""
@@ -217,7 +218,7 @@ class ControllerSpec:
 
 @dataclass(frozen=True)
 class DisturbanceSpec:
-    """A disturbance kind from :data:`harness.disturbances.DISTURBANCES` and its params."""
+    """A disturbance kind from :data:`harness.plants.disturbances.DISTURBANCES` and its params."""
 
     kind: str
     params: Any
@@ -379,7 +380,7 @@ def _solver_settings_type(name: str, path: str) -> type:
 
 
 def _disturbance_params_type(kind: str, path: str) -> type:
-    disturbances = importlib.import_module("harness.disturbances")
+    disturbances = importlib.import_module("harness.plants.disturbances")
     _choice(kind, path, list(disturbances.DISTURBANCES), "disturbance kind")
     return disturbances.DISTURBANCES[kind][0]
 
@@ -653,7 +654,7 @@ def _parse_disturbances(data: Mapping[str, Any], nx: int) -> tuple[DisturbanceSp
 
 def _check_disturbance_dimension(kind: str, params: Any, nx: int, path: str) -> None:
     """Build the disturbance once to let it reject a state dimension it cannot act on."""
-    disturbances = importlib.import_module("harness.disturbances")
+    disturbances = importlib.import_module("harness.plants.disturbances")
     try:
         instance = disturbances.make_disturbance(kind, params)
         check = getattr(instance, "check_dimension", None)

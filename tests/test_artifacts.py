@@ -12,8 +12,8 @@ import pytest
 from matplotlib.figure import Figure
 
 from harness.artifacts import FORMAT, load_run_folder, write_run_folder
-from harness.disturbances import make_disturbance
 from harness.metrics import summarize
+from harness.plants.disturbances import make_disturbance
 from harness.plants.ode import Params, build
 from harness.runner import logs_equal, run_closed_loop
 from rhc.controller import ControlDecision

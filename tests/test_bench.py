@@ -14,18 +14,12 @@ import math
 import numpy as np
 import pytest
 
-from harness import bench
-from harness.bench import (
-    BenchConfig,
-    IpoptKnotBaseline,
-    Results,
-    exact_cost,
-    knot_cost_matrix,
-    summarize_samples,
-    thesis_problem,
-    time_calls,
-)
-from harness.bench_results import SAME_OPTIMUM_RTOL
+from harness.bench import baselines, results
+from harness.bench import cli as bench_cli
+from harness.bench import suite as bench
+from harness.bench.baselines import IpoptKnotBaseline, exact_cost, knot_cost_matrix
+from harness.bench.results import SAME_OPTIMUM_RTOL, Results, summarize_samples, time_calls
+from harness.bench.suite import BenchConfig, thesis_problem
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.solvers import make_solver
@@ -161,7 +155,7 @@ def test_python_control_flat_reaches_the_qp_optimum_on_a_small_problem() -> None
     qp = make_solver("bspline_flat", ocp, {"n_intervals": 3})
     x0 = np.array([1.5, 0.0, -1.0, 0.5])
     plan = qp.solve(x0)
-    traj = bench.python_control_flat(ocp, knots, x0, plan.u[0])
+    traj = baselines.python_control_flat(ocp, knots, x0, plan.u[0])
     u = np.asarray(traj.eval(knots)[1]).T
     # Same basis and exact quadrature: the criterion the benchmark itself uses.
     assert exact_cost(ocp, x0, knots, u, "linear") == pytest.approx(
@@ -200,14 +194,14 @@ def test_targets_pass_miss_and_nan() -> None:
 
 def test_evaluate_targets_forms_ratios_of_the_rows() -> None:
     res = Results()
-    s = bench.Stats(10, 20e-6, 18e-6, 30e-6, 15e-6, 40e-6)
+    s = results.Stats(10, 20e-6, 18e-6, 30e-6, 15e-6, 40e-6)
     res.add("solvers", "bspline_flat QP daqp (box, cold)", s)
-    ipopt = bench.Stats(10, 5e-3, 4e-3, 6e-3, 3e-3, 7e-3)
+    ipopt = results.Stats(10, 5e-3, 4e-3, 6e-3, 3e-3, 7e-3)
     res.add(
         "solvers", "CasADi+IPOPT same B-spline problem (box, cold)", ipopt, max_rel_cost_vs_qp=2e-9
     )
     res.add("closed_loop", "mujoco_rover closed loop (ideal, dt = 0.002 s)", None, rtf=42.0)
-    bench.evaluate_targets(res)
+    results.evaluate_targets(res)
     by_name = {t["name"]: t for t in res.targets}
     speed = by_name["flat QP vs IPOPT same problem (speed-up)"]
     assert speed["value"] == pytest.approx(250.0) and speed["pass"]
@@ -215,13 +209,13 @@ def test_evaluate_targets_forms_ratios_of_the_rows() -> None:
     assert by_name["constrained solve median (cold)"]["value"] == pytest.approx(20.0)
     rtf = by_name["MuJoCo closed loop real-time factor (ideal, no video)"]
     assert rtf["value"] == 42.0 and not rtf["pass"]
-    text = bench.format_results(res)
+    text = results.format_results(res)
     assert "PASS  flat QP vs IPOPT same problem" in text
     assert "MISS  MuJoCo closed loop real-time factor" in text
 
 
 def test_results_json_has_no_nan() -> None:
-    res = Results(machine=bench.machine_info())
+    res = Results(machine=results.machine_info())
     res.add("x", "row", summarize_samples([]), value=float("inf"))
     text = json.dumps(res.to_json(), allow_nan=False)
     back = json.loads(text)
@@ -243,12 +237,12 @@ def test_config_validation_messages() -> None:
 def test_cli_registration_builds_the_config() -> None:
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
-    bench.add_bench_command(sub)
+    bench_cli.add_command(sub)
     args = parser.parse_args(
         ["bench", "--quick", "--only", "solvers", "sweep", "--skip", "sweep", "--no-dask"]
     )
-    assert args.handler is bench.bench_main
-    cfg = bench._config_from_args(args)
+    assert args.handler is bench_cli.bench_main
+    cfg = bench_cli._config_from_args(args)
     assert (
         cfg.sections == ("solvers",)
         and not cfg.dask
@@ -268,11 +262,11 @@ def test_closed_loop_states_follow_the_plans() -> None:
 
 def test_markdown_table_lists_rows_and_targets() -> None:
     res = Results(machine={"date": "d", "cpu": "c", "cores": 2, "versions": {"numpy": "1"}})
-    res.add("solvers", "qp", bench.Stats(3, 2e-5, 1e-5, 3e-5, 1e-5, 3e-5))
+    res.add("solvers", "qp", results.Stats(3, 2e-5, 1e-5, 3e-5, 1e-5, 3e-5))
     res.add("closed_loop", "loop", None, rtf=12.5)
     res.target("speed", 80.0, 50.0, ">=", "x")
     res.target("rtf", 12.5, 100.0, ">=", "x")
-    text = bench.markdown_table(res.to_json())
+    text = results.markdown_table(res.to_json())
     assert "| solvers | qp | 20.0 us (p10 10.0 us, p90 30.0 us, n 3) |" in text
     assert "| closed_loop | loop | rtf 12.5 |" in text
     assert "| speed | 80 x | >= 50 x | PASS |" in text
@@ -386,5 +380,5 @@ def test_rhc_harness_has_the_bench_command() -> None:
     from harness.cli import build_parser
 
     args = build_parser().parse_args(["bench", "--quick", "--only", "correction", "--no-dask"])
-    assert args.handler is bench.bench_main
-    assert bench._config_from_args(args).sections == ("correction",)
+    assert args.handler is bench_cli.bench_main
+    assert bench_cli._config_from_args(args).sections == ("correction",)

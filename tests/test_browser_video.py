@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.video import VideoWriter
+from harness.video.encode import VideoWriter
 from tests.conftest import skip_or_fail_in_ci
 
 CHROMIUM = Path("/usr/bin/chromium")

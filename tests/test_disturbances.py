@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from harness.disturbances import (
+from harness.plants.base import Disturbance
+from harness.plants.disturbances import (
     DISTURBANCES,
     CallableParams,
     DisturbanceSum,
     UniformRandomParams,
     make_disturbance,
 )
-from harness.plants.base import Disturbance
 
 X0 = np.zeros(4)
 U0 = np.zeros(2)

@@ -14,11 +14,11 @@ from dataclasses import asdict
 import numpy as np
 import pytest
 
-from harness import sweep as sw
 from harness.experiment import compare_scenario
 from harness.metrics import summarize
 from harness.plants.pymunk_rover import Params
 from harness.scenario import load_scenario, parse_scenario
+from harness.sweeps import spec
 
 MODES = ("ideal", "unmodified", "corrected")
 DURATION = 6.0
@@ -28,7 +28,7 @@ DURATION = 6.0
 def engine_pair(duration: float = DURATION) -> dict:
     """The comparable scenario pair ``{"mujoco": Scenario, "pymunk": Scenario}``."""
     common = {"run.duration": duration, "controller.modes": list(MODES), "solver.n_grid": 101}
-    mujoco = sw.apply_overrides(load_scenario("rover_ch4_delay_v1").resolved(), common)
+    mujoco = spec.apply_overrides(load_scenario("rover_ch4_delay_v1").resolved(), common)
     pymunk = load_scenario("pymunk_rover_delay_v1").resolved()
     for table in ("model", "ocp", "solver", "controller", "run"):
         pymunk[table] = mujoco[table]

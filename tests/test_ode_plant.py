@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harness.disturbances import make_disturbance
 from harness.plants.base import Plant
+from harness.plants.disturbances import make_disturbance
 from harness.plants.ode import OdePlant, Params, build
 from rhc.models import double_integrator_2d, van_der_pol
 

@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 from dm_control import mjcf
 
-from harness.rover_model import (
+from harness.plants.rover_model import (
     ARENA_XML,
     ROVER_XML,
-    ReplayScene,
     RoverGeometry,
     build_scene,
     compile_scene,
@@ -21,6 +20,7 @@ from harness.rover_model import (
     rover_index,
     rover_mjcf,
 )
+from harness.video.scenes import RoverReplayScene
 
 _NAMED_TAGS = (
     "body", "geom", "joint", "site", "camera", "light", "actuator", "texture", "material",
@@ -118,7 +118,7 @@ def test_effective_parameters_match_a_closed_form_computation() -> None:
     caster_m = 1000.0 * 4.0 / 3.0 * math.pi * g.caster_radius**3  # MuJoCo default density
     mass = g.chassis_mass + g.ballast_mass + 2 * g.wheel_mass + 2 * caster_m
     hx, hy, _ = g.chassis_half_size
-    bx, by = 0.05, 0.08  # ballast half extents in models/rover.xml
+    bx, by = 0.05, 0.08  # ballast half extents in harness/plants/mjcf/rover.xml
     r, w = g.wheel_radius, g.wheel_half_width
     jz = (
         g.chassis_mass * (hx**2 + hy**2) / 3.0
@@ -164,35 +164,35 @@ def test_parameter_variations_reach_the_compiled_model() -> None:
 
 
 def test_replay_scene_poses_each_rover_without_stepping() -> None:
-    n = 5
-    trajs = []
-    for k, (y0, th0) in enumerate([(0.0, 0.0), (1.0, 0.5), (-1.0, -1.0)]):
-        q = np.zeros((n + 2 * k, 9))
-        q[:, 0] = np.linspace(0.0, 1.0, n + 2 * k)
-        q[:, 1] = y0
-        th = th0 + 0.1 * np.arange(n + 2 * k)
-        q[:, 3], q[:, 6] = np.cos(th / 2), np.sin(th / 2)
-        q[:, 7] = np.arange(n + 2 * k)  # wheel angles are posed too
-        trajs.append(q)
-    rep = ReplayScene(trajs, names=["a", "b", "c"])
-    assert rep.n_frames == n + 4
+    poses = []
+    for y0, th in [(0.0, 0.0), (1.0, 0.5), (-1.0, -1.0)]:
+        q = np.zeros(9)
+        q[0], q[1] = 0.3, y0
+        q[3], q[6] = np.cos(th / 2), np.sin(th / 2)
+        q[7] = 2.0  # wheel angles are posed too
+        poses.append(q)
+    colors = [(1.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 1.0), (0.0, 0.0, 1.0, 1.0)]
+    scene = RoverReplayScene(colors)
+    data = mujoco.MjData(scene.model)
+    for k, q in enumerate(poses):
+        scene.set_pose(data, k, q)
+    mujoco.mj_forward(scene.model, data)
     la = RoverGeometry().la
-    for i in (0, n + 3):
-        rep.set_frame(i)
-        pts = rep.offaxis_points()
-        for k, q in enumerate(trajs):
-            j = min(i, len(q) - 1)
-            th = 2 * math.atan2(q[j, 6], q[j, 3])
-            np.testing.assert_allclose(
-                pts[k, :2], [q[j, 0] + la * math.cos(th), q[j, 1] + la * math.sin(th)], atol=1e-12
-            )
-        assert rep.data.time == 0.0  # no physics was stepped
-    colours = {tuple(rep.model.geom_rgba[rep.model.geom(f"{n_}/chassis_geom").id]) for n_ in "abc"}
-    assert len(colours) == 3
-    with pytest.raises(ValueError, match=r"frame index must be in \[0, 9\)"):
-        rep.set_frame(9)
-    with pytest.raises(ValueError, match=r"shape \(n, 9\)"):
-        ReplayScene([np.zeros((3, 7))])
+    for k, q in enumerate(poses):
+        th = 2 * math.atan2(q[6], q[3])
+        np.testing.assert_allclose(
+            data.site(f"rover{k}/offaxis_point").xpos[:2],
+            [q[0] + la * math.cos(th), q[1] + la * math.sin(th)],
+            atol=1e-12,
+        )
+    assert data.time == 0.0  # no physics was stepped
+    rgba = {
+        tuple(scene.model.geom_rgba[scene.model.geom(f"rover{k}/chassis_geom").id])
+        for k in range(3)
+    }
+    assert rgba == {tuple(c) for c in colors}
+    with pytest.raises(ValueError, match=r"rover qpos must have 9 entries, got 7"):
+        scene.set_pose(data, 0, np.zeros(7))
 
 
 def test_invalid_geometry_is_rejected_with_a_named_message() -> None:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from harness.disturbances import make_disturbance
 from harness.plants.base import PlantSegment
+from harness.plants.disturbances import make_disturbance
 from harness.plants.ode import Params, build
 from harness.runner import RunLog, check_timing, logs_equal, run_closed_loop
 from rhc.controller import ControlDecision, Controller

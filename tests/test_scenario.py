@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.disturbances import make_disturbance
+from harness.plants.disturbances import make_disturbance
 from harness.scenario import (
     LIBRARY_DIR,
     ScenarioError,

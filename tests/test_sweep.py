@@ -12,7 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness import sweep as sw
+from harness.sweeps import cli as sweep_cli
+from harness.sweeps import records
+from harness.sweeps import run as sw
+from harness.sweeps import spec as sweep_spec
 
 BASE = """
 name = "tiny_sweep_base_v1"
@@ -66,8 +69,8 @@ def exploding(t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.zeros(4)
 
 
-def _spec(extra: str = SWEEP) -> sw.SweepSpec:
-    return sw.parse_sweep(tomllib.loads(BASE + extra), source="tiny.toml")
+def _spec(extra: str = SWEEP) -> sweep_spec.SweepSpec:
+    return sweep_spec.parse_sweep(tomllib.loads(BASE + extra), source="tiny.toml")
 
 
 def _deterministic(records):
@@ -86,8 +89,12 @@ def test_expansion_ids_and_overrides():
     amps = sorted({t.scenario["disturbance"][0]["amp"] for t in tasks})
     assert amps == [0.2, 0.6]
     assert {t.seed for t in tasks} == {0, 1, 2}
-    assert sw.run_id({"a": 1}, 0, "corrected") != sw.run_id({"a": 1}, 1, "corrected")
-    data = sw.apply_overrides({"plant": {"kind": "ode", "dt": 0.01}}, {"plant.params.dt": 0.02})
+    assert sweep_spec.run_id({"a": 1}, 0, "corrected") != sweep_spec.run_id(
+        {"a": 1}, 1, "corrected"
+    )
+    data = sweep_spec.apply_overrides(
+        {"plant": {"kind": "ode", "dt": 0.01}}, {"plant.params.dt": 0.02}
+    )
     assert data["plant"]["dt"] == 0.02
 
 
@@ -108,15 +115,15 @@ random_seed = 4
 
 
 def test_bad_sweep_files_are_rejected_with_the_field():
-    with pytest.raises(sw.SweepError, match="no table 'plantt'"):
+    with pytest.raises(sweep_spec.SweepError, match="no table 'plantt'"):
         _spec('[sweep]\n[sweep.grid]\n"plantt.dt" = [0.1]\n')
-    with pytest.raises(sw.SweepError, match="controller.period"):
+    with pytest.raises(sweep_spec.SweepError, match="controller.period"):
         _spec('[sweep]\n[sweep.grid]\n"controller.period" = [0.33]\n')
-    with pytest.raises(sw.SweepError, match="sweep.seeds"):
+    with pytest.raises(sweep_spec.SweepError, match="sweep.seeds"):
         _spec("[sweep]\nseeds = 0\n")
-    with pytest.raises(sw.SweepError, match="dist = 'gamma'|expected a table with dist"):
+    with pytest.raises(sweep_spec.SweepError, match="dist = 'gamma'|expected a table with dist"):
         _spec('[sweep]\nsamples = 2\n[sweep.random]\n"run.duration" = { dist = "gamma" }\n')
-    with pytest.raises(sw.SweepError, match="unknown keys"):
+    with pytest.raises(sweep_spec.SweepError, match="unknown keys"):
         _spec("[sweep]\nseed = 3\n")
 
 
@@ -172,7 +179,7 @@ def test_resume_after_interruption_recomputes_nothing(tmp_path: Path):
         sw.run_sweep(spec, out, workers=0, progress=stop_after_four)
     first = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.json")}
     assert sorted(first) == sorted(f"{r}.json" for r in seen)
-    with pytest.raises(sw.SweepError, match="resume"):
+    with pytest.raises(sweep_spec.SweepError, match="resume"):
         sw.run_sweep(spec, out, workers=0)  # an existing sweep folder is not overwritten
     again: list[str] = []
     result = sw.run_sweep(
@@ -229,7 +236,7 @@ def test_killed_worker_loses_nothing_and_resume_completes(tmp_path: Path):
     first = sw.run_sweep(spec, out, workers=2, progress=kill_one_worker)
     assert not first.complete and first.pending > 0
     assert "BrokenProcessPool" in first.interruption
-    on_disk = sw.load_records(out)
+    on_disk = records.load_records(out)
     assert set(before) <= set(on_disk)  # every result that came back is kept, unchanged
     for rid, rec in before.items():
         assert json.loads((out / "runs" / f"{rid}.json").read_text()) == rec
@@ -242,7 +249,7 @@ def test_killed_worker_loses_nothing_and_resume_completes(tmp_path: Path):
 
 
 def test_plots_are_written(tmp_path: Path):
-    from harness.sweep_plots import correction_pairs, write_sweep_plots
+    from harness.sweeps.plots import correction_pairs, write_sweep_plots
 
     spec = _spec('[sweep]\nseeds = 2\n[sweep.grid]\n"disturbance.0.amp" = [0.3]\n')
     result = sw.run_sweep(spec, tmp_path / "p", workers=0)
@@ -263,14 +270,16 @@ def test_plots_are_written(tmp_path: Path):
 
 
 def test_library_sweeps_resolve_by_bare_name_and_unknown_names_list_them():
-    names = sw.list_sweeps()
+    names = sweep_spec.list_sweeps()
     assert "sweep_thesis_ch4_period_v1" in names and "sweep_thesis_ch4_mc_v1" in names
-    by_name = sw.load_sweep("sweep_thesis_ch4_period_v1")
-    by_path = sw.load_sweep(sw.SWEEP_DIR / "sweep_thesis_ch4_period_v1.toml")
+    by_name = sweep_spec.load_sweep("sweep_thesis_ch4_period_v1")
+    by_path = sweep_spec.load_sweep(sweep_spec.SWEEP_DIR / "sweep_thesis_ch4_period_v1.toml")
     assert by_name.fingerprint == by_path.fingerprint
     assert [t.run_id for t in by_name.tasks()] == [t.run_id for t in by_path.tasks()]
-    with pytest.raises(sw.SweepError, match="did you mean 'sweep_thesis_ch4_period_v1'") as err:
-        sw.load_sweep("sweep_thesis_ch4_perod_v1")
+    with pytest.raises(
+        sweep_spec.SweepError, match="did you mean 'sweep_thesis_ch4_period_v1'"
+    ) as err:
+        sweep_spec.load_sweep("sweep_thesis_ch4_perod_v1")
     for name in names:  # the message lists every library sweep
         assert name in str(err.value)
 
@@ -311,9 +320,11 @@ def test_x0_box_draws_one_initial_state_per_seed_uniformly_in_the_box():
     log = run_scenario(parse_scenario(task.scenario), task.mode, task.seed)
     np.testing.assert_array_equal(log.x[0], record["x0"])
     np.testing.assert_array_equal(record["x0"], spec.initial_state(task.seed))
-    with pytest.raises(sw.SweepError, match=r"sweep.x0_box: found \[1.0, 2.0\]; expected 4"):
+    with pytest.raises(
+        sweep_spec.SweepError, match=r"sweep.x0_box: found \[1.0, 2.0\]; expected 4"
+    ):
         _spec("[sweep]\nx0_box = [1.0, 2.0]\n")
-    with pytest.raises(sw.SweepError, match="half-widths >= 0"):
+    with pytest.raises(sweep_spec.SweepError, match="half-widths >= 0"):
         _spec("[sweep]\nx0_box = [1.0, -2.0, 0.0, 0.0]\n")
 
 
@@ -334,13 +345,13 @@ seeds = 1
             task.scenario["run"]["duration"]
             == {0.2: 1.0, 0.6: 1.5}[task.scenario["disturbance"][0]["amp"]]
         )
-    with pytest.raises(sw.SweepError, match="expected a list of 2 values"):
+    with pytest.raises(sweep_spec.SweepError, match="expected a list of 2 values"):
         _spec('[sweep]\n[sweep.grid]\n"disturbance.0.amp, run.duration" = [[0.2]]\n')
 
 
 def _record(mode: str, seed: int, amp: float, **metrics: float) -> dict:
     return {
-        "run_id": sw.run_id({"a": amp}, seed, mode),
+        "run_id": sweep_spec.run_id({"a": amp}, seed, mode),
         "mode": mode,
         "seed": seed,
         "params": {"a": amp, "fixed": 1},
@@ -350,7 +361,7 @@ def _record(mode: str, seed: int, amp: float, **metrics: float) -> dict:
 
 
 def test_campaign_tables_count_paired_wins_and_ball_endings():
-    from harness.sweep_plots import ball_table, grid_axes, markdown_table, win_table
+    from harness.sweeps.campaign import ball_table, grid_axes, markdown_table, win_table
 
     recs = []
     # amp 0.1: corrected wins on seeds 0 and 1, loses on seed 2; ideal is the reference.
@@ -388,10 +399,10 @@ def test_cli_unknown_bare_name_exits_2_and_lists_the_library(capsys):
     args = argparse.Namespace(
         spec="sweep_no_such_v1", out=None, workers=1, scheduler=None, resume=False, no_plots=True
     )
-    assert sw.sweep_main(args) == 2
+    assert sweep_cli.sweep_main(args) == 2
     err = capsys.readouterr().err
     assert "no such sweep file" in err
-    assert all(name in err for name in sw.list_sweeps())
+    assert all(name in err for name in sweep_spec.list_sweeps())
 
 
 def test_local_workers_get_single_threaded_math_libraries(monkeypatch):

@@ -2,7 +2,7 @@
 
 The scene is a small MJCF of its own (a box rover on a plane, cameras "overhead" and
 "tracking") and the logs are duck-typed (t, x, u, extra["qpos"]), so these tests depend on
-nothing but harness.render and harness.video.
+nothing but harness.video.render and harness.video.compose.
 """
 
 from __future__ import annotations
@@ -17,13 +17,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from harness import render
-from harness.render import ProbeResult, RendererUnavailable
-from harness.video import (
+from harness.video import render
+from harness.video.compose import (
     MODE_COLORS,
     TRAIL_SHADE,
     VideoSettings,
-    VideoWriter,
     framing_camera,
     hud_band,
     n_video_frames,
@@ -31,6 +29,8 @@ from harness.video import (
     render_snapshots,
     world_to_pixel,
 )
+from harness.video.encode import VideoWriter
+from harness.video.render import ProbeResult, RendererUnavailable
 from tests.conftest import skip_or_fail_in_ci
 
 BOX_HALF = (0.2, 0.15, 0.04)

@@ -45,7 +45,7 @@ from harness.plants.base import (
     PlantSegment,
     sample_schedule,
 )
-from harness.rover_model import (
+from harness.plants.rover_model import (
     ROVER_NQ,
     RoverGeometry,
     build_scene,
@@ -182,7 +182,7 @@ class MujocoRoverPlant:
         nx, nu: 4 and 2 (the double integrator's dimensions).
         params: The parameters it was built with.
         model, data: The raw MuJoCo model and data (scene with one rover named ``"rover"``).
-        constants: :class:`~harness.rover_model.RoverConstants` of the compiled rover.
+        constants: :class:`~harness.plants.rover_model.RoverConstants` of the compiled rover.
         flat: The nominal flat-map parameters (``M``, ``J`` with the mismatch factors).
         failure: The failure that ended the run, or None.
     """

@@ -29,14 +29,11 @@ with another machine's. ``--json PATH`` saves everything; ``docs/performance.md`
 
 from __future__ import annotations
 
-import argparse
 import cProfile
 import io
-import json
 import logging
 import math
 import pstats
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -46,21 +43,18 @@ from typing import Any
 
 import numpy as np
 
-from harness.bench_baselines import (
+from harness.bench.baselines import (
     IpoptKnotBaseline,
     exact_cost,
-    knot_cost_matrix,
     python_control_flat,
     python_control_ocp,
 )
-from harness.bench_results import (
+from harness.bench.results import (
     LOOP_MODES,
     Results,
     Stats,
     evaluate_targets,
-    format_results,
     machine_info,
-    markdown_table,
     summarize_samples,
     time_calls,
 )
@@ -544,7 +538,7 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> No
     ``qpos``), and the render / whole-call frame rates of that video. The pymunk rover logs a
     planar pose, not a MuJoCo ``qpos``, so only the MuJoCo rover is filmed here."""
     from harness.experiment import build_setup, run_mode
-    from harness.video import VideoSettings, render_single_video, rover_scene_builder
+    from harness.video.compose import VideoSettings, render_single_video, rover_scene_builder
 
     vlog = run_mode(
         build_setup(scenario.with_overrides(duration=cfg.video_duration)), "corrected", 0
@@ -583,7 +577,7 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> No
 
 def bench_encode(cfg: BenchConfig, res: Results, n_frames: int = 60) -> None:
     """H.264 encode-only frames per second at 640x480 (synthetic moving frames)."""
-    from harness.video import VideoWriter
+    from harness.video.compose import VideoWriter
 
     w, h = 640, 480
     yy, xx = np.mgrid[0:h, 0:w]
@@ -610,7 +604,7 @@ def bench_encode(cfg: BenchConfig, res: Results, n_frames: int = 60) -> None:
 # ------------------------------------------------------------------------------ sweep
 def _sweep_spec(cfg: BenchConfig) -> Any:
     from harness.scenario import load_scenario
-    from harness.sweep import parse_sweep
+    from harness.sweeps.run import parse_sweep
 
     data = load_scenario("thesis_ch3_bounded_perturbation_v1").resolved()
     data["run"]["duration"] = cfg.sweep_duration
@@ -619,7 +613,7 @@ def _sweep_spec(cfg: BenchConfig) -> Any:
 
 
 def _record_sweep(res: Results, cfg: BenchConfig, label: str, spec: Any, **kwargs: Any) -> None:
-    from harness.sweep import run_sweep
+    from harness.sweeps.run import run_sweep
 
     with tempfile.TemporaryDirectory() as tmp:
         out = run_sweep(spec, Path(tmp) / "sweep", **kwargs)
@@ -709,105 +703,3 @@ def run_bench(cfg: BenchConfig, progress: Callable[[str], None] | None = None) -
         bench_sweep(cfg, res)
     evaluate_targets(res)
     return res
-
-
-def _config_from_args(args: argparse.Namespace) -> BenchConfig:
-    sections = tuple(args.only) if args.only else SECTIONS
-    if args.skip:
-        sections = tuple(s for s in sections if s not in args.skip)
-    overrides: dict[str, Any] = {"sections": sections, "profile": args.profile, "seed": args.seed}
-    if args.no_dask:
-        overrides["dask"] = False
-    return BenchConfig.quick(**overrides) if args.quick else BenchConfig(**overrides)
-
-
-def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    parser.add_argument("--quick", action="store_true", help="fewer samples, about a minute")
-    parser.add_argument("--json", default=None, metavar="PATH", help="save the results as JSON")
-    parser.add_argument(
-        "--markdown", default=None, metavar="PATH", help="save the results as a Markdown table"
-    )
-    parser.add_argument(
-        "--only", nargs="+", choices=SECTIONS, default=None, help="run only these sections"
-    )
-    parser.add_argument(
-        "--skip", nargs="+", choices=SECTIONS, default=None, help="skip these sections"
-    )
-    parser.add_argument(
-        "--profile",
-        action="store_true",
-        help="print cProfile's top entries of the solve and MuJoCo loops",
-    )
-    parser.add_argument("--no-dask", action="store_true", help="do not start a Dask cluster")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
-    parser.set_defaults(handler=bench_main)
-    return parser
-
-
-def add_bench_command(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``bench [--quick] [--json PATH] [--only ...] [--skip ...] [--profile]``."""
-    parser = subparsers.add_parser(
-        "bench",
-        help="benchmark the solvers, the correction, the plants, video and sweeps",
-        description="Run the project's solvers and the baselines on the same problems in one "
-        "process; print medians, p10/p90, ratios and PASS/MISS per target.",
-    )
-    return _configure(parser)
-
-
-def register_cli(subparsers: Any, parsers: Any) -> None:
-    """CLI extension hook (see :mod:`harness.cli`): adds the ``bench`` command."""
-    del parsers  # bench adds no options to run/compare
-    add_bench_command(subparsers)
-
-
-def bench_main(args: argparse.Namespace) -> int:
-    """Entry point of the ``bench`` command; returns 0 (misses are results, not errors)."""
-    cfg = _config_from_args(args)
-    res = run_bench(cfg, progress=lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True))
-    print(format_results(res))
-    if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(res.to_json(), indent=2) + "\n", encoding="utf-8")
-        print(f"\nresults written to {path}")
-    if args.markdown:
-        path = Path(args.markdown)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(markdown_table(res.to_json()), encoding="utf-8")
-        print(f"table written to {path}")
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m harness.bench``."""
-    parser = _configure(argparse.ArgumentParser(prog="python -m harness.bench"))
-    return bench_main(parser.parse_args(argv))
-
-
-__all__ = [
-    "SECTIONS",
-    "BenchConfig",
-    "IpoptKnotBaseline",
-    "Results",
-    "Stats",
-    "ThesisProblem",
-    "add_bench_command",
-    "bench_main",
-    "exact_cost",
-    "format_results",
-    "initial_states",
-    "knot_cost_matrix",
-    "machine_info",
-    "markdown_table",
-    "python_control_flat",
-    "python_control_ocp",
-    "register_cli",
-    "run_bench",
-    "summarize_samples",
-    "thesis_problem",
-    "time_calls",
-]
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -24,7 +24,7 @@ Dotted field paths address the scenario as written in files: ``plant.params.X`` 
 ``disturbance.N.X`` field ``X`` of the N-th ``[[disturbance]]`` table, ``run.x0`` etc.
 
 Every run (one parameter point, one seed, one mode) has a stable id derived from those three
-(:func:`run_id`). Executing a sweep is :mod:`harness.sweep`.
+(:func:`run_id`). Executing a sweep is :mod:`harness.sweeps.run`.
 """
 
 from __future__ import annotations
@@ -42,6 +42,13 @@ from typing import Any
 
 import numpy as np
 
+from harness.scenario import (
+    LIBRARY_DIR,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+    scenario_path,
+)
 from harness.typed_toml import library_path
 
 SWEEP_KEYS = (
@@ -59,7 +66,7 @@ SWEEP_KEYS = (
 DISTRIBUTIONS = ("uniform", "loguniform", "normal", "choice", "integers")
 """Distributions allowed in ``[sweep.random]``."""
 
-SWEEP_DIR = Path(__file__).resolve().parent / "scenarios" / "sweeps"
+SWEEP_DIR = LIBRARY_DIR / "sweeps"
 """The library of sweep files; ``load_sweep("NAME")`` finds ``SWEEP_DIR / "NAME.toml"``."""
 
 _X0_STREAM = 0x5EED_0F_0
@@ -354,8 +361,6 @@ def parse_sweep(
         SweepError: the ``[sweep]`` table is malformed or an expanded scenario is invalid
             (the message names the file, the field and the parameter point).
     """
-    from harness.scenario import ScenarioError, load_scenario, parse_scenario, scenario_path
-
     data = dict(data)
     table = data.pop("sweep", None)
     if not isinstance(table, Mapping):

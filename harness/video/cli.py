@@ -3,7 +3,8 @@
 After a run folder is written (so a missing renderer never costs the other artifacts):
 
 * ``--video`` writes ``<video-dir>/<scenario>__<mode-a>-<mode-b>....mp4`` (H.264, plays in
-  browsers): the modes side by side, synchronised on simulated time (see :mod:`harness.video`);
+  browsers): the modes side by side, synchronised on simulated time (see
+  :mod:`harness.video.compose`);
 * ``--snapshot T1,T2,...`` writes PNG stills of those simulated instants (s) into
   ``<run folder>/snapshots/``.
 
@@ -59,8 +60,10 @@ def _err(message: str) -> None:
     print(f"{PROG}: error: {message}", file=sys.stderr)
 
 
-def _film(args: argparse.Namespace, scenario: Scenario, logs: Mapping[str, Any], out: Path) -> int:
-    """Post-run hook: make the requested video and snapshots; returns an exit code."""
+def after_run(
+    args: argparse.Namespace, scenario: Scenario, logs: Mapping[str, Any], out: Path
+) -> int:
+    """After the run folder ``out`` is written: the requested video and snapshots; exit code."""
     if not (args.video or args.snapshot):
         return 0
     if scenario.plant.kind not in FILMABLE_PLANTS:
@@ -74,14 +77,14 @@ def _film(args: argparse.Namespace, scenario: Scenario, logs: Mapping[str, Any],
         _err(f"no run logged a pose to replay (the run folder {out} is complete)")
         return 1
 
-    from harness.render import RendererUnavailable
-    from harness.rover_model import geometry_from
-    from harness.video import (
+    from harness.plants.rover_model import geometry_from
+    from harness.video.compose import (
         VideoSettings,
         render_comparison_video,
         render_snapshots,
         rover_scene_builder,
     )
+    from harness.video.render import RendererUnavailable
 
     params = scenario.plant.params
     target = tuple(float(v) for v in getattr(params, "target", (0.0, 0.0)))
@@ -132,35 +135,29 @@ def _progress_bar(args: argparse.Namespace, desc: str) -> _Bar | None:
     return _Bar(desc)
 
 
-def register_cli(subparsers: Any, parsers: Mapping[str, argparse.ArgumentParser]) -> None:
-    """CLI extension hook (see :mod:`harness.cli`): adds the filming options to run/compare."""
-    del subparsers
-    from harness.cli import add_post_run_hook
-
-    for name in ("run", "compare"):
-        parser = parsers[name]
-        group = parser.add_argument_group("video")
-        group.add_argument(
-            "--video", action="store_true", help="write an MP4 of the run(s) (rendered plants)"
-        )
-        group.add_argument(
-            "--snapshot",
-            type=_times,
-            default=None,
-            metavar="T1,T2",
-            help="PNG stills of these simulated instants (s) into the run folder",
-        )
-        group.add_argument("--fps", type=int, default=30, help="video frame rate (default 30)")
-        group.add_argument(
-            "--pane-size",
-            type=_size,
-            default=(640, 480),
-            metavar="WxH",
-            help="size of one mode's pane in pixels (default 640x480)",
-        )
-        group.add_argument(
-            "--video-dir",
-            default=str(DEFAULT_VIDEO_DIR),
-            help="folder of the MP4s (default videos/)",
-        )
-        add_post_run_hook(parser, _film)
+def add_options(parser: argparse.ArgumentParser) -> None:
+    """Add the filming options (``--video``, ``--snapshot``, ...) to ``run`` or ``compare``."""
+    group = parser.add_argument_group("video")
+    group.add_argument(
+        "--video", action="store_true", help="write an MP4 of the run(s) (rendered plants)"
+    )
+    group.add_argument(
+        "--snapshot",
+        type=_times,
+        default=None,
+        metavar="T1,T2",
+        help="PNG stills of these simulated instants (s) into the run folder",
+    )
+    group.add_argument("--fps", type=int, default=30, help="video frame rate (default 30)")
+    group.add_argument(
+        "--pane-size",
+        type=_size,
+        default=(640, 480),
+        metavar="WxH",
+        help="size of one mode's pane in pixels (default 640x480)",
+    )
+    group.add_argument(
+        "--video-dir",
+        default=str(DEFAULT_VIDEO_DIR),
+        help="folder of the MP4s (default videos/)",
+    )

@@ -1,20 +1,8 @@
-"""Summary plots of a sweep folder (see :mod:`harness.sweep`).
+"""Campaign tables and figures: per grid cell, how often ``corrected`` beats ``unmodified``.
 
-* ``final_error_by_mode.png``: distribution of the final-state error ``|x(t_end)|`` per mode;
-* ``correction_ratio_vs_bh.png``: ``final_error(corrected) / final_error(unmodified)`` for each
-  (parameter point, seed) against ``b h`` (measured ``max |g|`` times the period), Proposition
-  1's quantity: the correction helps (ratio < 1) while ``(b h)^2`` is small;
-* ``ultimate_bound_vs_r.png``: the empirical ultimate bound (``max |x|`` over the last quarter of
-  the run) against the chapter-3 certificate's radius ``r`` (points below the diagonal respect
-  the certificate); without certificates, the bound's distribution per mode.
-
-Only runs with ``status = "ok"`` enter the plots.
-
-Campaign tables (:func:`win_table`, :func:`ball_table`, :func:`campaign_report`) answer, per
-grid cell, how often ``corrected`` beats ``unmodified`` on a metric (paired by parameter point
-and seed: both runs see the same disturbance and the same initial state) and how often the
-state ends inside the certificate's ball ``B_r``. ``python -m harness.sweep_plots OUT`` prints
-them as Markdown; ``--figures DIR --prefix P`` also writes the campaign figures there.
+Pairs are matched by parameter point and seed (both runs see the same disturbance and the
+same initial state). ``python -m harness.sweeps.campaign OUT [OUT ...]`` prints the tables as
+Markdown; ``--figures DIR --prefix P`` also writes the campaign figures there.
 """
 
 from __future__ import annotations
@@ -26,150 +14,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-
-def _metric(rec: Mapping[str, Any], key: str) -> float:
-    v = rec.get("metrics", {}).get(key)
-    return math.nan if v is None else float(v)
-
-
-def _ok(records: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    return [r for r in records if r.get("status") == "ok"]
-
-
-def _modes(records: Sequence[Mapping[str, Any]]) -> list[str]:
-    return sorted({str(r["mode"]) for r in records})
-
-
-def _point_key(rec: Mapping[str, Any]) -> str:
-    return json.dumps(rec.get("params", {}), sort_keys=True) + f"|{rec.get('seed')}"
-
-
-def correction_pairs(
-    records: Sequence[Mapping[str, Any]], metric: str = "final_error"
-) -> list[tuple[float, float]]:
-    """``(b h, metric(corrected) / metric(unmodified))`` per (parameter point, seed).
-
-    ``b h`` is taken from the unmodified run (both runs see the same disturbance realisation;
-    the measured ``g`` differs only through the trajectories). Pairs with a zero or non-finite
-    denominator are left out.
-    """
-    by_mode: dict[str, dict[str, Mapping[str, Any]]] = {"corrected": {}, "unmodified": {}}
-    for rec in _ok(records):
-        if rec["mode"] in by_mode:
-            by_mode[rec["mode"]][_point_key(rec)] = rec
-    out = []
-    for key, unmod in by_mode["unmodified"].items():
-        corr = by_mode["corrected"].get(key)
-        if corr is None:
-            continue
-        den, num, bh = _metric(unmod, metric), _metric(corr, metric), _metric(unmod, "bh")
-        if math.isfinite(den) and den > 0 and math.isfinite(num) and math.isfinite(bh):
-            out.append((bh, num / den))
-    return out
-
-
-def final_error_figure(records: Sequence[Mapping[str, Any]]) -> Figure:
-    """Box plot (with the runs as dots) of the final-state error per mode."""
-    ok = _ok(records)
-    modes = _modes(ok)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
-    data = [[_metric(r, "final_error") for r in ok if r["mode"] == m] for m in modes]
-    if modes:
-        ax.boxplot(data, tick_labels=modes, showfliers=False)
-        for i, vals in enumerate(data, start=1):
-            ax.plot([i] * len(vals), vals, "o", ms=3, alpha=0.5, color="tab:blue")
-        if all(v > 0 for vals in data for v in vals if math.isfinite(v)):
-            ax.set_yscale("log")
-    ax.set_ylabel("final-state error |x(t_end)|")
-    ax.set_title(f"final-state error per mode ({len(ok)} runs)")
-    return fig
-
-
-def correction_ratio_figure(records: Sequence[Mapping[str, Any]]) -> Figure:
-    """Scatter of the corrected/unmodified final-error ratio against ``b h``."""
-    pairs = correction_pairs(records)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
-    if pairs:
-        bh, ratio = zip(*pairs, strict=True)
-        ax.plot(bh, ratio, "o", ms=4, alpha=0.7)
-        if all(r > 0 for r in ratio):
-            ax.set_yscale("log")
-    ax.axhline(1.0, color="k", lw=0.8, ls="--")
-    ax.set_xlabel("b h  (max |g| x period)")
-    ax.set_ylabel("final error: corrected / unmodified")
-    ax.set_title(f"neighbouring-extremal correction vs b h ({len(pairs)} pairs)")
-    return fig
-
-
-def ultimate_bound_figure(records: Sequence[Mapping[str, Any]]) -> Figure:
-    """Empirical ultimate bound against the certificate radius ``r`` (or per mode without it)."""
-    ok = _ok(records)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
-    with_r = [r for r in ok if math.isfinite(_metric(r, "r_certificate"))]
-    if with_r:
-        for mode in _modes(with_r):
-            sel = [r for r in with_r if r["mode"] == mode]
-            ax.plot(
-                [_metric(r, "r_certificate") for r in sel],
-                [_metric(r, "ultimate_bound") for r in sel],
-                "o",
-                ms=4,
-                alpha=0.7,
-                label=mode,
-            )
-        hi = max(max(_metric(r, "r_certificate"), _metric(r, "ultimate_bound")) for r in with_r)
-        lo = min(min(_metric(r, "r_certificate"), _metric(r, "ultimate_bound")) for r in with_r)
-        if lo > 0 and hi / lo > 20:  # the certificate is far from the data: log-log
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="bound = r")
-        else:
-            ax.plot([0, hi], [0, hi], "k--", lw=0.8, label="bound = r")
-        ax.set_xlabel("certificate radius r")
-        ax.legend()
-        ax.set_title("empirical ultimate bound vs certificate")
-    else:
-        modes = _modes(ok)
-        data = [[_metric(r, "ultimate_bound") for r in ok if r["mode"] == m] for m in modes]
-        if modes:
-            ax.boxplot(data, tick_labels=modes, showfliers=False)
-        ax.set_title("empirical ultimate bound per mode (no [robustness] certificate)")
-    ax.set_ylabel("max |x| over the last quarter of the run")
-    return fig
-
-
-def sweep_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
-    """The summary figures by file stem."""
-    return {
-        "final_error_by_mode": final_error_figure(records),
-        "correction_ratio_vs_bh": correction_ratio_figure(records),
-        "ultimate_bound_vs_r": ultimate_bound_figure(records),
-    }
-
-
-def write_sweep_plots(out_dir: str | Path, dpi: int = 120) -> dict[str, Path]:
-    """Write the summary figures of a sweep folder as PNG into ``out_dir/plots``."""
-    from harness.sweep import load_records
-
-    out_dir = Path(out_dir)
-    records = list(load_records(out_dir).values())
-    plots = out_dir / "plots"
-    plots.mkdir(exist_ok=True)
-    paths = {}
-    for name, fig in sweep_figures(records).items():
-        path = plots / f"{name}.png"
-        fig.savefig(path, dpi=dpi)
-        plt.close(fig)
-        paths[name] = path
-    return paths
-
+from harness import tables
+from harness.sweeps.plots import metric_value, ok_records, plt, point_key, ultimate_bound_figure
+from harness.sweeps.records import load_records
 
 # --------------------------------------------------------------------------------------------
 # campaign tables
@@ -204,9 +54,9 @@ def paired_runs(
 ) -> list[tuple[Mapping[str, Any], Mapping[str, Any]]]:
     """``(record of mode a, record of mode b)`` for every (parameter point, seed) run in both."""
     by_mode: dict[str, dict[str, Mapping[str, Any]]] = {a: {}, b: {}}
-    for rec in _ok(records):
+    for rec in ok_records(records):
         if rec["mode"] in by_mode:
-            by_mode[rec["mode"]][_point_key(rec)] = rec
+            by_mode[rec["mode"]][point_key(rec)] = rec
     return [(ra, by_mode[b][k]) for k, ra in by_mode[a].items() if k in by_mode[b]]
 
 
@@ -229,13 +79,15 @@ def win_table(
     Runs that are not ``ok`` in either mode are left out of the pairs.
     """
     axes = grid_axes(records) if axes is None else list(axes)
-    refs = {_point_key(r): _metric(r, metric) for r in _ok(records) if r["mode"] == reference}
+    refs = {
+        point_key(r): metric_value(r, metric) for r in ok_records(records) if r["mode"] == reference
+    }
     cells: dict[tuple[Any, ...], list[tuple[float, float, float, float]]] = {}
     for ra, rb in paired_runs(records, a, b):
-        va, vb = _metric(ra, metric), _metric(rb, metric)
+        va, vb = metric_value(ra, metric), metric_value(rb, metric)
         if math.isfinite(va) and math.isfinite(vb):
-            vr = refs.get(_point_key(rb), math.nan)
-            cells.setdefault(_cell(rb, axes), []).append((va, vb, _metric(rb, "bh"), vr))
+            vr = refs.get(point_key(rb), math.nan)
+            cells.setdefault(_cell(rb, axes), []).append((va, vb, metric_value(rb, "bh"), vr))
     rows = []
     for key in sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k)):
         arr = np.array(cells[key])
@@ -274,13 +126,13 @@ def ball_table(
     """
     axes = grid_axes(records) if axes is None else list(axes)
     cells: dict[tuple[Any, ...], list[tuple[float, float, float]]] = {}
-    for rec in _ok(records):
-        r = _metric(rec, "r_certificate")
+    for rec in ok_records(records):
+        r = metric_value(rec, "r_certificate")
         if not math.isfinite(r):
             continue
         key = (*_cell(rec, axes), rec["mode"])
         cells.setdefault(key, []).append(
-            (r, _metric(rec, "final_error"), _metric(rec, "ultimate_bound"))
+            (r, metric_value(rec, "final_error"), metric_value(rec, "ultimate_bound"))
         )
     rows = []
     for key in sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k)):
@@ -314,9 +166,7 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], digits: int = 3) -> str:
             return f"{v:.{digits}g}"
         return str(v)
 
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(fmt(row[c]) for c in cols) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
+    return tables.markdown_table(cols, [[row[c] for c in cols] for row in rows], cell=fmt)
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,7 +184,7 @@ def win_fraction_figure(
     """
     pairs = paired_runs(records, a, b)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
-    bh = np.array([_metric(rb, "bh") for _, rb in pairs])
+    bh = np.array([metric_value(rb, "bh") for _, rb in pairs])
     keep = np.isfinite(bh)
     if keep.sum() >= bins:
         edges = np.quantile(bh[keep], np.linspace(0.0, 1.0, bins + 1))
@@ -344,7 +194,9 @@ def win_fraction_figure(
             ("ultimate_bound", "^-."),
             ("integrated_cost", "s--"),
         ):
-            win = np.array([_metric(ra, metric) < _metric(rb, metric) for ra, rb in pairs])
+            win = np.array(
+                [metric_value(ra, metric) < metric_value(rb, metric) for ra, rb in pairs]
+            )
             xs, ys, es = [], [], []
             for k in range(bins):
                 sel = keep & (idx == k)
@@ -375,7 +227,7 @@ def ratio_by_cell_figure(
     axes = grid_axes(records)
     cells: dict[tuple[Any, ...], list[float]] = {}
     for ra, rb in paired_runs(records, a, b):
-        va, vb = _metric(ra, metric), _metric(rb, metric)
+        va, vb = metric_value(ra, metric), metric_value(rb, metric)
         if math.isfinite(va) and math.isfinite(vb) and vb > 0:
             cells.setdefault(_cell(rb, axes), []).append(va / vb)
     keys = sorted(cells, key=lambda k: tuple(json.dumps(v) for v in k))
@@ -405,7 +257,7 @@ def campaign_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
         )
         figs["final_error_ratio_by_cell"] = ratio_by_cell_figure(records, "final_error")
         figs["cost_ratio_by_cell"] = ratio_by_cell_figure(records, "integrated_cost")
-    if any(math.isfinite(_metric(r, "r_certificate")) for r in _ok(records)):
+    if any(math.isfinite(metric_value(r, "r_certificate")) for r in ok_records(records)):
         figs["ultimate_bound_vs_r"] = ultimate_bound_figure(records)
     return figs
 
@@ -441,12 +293,10 @@ def campaign_report(records: Sequence[Mapping[str, Any]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m harness.sweep_plots OUT [OUT ...] [--figures DIR --prefix P]``: the report.
+    """``python -m harness.sweeps.campaign OUT [OUT ...] [--figures DIR --prefix P]``: the report.
 
     Records of several folders are pooled (e.g. a sweep and its extension to larger ``b``).
     """
-    from harness.sweep import load_records
-
     parser = argparse.ArgumentParser(description="Campaign tables and figures of a sweep folder")
     parser.add_argument("out", nargs="+", help="sweep folder(s) (runs/*.json); records pooled")
     parser.add_argument("--figures", default=None, help="also write the campaign figures here")

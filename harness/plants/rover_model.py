@@ -1,6 +1,6 @@
 """The MuJoCo differential-drive rover, composed with ``dm_control.mjcf``.
 
-``models/rover.xml`` holds the default rover and ``models/arena.xml`` the ground, light,
+``mjcf/rover.xml`` holds the default rover and ``mjcf/arena.xml`` the ground, light,
 overhead camera and target marker. This module rewrites every rover parameter from a
 frozen :class:`RoverGeometry`, attaches one or several rovers to the arena (each under its
 own namespace ``"<name>/"`` on a free joint), compiles the scene, and reads the effective
@@ -18,6 +18,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -26,15 +27,15 @@ import numpy as np
 with warnings.catch_warnings():
     # dm_control probes its own (windowed) GLFW renderer at import and warns when there is no
     # display. Only its MJCF composer is used here; offscreen rendering goes through
-    # harness.render, so the warning is noise.
+    # harness.video.render, so the warning is noise.
     warnings.simplefilter("ignore")
     from dm_control import mjcf
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
-"""Folder of the MJCF files."""
+MJCF_DIR = Path(str(resources.files("harness.plants") / "mjcf"))
+"""Folder of the MJCF files: package data of ``harness.plants``, so an installed wheel has them."""
 
-ROVER_XML = MODELS_DIR / "rover.xml"
-ARENA_XML = MODELS_DIR / "arena.xml"
+ROVER_XML = MJCF_DIR / "rover.xml"
+ARENA_XML = MJCF_DIR / "arena.xml"
 
 ROVER_NQ = 9
 """Position coordinates of one rover (free joint 7 + two wheel hinges)."""
@@ -54,7 +55,7 @@ PALETTE: tuple[tuple[float, float, float, float], ...] = (
 class RoverGeometry:
     """Physical parameters of one rover (what MuJoCo simulates, not what the controller knows).
 
-    Defaults reproduce ``models/rover.xml``: a 4.5 kg rover whose centre of mass lies on the
+    Defaults reproduce ``mjcf/rover.xml``: a 4.5 kg rover whose centre of mass lies on the
     axle, frictionless ball casters, no bearing losses and an ideal (lag-free) motor.
     """
 
@@ -169,7 +170,7 @@ def rover_mjcf(
     name: str = "rover",
     color: Sequence[float] | None = None,
 ) -> mjcf.RootElement:
-    """Load ``models/rover.xml`` and rewrite its parameters from ``geometry``.
+    """Load ``mjcf/rover.xml`` and rewrite its parameters from ``geometry``.
 
     Args:
         geometry: The rover's physical parameters.
@@ -239,7 +240,7 @@ def arena_mjcf(
     dt: float = 0.002,
     floor_friction: float = 1.0,
 ) -> mjcf.RootElement:
-    """Load ``models/arena.xml`` with the target at ``target`` (x, y) m and a floor of
+    """Load ``mjcf/arena.xml`` with the target at ``target`` (x, y) m and a floor of
     ``half_size`` m; ``dt`` is the physics step in s. The overhead camera is raised so
     that its field of view covers the whole floor."""
     if not (dt > 0 and half_size > 0):
@@ -437,79 +438,3 @@ def effective_parameters(model: mujoco.MjModel, name: str = "rover") -> tuple[fl
     """
     c = rover_constants(model, name)
     return c.m_eff, c.j_eff
-
-
-class ReplayScene:
-    """A K-rover scene that poses logged single-rover trajectories for rendering.
-
-    No physics is stepped: :meth:`set_frame` writes each rover's logged ``qpos`` and calls
-    ``mj_forward``, after which ``model``/``data`` are ready for ``mujoco.Renderer``.
-    Cameras: ``"overhead"`` and ``"<name>/tracking"``.
-
-    Args:
-        qpos: K trajectories, each ``(n_k, 9)`` (the ``"qpos"`` channel of a rover plant).
-            Shorter ones hold their last pose.
-        geometries: One geometry per rover (default: the default rover for all).
-        names: Namespaces (default ``"rover0"``...), e.g. ``["unmodified", "corrected"]``.
-        colors: Chassis RGBA per rover (default :data:`PALETTE`).
-        target: Target marker (x, y) in m.
-        arena_half_size: Floor half size in m.
-    """
-
-    def __init__(
-        self,
-        qpos: Sequence[np.ndarray],
-        geometries: Sequence[RoverGeometry] | None = None,
-        names: Sequence[str] | None = None,
-        colors: Sequence[Sequence[float]] | None = None,
-        target: Sequence[float] = (0.0, 0.0),
-        arena_half_size: float = 4.0,
-    ) -> None:
-        trajs = [np.asarray(q, dtype=float) for q in qpos]
-        if not trajs:
-            raise ValueError("ReplayScene needs at least one qpos trajectory, got none")
-        for k, q in enumerate(trajs):
-            if q.ndim != 2 or q.shape[1] != ROVER_NQ or q.shape[0] == 0:
-                raise ValueError(
-                    f"qpos trajectory {k} must have shape (n, {ROVER_NQ}) with n >= 1, "
-                    f"got {q.shape}"
-                )
-        if geometries is None:
-            geometries = [RoverGeometry()] * len(trajs)
-        if names is None:
-            names = [f"rover{i}" for i in range(len(trajs))]
-        if len(geometries) != len(trajs):
-            raise ValueError(f"need {len(trajs)} geometries, got {len(geometries)}")
-        self.names: tuple[str, ...] = tuple(names)
-        self.scene = build_scene(
-            geometries,
-            names=self.names,
-            target=target,
-            colors=colors,
-            arena_half_size=arena_half_size,
-        )
-        self.model = compile_scene(self.scene)
-        self.data = mujoco.MjData(self.model)
-        self._trajs = trajs
-        self._adr = [rover_index(self.model, n).qpos_adr for n in self.names]
-        self.set_frame(0)
-
-    @property
-    def n_frames(self) -> int:
-        """Length of the longest trajectory."""
-        return max(q.shape[0] for q in self._trajs)
-
-    def set_frame(self, i: int) -> None:
-        """Pose every rover at its sample ``i`` (clamped to its last) and run ``mj_forward``."""
-        if not 0 <= i < self.n_frames:
-            raise ValueError(f"frame index must be in [0, {self.n_frames}), got {i}")
-        for q, adr in zip(self._trajs, self._adr, strict=True):
-            self.data.qpos[adr : adr + ROVER_NQ] = q[min(i, q.shape[0] - 1)]
-        self.data.qvel[:] = 0.0
-        mujoco.mj_forward(self.model, self.data)
-
-    def offaxis_points(self) -> np.ndarray:
-        """World positions ``(K, 3)`` of each rover's off-axis point at the current frame (m)."""
-        return np.array(
-            [self.data.site(f"{n}/offaxis_point").xpos for n in self.names], dtype=float
-        )

@@ -1,9 +1,9 @@
-"""Monte Carlo sweeps: many closed-loop runs over seeds, parameters and modes.
+"""Monte Carlo sweeps, executed: many closed-loop runs over seeds, parameters and modes.
 
 The sweep file format (the ``[sweep]`` table, grids, random draws, dotted field paths, run
-ids) is :mod:`harness.sweep_spec`; its public names are importable from here too. This
-module executes a sweep: local worker processes or a dask cluster, the on-disk records,
-resuming, the summary and the ``sweep`` command.
+ids) is :mod:`harness.sweeps.spec`; the on-disk records are :mod:`harness.sweeps.records`.
+This module runs the tasks: in this process, on local worker processes or on a dask cluster,
+and resumes an interrupted sweep.
 
 Every run (one parameter point, one seed, one mode) has a stable id derived from those three.
 Its result is written atomically to ``<out>/runs/<id>.json`` the moment it arrives, so an
@@ -15,17 +15,13 @@ with ``status`` ``"error"`` / ``"failed"`` and its cause; the sweep goes on. At 
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import contextlib
-import csv
-import io
 import json
 import math
 import os
 import signal
 import socket
-import sys
 import threading
 import time
 import traceback
@@ -37,62 +33,16 @@ from typing import Any
 
 import numpy as np
 
-from harness.sweep_spec import (
-    DISTRIBUTIONS,
-    SWEEP_DIR,
-    SWEEP_KEYS,
-    RunTask,
-    SweepError,
-    SweepSpec,
-    apply_overrides,
-    canonical,
-    digest,
-    list_sweeps,
-    load_sweep,
-    parse_sweep,
-    run_id,
-    sweep_path,
+from harness.experiment import build_setup, robustness_certificate, run_mode
+from harness.metrics import summarize
+from harness.scenario import parse_scenario
+from harness.sweeps.records import (
+    RECORD_FORMAT,
+    load_records,
+    write_json_atomic,
+    write_summary,
 )
-
-__all__ = [
-    "DISTRIBUTIONS",
-    "Progress",
-    "RunTask",
-    "SETUP_CACHE_SIZE",
-    "STATUSES",
-    "SWEEP_DIR",
-    "SWEEP_KEYS",
-    "SweepError",
-    "SweepResult",
-    "SweepSpec",
-    "WORKER_THREAD_ENV",
-    "add_sweep_command",
-    "apply_overrides",
-    "cached_setup",
-    "clear_setup_cache",
-    "core_metrics",
-    "execute_run",
-    "history_free",
-    "list_sweeps",
-    "load_records",
-    "load_sweep",
-    "parse_sweep",
-    "register_cli",
-    "run_id",
-    "run_sweep",
-    "single_threaded_children",
-    "sweep_main",
-    "sweep_path",
-    "write_summary",
-]
-"""The public names; the sweep file format's are re-exported from :mod:`harness.sweep_spec`."""
-
-STATUSES = ("ok", "failed", "error")
-"""``ok``: ran to the end; ``failed``: the plant failed (diverged, flipped, spun);
-``error``: the run raised (bad parameters, a solver or controller exception)."""
-
-_FORMAT = 1
-"""Version of the on-disk record layout (``manifest.json`` and ``runs/*.json``)."""
+from harness.sweeps.spec import RunTask, SweepError, SweepSpec, canonical, digest, load_sweep
 
 Progress = Callable[[Mapping[str, Any], int, int], None]
 """``progress(record, finished, total)`` after each run's record is on disk."""
@@ -126,9 +76,7 @@ def core_metrics(log: Any, period: float, tail_fraction: float = 0.25) -> dict[s
         out["ultimate_bound"] = float(np.max(norms[t >= start - 1e-12]))
     else:
         out["ultimate_bound"] = math.nan
-    g = getattr(log, "extra", {}).get("g") if hasattr(log, "extra") else None
-    if g is None:
-        g = getattr(log, "g", None)
+    g = log.extra.get("g")
     if g is not None and np.size(g):
         g = np.asarray(g, dtype=float)
         out["g_max"] = float(np.max(np.linalg.norm(g.reshape(len(g), -1), axis=1)))
@@ -148,8 +96,6 @@ def _certificate_radius(scenario: Any) -> float:
         return math.nan
     key = digest(scenario.resolved())
     if key not in _RADIUS_CACHE:
-        from harness.experiment import robustness_certificate
-
         cert = robustness_certificate(cached_setup(scenario))
         _RADIUS_CACHE[key] = math.nan if cert is None else float(cert.r)
     return _RADIUS_CACHE[key]
@@ -188,8 +134,6 @@ def cached_setup(scenario: Any) -> Any:
     ``scenario`` itself. Solvers that are not :func:`history_free` are built fresh.
     Per thread, because a solver's workspace is not safe to share between threads.
     """
-    from harness.experiment import build_setup
-
     if not history_free(scenario):
         return build_setup(scenario)
     resolved = scenario.resolved()
@@ -221,7 +165,7 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
     """
     started = time.perf_counter()
     record: dict[str, Any] = {
-        "format": _FORMAT,
+        "format": RECORD_FORMAT,
         "run_id": task.run_id,
         "params": dict(task.params),
         "seed": task.seed,
@@ -234,16 +178,11 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
         "worker_pid": os.getpid(),
     }
     try:
-        from harness.experiment import run_mode
-        from harness.scenario import parse_scenario
-
         scenario = parse_scenario(task.scenario, source=f"sweep run {task.run_id}")
         log = run_mode(cached_setup(scenario), task.mode, task.seed)
         metrics = core_metrics(log, scenario.controller.period)
         radius = _certificate_radius(scenario)
         try:
-            from harness.metrics import summarize
-
             q, r = scenario.ocp.Q_array, scenario.ocp.R_array
             extra = summarize(log, q, r, r=None if math.isnan(radius) else radius)
             metrics = {**extra, **metrics}
@@ -280,70 +219,6 @@ def _is_number(v: Any) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True, allow_nan=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def load_records(out_dir: str | Path) -> dict[str, dict[str, Any]]:
-    """Every finished run's record in a sweep folder, by run id (unreadable files skipped)."""
-    runs = Path(out_dir) / "runs"
-    out: dict[str, dict[str, Any]] = {}
-    if not runs.is_dir():
-        return out
-    for path in sorted(runs.glob("*.json")):
-        try:
-            rec = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue  # a torn write cannot happen (atomic rename); be lenient anyway
-        if isinstance(rec, dict) and rec.get("run_id") == path.stem:
-            out[path.stem] = rec
-    return out
-
-
-def write_summary(out_dir: str | Path, spec: SweepSpec | None = None) -> Path:
-    """Write ``summary.csv``: one row per finished run (parameters, seed, mode, status, metrics).
-
-    Rows follow the sweep's task order when ``spec`` is given, else the run-id order.
-    """
-    out_dir = Path(out_dir)
-    records = load_records(out_dir)
-    order = [t.run_id for t in spec.tasks()] if spec is not None else sorted(records)
-    rows = [records[r] for r in order if r in records]
-    rows += [records[r] for r in sorted(set(records) - set(order))]
-    params = sorted({k for rec in rows for k in rec.get("params", {})})
-    metrics = sorted({k for rec in rows for k in rec.get("metrics", {})})
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(
-        ["run_id", "mode", "seed", "x0", *params, "status", *metrics, "wall_time", "cause"]
-    )
-    for rec in rows:
-        p, m = rec.get("params", {}), rec.get("metrics", {})
-        writer.writerow(
-            [
-                rec["run_id"],
-                rec.get("mode", ""),
-                rec.get("seed", ""),
-                json.dumps(rec["x0"]) if "x0" in rec else "",
-                *[json.dumps(p[k]) if isinstance(p.get(k), list) else p.get(k, "") for k in params],
-                rec.get("status", ""),
-                *["" if m.get(k) is None else repr(float(m[k])) for k in metrics],
-                repr(float(rec.get("wall_time", math.nan))),
-                rec.get("cause", ""),
-            ]
-        )
-    path = out_dir / "summary.csv"
-    tmp = out_dir / ".summary.csv.tmp"
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)
-    return path
-
-
 def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool) -> None:
     manifest = out_dir / "manifest.json"
     if manifest.exists():
@@ -362,10 +237,10 @@ def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool) -> None:
                 "refusing to mix results"
             )
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
-    _write_json_atomic(
+    write_json_atomic(
         manifest,
         {
-            "format": _FORMAT,
+            "format": RECORD_FORMAT,
             "name": spec.name,
             "source": spec.source,
             "fingerprint": spec.fingerprint,
@@ -547,7 +422,7 @@ def run_sweep(
         stream = _iter_local(todo, min(workers, len(todo)), str(out))
     try:
         for record in stream:
-            _write_json_atomic(out / "runs" / f"{record['run_id']}.json", record)
+            write_json_atomic(out / "runs" / f"{record['run_id']}.json", record)
             finished += 1
             if progress is not None:
                 progress(record, skipped + finished, len(tasks))
@@ -581,86 +456,3 @@ def run_sweep(
         summary=summary,
         records=mine,
     )
-
-
-# --------------------------------------------------------------------------------------------
-# command line
-# --------------------------------------------------------------------------------------------
-
-
-def add_sweep_command(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``sweep SPEC [--workers N] [--scheduler ADDRESS] [--resume] [--out DIR]``."""
-    parser = subparsers.add_parser(
-        "sweep",
-        help="run a Monte Carlo sweep (seeds x parameters x modes) from a sweep file",
-        description="Run a sweep file's runs on local processes or a dask cluster; resumable.",
-    )
-    parser.add_argument(
-        "spec",
-        help="sweep file (a scenario with a [sweep] table), or the bare name of a library sweep "
-        "in harness/scenarios/sweeps/",
-    )
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="local workers")
-    parser.add_argument(
-        "--scheduler", default=None, help="dask scheduler address, e.g. tcp://10.0.0.5:8786"
-    )
-    parser.add_argument("--resume", action="store_true", help="continue the sweep in --out")
-    parser.add_argument("--out", default=None, help="sweep folder (default runs/sweeps/NAME)")
-    parser.add_argument("--no-plots", action="store_true", help="skip the summary plots")
-    parser.set_defaults(func=sweep_main, handler=sweep_main)
-    return parser
-
-
-def register_cli(subparsers: Any, parsers: Mapping[str, argparse.ArgumentParser]) -> None:
-    """CLI extension hook (see :mod:`harness.cli`): adds the ``sweep`` command."""
-    del parsers  # sweep adds no options to run/compare
-    add_sweep_command(subparsers)
-
-
-def sweep_main(args: argparse.Namespace) -> int:
-    """Entry point of ``rhc-harness sweep``; returns the process exit code."""
-    from tqdm import tqdm
-
-    try:
-        spec = load_sweep(args.spec)
-    except SweepError as err:
-        print(f"rhc-harness sweep: error: {err}", file=sys.stderr)
-        return 2
-    out = Path(args.out) if args.out else Path("runs") / "sweeps" / spec.name
-    bar = tqdm(total=len(spec.points) * len(spec.seeds) * len(spec.modes), unit="run")
-
-    def progress(record: Mapping[str, Any], finished: int, total: int) -> None:
-        bar.n = finished
-        bar.set_postfix_str(f"{record['mode']} seed {record['seed']}: {record['status']}")
-        bar.refresh()
-
-    try:
-        result = run_sweep(
-            spec,
-            out,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            resume=args.resume,
-            progress=progress,
-        )
-    except SweepError as err:
-        bar.close()
-        print(f"rhc-harness sweep: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        bar.close()
-        print(f"interrupted; finished runs are kept in {out}; continue with --resume")
-        return 130
-    bar.close()
-    if not args.no_plots:
-        from harness.sweep_plots import write_sweep_plots
-
-        write_sweep_plots(out)
-    print(
-        f"{result.finished} runs done, {result.skipped} already there, {result.failed} not ok, "
-        f"{result.pending} pending; {result.throughput:.3g} runs/s; summary {result.summary}"
-    )
-    if result.pending:
-        print(f"sweep incomplete ({result.interruption}); continue with --resume")
-        return 1
-    return 0
