@@ -134,7 +134,7 @@ def build_plant_for(scenario: Scenario, model: NominalModel) -> Plant:
     )
 
 
-def _check_mode(scenario: Scenario, mode: str) -> None:
+def _check_mode(mode: str) -> None:
     from rhc.controller import MODES
 
     if mode not in MODES:
@@ -156,7 +156,7 @@ def run_mode(
     from rhc.controller import make_controller
 
     scenario = setup.scenario
-    _check_mode(scenario, mode)
+    _check_mode(mode)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     plant = build_plant_for(scenario, setup.model)
@@ -213,7 +213,7 @@ def compare_scenario(
     if len(set(modes)) != len(modes):
         raise ValueError(f"modes must be distinct, got {list(modes)}")
     for mode in modes:
-        _check_mode(scenario, mode)
+        _check_mode(mode)
     seed = scenario.seed if seed is None else seed
     setup = build_setup(scenario)
     return {
@@ -266,17 +266,6 @@ def robustness_certificate(setup: Setup, seed: int | None = None):
         spec.b,
         (setup.ocp.lower_bound(), setup.ocp.upper_bound()),
     )
-
-
-def certificate(scenario: Scenario, seed: int | None = None):
-    """The chapter-3 certificate of a scenario (built here) on its primary ``K_J`` region.
-
-    Same as ``robustness_certificate(build_setup(scenario), seed)``; None without a
-    ``[robustness]`` table.
-    """
-    if scenario.robustness is None:
-        return None
-    return robustness_certificate(build_setup(scenario), seed)
 
 
 LIPSCHITZ_KINDS = ("lq_exact", "sampled")

@@ -25,9 +25,6 @@ from harness.scenario import Scenario, load_scenario
 GOLDENS_DIR = Path(str(resources.files("harness") / "goldens"))
 """Folder of the golden files (``<scenario name>.json``)."""
 
-QUANTITIES = ("final_state_error", "integrated_cost")
-"""What a golden stores per mode."""
-
 FORMAT_VERSION = 1
 """Version of the golden file layout."""
 

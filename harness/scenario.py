@@ -390,22 +390,21 @@ def _disturbance_params_type(kind: str, path: str) -> type:
 # --------------------------------------------------------------------------------------
 
 
-def _table(data: Mapping[str, Any], key: str, required: bool = True) -> dict[str, Any] | None:
+def _optional_table(data: Mapping[str, Any], key: str) -> dict[str, Any] | None:
+    """The table ``[key]`` of ``data``, or None when the file has none."""
     if key not in data:
-        if required:
-            raise FieldError(key, "missing required table; expected a [" + key + "] section")
         return None
+    return _required_table(data, key)
+
+
+def _required_table(data: Mapping[str, Any], key: str) -> dict[str, Any]:
+    """The table ``[key]`` of ``data``; a missing table or another type is a FieldError."""
+    if key not in data:
+        raise FieldError(key, "missing required table; expected a [" + key + "] section")
     value = data[key]
     if not isinstance(value, dict):
         raise FieldError(key, f"found {describe(value)}; expected a table [{key}]")
     return value
-
-
-def _required_table(data: Mapping[str, Any], key: str) -> dict[str, Any]:
-    table = _table(data, key)
-    if table is None:  # unreachable: _table raises for a missing required table
-        raise FieldError(key, "missing required table")
-    return table
 
 
 def _string(table: Mapping[str, Any], key: str, path: str, expected: str) -> str:
@@ -687,7 +686,7 @@ def _parse_run(data: Mapping[str, Any], nx: int) -> RunSpec:
 
 
 def _parse_robustness(data: Mapping[str, Any]) -> RobustnessSpec | None:
-    table = _table(data, "robustness", required=False)
+    table = _optional_table(data, "robustness")
     if table is None:
         return None
     spec = build_dataclass(RobustnessSpec, table, "robustness")
@@ -708,7 +707,7 @@ def _parse_robustness(data: Mapping[str, Any]) -> RobustnessSpec | None:
 
 
 def _parse_goldens(data: Mapping[str, Any]) -> GoldenSpec:
-    table = _table(data, "goldens", required=False)
+    table = _optional_table(data, "goldens")
     if table is None:
         return GoldenSpec()
     spec = build_dataclass(GoldenSpec, table, "goldens")

@@ -90,10 +90,9 @@ def window_rows(logs: Mapping[str, Any], Q: Any, R: Any) -> tuple[list[str], lis
     first = next(iter(logs.values()))
     head = ["mode", "window", *(f"amp_{n}" for n in first.state_names), "cost"]
     rows: list[list[Any]] = []
-    q, r = Q, R
     for mode, log in logs.items():
         edges, amp = mt.window_amplitudes(log.t, log.x, WINDOW_SECONDS)
-        cost = mt.window_costs(log.t, log.x, log.u, q, r, WINDOW_SECONDS)
+        cost = mt.window_costs(log.t, log.x, log.u, Q, R, WINDOW_SECONDS)
         for k in range(len(edges) - 1):
             rows.append([mode, f"{edges[k]:g}-{edges[k + 1]:g} s", *amp[k], cost[k]])
     return head, rows

@@ -382,3 +382,29 @@ def test_rhc_harness_has_the_bench_command() -> None:
     args = build_parser().parse_args(["bench", "--quick", "--only", "correction", "--no-dask"])
     assert args.handler is bench_cli.bench_main
     assert bench_cli._config_from_args(args).sections == ("correction",)
+
+
+def test_a_bench_run_emits_every_row_a_target_is_formed_from() -> None:
+    """Renaming a benchmark row must fail here, not silently drop the target built on it."""
+    from harness.bench.results import TARGET_ROW_PREFIXES, TARGET_ROWS
+    from harness.bench.suite import run_bench
+
+    sections = ("solvers", "correction", "closed_loop")
+    cfg = BenchConfig(
+        n_states=2,
+        n_closed_loop=3,
+        repeats=1,
+        n_ipopt=1,
+        n_python_control=1,
+        loop_duration=0.5,
+        dask=False,
+        sections=sections,
+    )
+    res = run_bench(cfg)
+    emitted = {(sec, row["name"]) for sec, rows in res.rows.items() for row in rows}
+    missing = sorted(set(TARGET_ROWS.values()) - emitted)
+    assert not missing, f"target rows the benchmark no longer emits: {missing}"
+    for section, prefix in TARGET_ROW_PREFIXES.values():
+        assert any(s == section and name.startswith(prefix) for s, name in emitted), prefix
+    n_targets = 2 + 1 + 2 + 3 + 2 + len(TARGET_ROW_PREFIXES)
+    assert len(res.targets) == n_targets, [t["name"] for t in res.targets]

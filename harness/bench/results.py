@@ -155,14 +155,36 @@ def machine_info() -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ targets
+TARGET_ROWS: dict[str, tuple[str, str]] = {
+    "qp": ("solvers", "bspline_flat QP daqp (box, cold)"),
+    "qp_warm": ("solvers", "bspline_flat QP daqp (box, closed-loop warm)"),
+    "map": ("solvers", "bspline_flat map (no box)"),
+    "ipopt": ("solvers", "CasADi+IPOPT same B-spline problem (box, cold)"),
+    "transcription": ("solvers", "CasADi+IPOPT transcription multiple_shooting N=50 (box)"),
+    "python_control": (
+        "solvers",
+        "python-control flatsys.solve_flat_optimal, same B-spline basis (box)",
+    ),
+    "correct_free": ("correction", "extremal.correct on-line part (no box, unconstrained)"),
+    "correct_box": ("correction", "extremal.correct on-line part (box, active_set)"),
+}
+"""The rows (section, name) the targets are formed from; ``tests/test_bench.py`` checks that a
+benchmark run emits every one of them, so renaming a row cannot silently drop its target."""
+
+TARGET_ROW_PREFIXES: dict[str, tuple[str, str]] = {
+    mode: ("closed_loop", f"mujoco_rover closed loop ({mode},") for mode in LOOP_MODES
+}
+"""Closed-loop rows named by prefix (the rest of the name states dt and h)."""
+
+
 def evaluate_targets(res: Results) -> None:
     """The performance targets, each a ratio or median measured in this run."""
-    qp = res.row("solvers", "bspline_flat QP daqp (box, cold)")
-    qp_warm = res.row("solvers", "bspline_flat QP daqp (box, closed-loop warm)")
-    um = res.row("solvers", "bspline_flat map (no box)")
-    ip = res.row("solvers", "CasADi+IPOPT same B-spline problem (box, cold)")
-    tr = res.row("solvers", "CasADi+IPOPT transcription multiple_shooting N=50 (box)")
-    pc = res.row("solvers", "python-control flatsys.solve_flat_optimal, same B-spline basis (box)")
+    qp = res.row(*TARGET_ROWS["qp"])
+    qp_warm = res.row(*TARGET_ROWS["qp_warm"])
+    um = res.row(*TARGET_ROWS["map"])
+    ip = res.row(*TARGET_ROWS["ipopt"])
+    tr = res.row(*TARGET_ROWS["transcription"])
+    pc = res.row(*TARGET_ROWS["python_control"])
     if qp and ip:
         res.target(
             "flat QP vs IPOPT same problem (speed-up)",
@@ -205,13 +227,16 @@ def evaluate_targets(res: Results) -> None:
         res.target("constrained solve median (warm)", qp_warm["median_s"] * 1e6, 50.0, "<=", "us")
     if um:
         res.target("unconstrained solve median", um["median_s"] * 1e6, 10.0, "<=", "us")
-    for label in ("no box, unconstrained", "box, active_set"):
-        row = res.row("correction", f"extremal.correct on-line part ({label})")
+    for key, label in (
+        ("correct_free", "no box, unconstrained"),
+        ("correct_box", "box, active_set"),
+    ):
+        row = res.row(*TARGET_ROWS[key])
         if row:
             res.target(f"correction on-line / solve ({label})", row["ratio_to_solve"], 0.10, "<=")
-    for row in res.rows.get("closed_loop", []):
-        for mode in LOOP_MODES:
-            if row["name"].startswith(f"mujoco_rover closed loop ({mode},") and "rtf" in row:
+    for mode, (section, prefix) in TARGET_ROW_PREFIXES.items():
+        for row in res.rows.get(section, []):
+            if row["name"].startswith(prefix) and "rtf" in row:
                 res.target(
                     f"MuJoCo closed loop real-time factor ({mode}, no video)",
                     row["rtf"],
