@@ -1,0 +1,97 @@
+"""Every command the documentation shows exists: its subcommand and options parse, the library
+scenario or sweep it names is in the library, and each documented module command answers --help.
+
+The README's everyday-use block is also run for real, with short overrides, in
+``test_readme_everyday_use_block_runs``.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness.cli import build_parser
+from harness.scenario import list_scenarios
+from harness.sweeps.spec import list_sweeps
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PLACEHOLDERS = {
+    "NAME": "thesis_ch4_delay_v1",
+    "<name>": "thesis_ch4_delay_v1",
+    "SPEC": "sweep_thesis_ch4_mc_v1",
+    "M": "ideal",
+    "S": "0",
+    "a,b": "ideal,corrected",
+    "...": "out",
+}
+"""What the docs' placeholders stand for when a documented command is parsed."""
+
+
+def _documented_commands() -> list[tuple[str, list[str]]]:
+    """``(page, argv)`` of every ``rhc-harness ...`` line in a fenced block or inline code."""
+    found = []
+    for page in DOCS:
+        text = page.read_text(encoding="utf-8")
+        spans = re.findall(r"```(?:bash|sh|console)?\n(.*?)```", text, re.S)
+        spans += re.findall(r"`([^`\n]*rhc-harness [^`\n]*)`", text)
+        for span in spans:
+            for line in span.splitlines():
+                line = line.split(" #", 1)[0].strip()
+                m = re.search(r"(?:^|[\s;&|])(?:\S*/)?rhc-harness (.+)$", line)
+                if m:
+                    argv = shlex.split(m.group(1).split("&&")[0])
+                    found.append((page.name, argv))
+    return found
+
+
+COMMANDS = _documented_commands()
+
+
+def test_the_docs_show_commands_at_all() -> None:
+    assert len(COMMANDS) >= 25, COMMANDS
+    assert {argv[0] for _, argv in COMMANDS} >= {"list", "show", "run", "compare", "sweep", "bench"}
+
+
+@pytest.mark.parametrize(("page", "argv"), COMMANDS, ids=[" ".join(a) for _, a in COMMANDS])
+def test_documented_command_parses_and_names_a_real_library_entry(page: str, argv: list[str]):
+    parser = build_parser()
+    tokens = [a.strip("[]") for a in argv]
+    concrete = [PLACEHOLDERS.get(a, a) for a in tokens if a]
+    try:
+        parser.parse_args(concrete)
+    except SystemExit as exc:  # argparse's usage error
+        pytest.fail(f"{page}: `rhc-harness {' '.join(argv)}` does not parse (exit {exc.code})")
+    known = set(list_scenarios()) | set(list_sweeps())
+    for arg in concrete[1:]:
+        if re.fullmatch(r"[a-z][a-z0-9_]*_v[0-9]+", arg):
+            assert arg in known, (
+                f"{page}: `rhc-harness {' '.join(argv)}` names {arg!r}, not in the library"
+            )
+
+
+MODULE_COMMANDS = sorted(
+    {
+        m
+        for page in DOCS
+        for m in re.findall(r"python3? -m ((?:harness|rhc)[a-z_.]*)", page.read_text())
+    }
+)
+
+
+def test_the_docs_show_module_commands() -> None:
+    assert {"harness", "harness.bench", "harness.sweeps.campaign"} <= set(MODULE_COMMANDS)
+
+
+@pytest.mark.parametrize("module", MODULE_COMMANDS)
+def test_documented_module_command_answers_help(module: str) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", module, "--help"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert done.returncode == 0, done.stderr
+    assert "usage:" in done.stdout
