@@ -10,12 +10,94 @@ Shapes: ``x`` is ``(nx,)``, ``u`` is ``(nu,)``; times are in seconds.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import casadi as ca
 import numpy as np
+
+
+def _check_signature(name: str, f: object) -> None:
+    """``f`` must be a CasADi function ``(x (nx, 1), u (nu, 1)) -> (xdot (nx, 1))``."""
+    if not isinstance(f, ca.Function):
+        raise TypeError(
+            f"nominal model {name!r}: f must be a casadi.Function f(x, u) -> xdot, got "
+            f"{type(f).__name__} (a plain Python function can drive a plant, not the controller)"
+        )
+    if f.n_in() != 2 or f.n_out() != 1:
+        raise TypeError(
+            f"nominal model {name!r}: f must take 2 inputs (x, u) and return 1 output (xdot), "
+            f"got {f.n_in()} inputs and {f.n_out()} outputs"
+        )
+    nx = f.size1_in(0)
+    shapes = (f.size_in(0), f.size_in(1), f.size_out(0))
+    if shapes[0][1] != 1 or shapes[1][1] != 1 or shapes[2] != (nx, 1):
+        raise TypeError(
+            f"nominal model {name!r}: f must map x ({nx}, 1) and u (nu, 1) to xdot ({nx}, 1), "
+            f"got x {shapes[0]}, u {shapes[1]}, xdot {shapes[2]}"
+        )
+
+
+def _check_names(name: str, field_name: str, names: object, n: int) -> None:
+    """``names`` must be ``n`` distinct non-empty strings."""
+    if isinstance(names, str) or not isinstance(names, tuple | list):
+        raise ValueError(
+            f"nominal model {name!r}: {field_name} must be a tuple of {n} strings, got {names!r}"
+        )
+    if len(names) != n:
+        raise ValueError(
+            f"nominal model {name!r}: {field_name} has {len(names)} entries {tuple(names)} for "
+            f"{n} {'states' if field_name == 'state_names' else 'inputs'}"
+        )
+    if not all(isinstance(s, str) and s for s in names) or len(set(names)) != n:
+        raise ValueError(
+            f"nominal model {name!r}: {field_name} must be distinct non-empty strings, "
+            f"got {tuple(names)!r}"
+        )
+
+
+def nonlinearity(
+    f: ca.Function, state_names: Sequence[str], input_names: Sequence[str]
+) -> str | None:
+    """Why ``x' = f(x, u)`` is not linear in ``(x, u)``, or None when it is.
+
+    Linear means ``f(x, u) = A x + B u`` with constant ``A``, ``B``: the Jacobian
+    ``df/d(x, u)`` does not depend on ``(x, u)`` (checked symbolically by CasADi's automatic
+    differentiation: the structural nonzeros of the second derivatives) and ``f(0, 0) = 0``
+    (an affine offset is not linear). A structurally nonzero second derivative counts even
+    where it vanishes numerically (a piecewise-linear ``f`` built with ``if_else`` is not
+    linear).
+
+    Args:
+        f: CasADi function ``(x (nx,), u (nu,)) -> xdot (nx,)``.
+        state_names, input_names: Names used in the description (``nx`` and ``nu`` of them).
+
+    Returns:
+        None, or a description such as ``"f is not linear in (x, u): x2' depends nonlinearly
+        on x1, x2"``.
+    """
+    nx, nu = int(f.size1_in(0)), int(f.size1_in(1))
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    z = ca.vertcat(x, u)
+    jac = ca.jacobian(f(x, u), z)  # (nx, nx + nu)
+    if ca.depends_on(jac, z):
+        # d vec(J) / dz: row i + nx k is d^2 f_i / dz_k dz (vec is column-major)
+        second = ca.jacobian(ca.vec(jac), z).sparsity()
+        rows, cols = second.get_triplet()
+        names = [*state_names, *input_names]
+        by_state: dict[int, set[int]] = {}
+        for r, c in zip(rows, cols, strict=True):
+            by_state.setdefault(r % nx, set()).add(c)
+        parts = [
+            f"{state_names[i]}' depends nonlinearly on {', '.join(names[c] for c in sorted(cs))}"
+            for i, cs in sorted(by_state.items())
+        ]
+        return "f is not linear in (x, u): " + "; ".join(parts)
+    offset = np.asarray(f(np.zeros(nx), np.zeros(nu)), dtype=float).reshape(nx)
+    if np.any(offset != 0.0):
+        return f"f(0, 0) = {offset.tolist()} is not zero (f is affine, not linear)"
+    return None
 
 
 @dataclass(frozen=True)
@@ -29,6 +111,14 @@ class NominalModel:
         input_names: One name per input, in order (length ``nu``).
         params: Physical parameters the model was built with (SI units).
         is_linear: True when ``f`` is linear in ``(x, u)`` (then ``A``, ``B`` are constant).
+            Verified at construction by :func:`nonlinearity`: a model flagged linear whose
+            ``f`` is not raises ValueError. False is always admissible (the general code
+            paths are valid for a linear ``f`` too, only slower).
+
+    Raises:
+        TypeError: ``f`` is not a ``casadi.Function`` of ``(x, u)`` returning one column.
+        ValueError: ``state_names`` / ``input_names`` are not ``nx`` / ``nu`` distinct
+            non-empty strings, or ``is_linear=True`` on a nonlinear ``f``.
     """
 
     name: str
@@ -40,6 +130,18 @@ class NominalModel:
     _jac: ca.Function = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        _check_signature(self.name, self.f)
+        _check_names(self.name, "state_names", self.state_names, self.nx)
+        _check_names(self.name, "input_names", self.input_names, self.nu)
+        object.__setattr__(self, "state_names", tuple(self.state_names))
+        object.__setattr__(self, "input_names", tuple(self.input_names))
+        if self.is_linear:
+            defect = nonlinearity(self.f, self.state_names, self.input_names)
+            if defect is not None:
+                raise ValueError(
+                    f"nominal model {self.name!r} is flagged is_linear=True but {defect}; "
+                    "build it with is_linear=False"
+                )
         x = ca.SX.sym("x", self.nx)
         u = ca.SX.sym("u", self.nu)
         xdot = self.f(x, u)

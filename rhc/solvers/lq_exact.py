@@ -19,6 +19,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from rhc.models import nonlinearity
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus
 from rhc.solvers.base import checked_initial_state
@@ -27,6 +28,45 @@ RICCATI_RTOL = 1e-11
 """Relative tolerance of the Riccati and closed-loop integrations."""
 RICCATI_ATOL = 1e-13
 """Absolute tolerance of the Riccati and closed-loop integrations."""
+
+
+def solvers_accepting(ocp: OCP, exclude: tuple[str, ...] = ("lq_exact",)) -> list[str]:
+    """The registered solvers whose construction accepts ``ocp``, in registry order.
+
+    Each solver of :data:`rhc.solvers.SOLVERS` (except ``exclude``) is built with its default
+    settings and kept when it raises no ValueError (the solvers' way of refusing a problem),
+    so the list follows the solvers' own checks (flat parametrisation, control affinity,
+    input box, terminal set) and never a copy of them. Any other exception is a fault and
+    propagates. Building the IPOPT-based solvers takes up to about a second.
+    """
+    from rhc.solvers import SOLVERS, make_solver  # the registry imports this module
+
+    names = []
+    for name in SOLVERS:
+        if name in exclude:
+            continue
+        try:
+            make_solver(name, ocp)
+        except ValueError:
+            continue
+        names.append(name)
+    return names
+
+
+def _not_linear_message(ocp: OCP) -> str:
+    """Why lq_exact refuses ``ocp``'s model, and the solvers that take this OCP."""
+    model = ocp.model
+    defect = nonlinearity(model.f, model.state_names, model.input_names)
+    others = solvers_accepting(ocp)
+    use = (
+        f"solvers that take this OCP: {', '.join(others)}" if others else "no other solver takes it"
+    )
+    if defect is None:
+        return (
+            f"lq_exact needs a model flagged linear; {model.name!r} is linear in (x, u) but has "
+            f"is_linear=False (build it with is_linear=True); {use}"
+        )
+    return f"lq_exact needs a linear model; {model.name!r}: {defect}; {use}"
 
 
 class FiniteHorizonLQ:
@@ -42,10 +82,7 @@ class FiniteHorizonLQ:
 
     def __init__(self, ocp: OCP, n_grid: int = 501) -> None:
         if not ocp.model.is_linear:
-            raise ValueError(
-                f"lq_exact needs a linear model; {ocp.model.name!r} is nonlinear "
-                "(use 'transcription' or 'bspline_flat')"
-            )
+            raise ValueError(_not_linear_message(ocp))
         if ocp.has_input_bounds:
             raise ValueError(
                 "lq_exact solves the unconstrained problem only; the OCP has input bounds "
