@@ -408,3 +408,26 @@ def test_a_bench_run_emits_every_row_a_target_is_formed_from() -> None:
         assert any(s == section and name.startswith(prefix) for s, name in emitted), prefix
     n_targets = 2 + 1 + 2 + 3 + 2 + len(TARGET_ROW_PREFIXES)
     assert len(res.targets) == n_targets, [t["name"] for t in res.targets]
+
+
+def test_bench_without_python_control_marks_its_baselines_not_measured(monkeypatch) -> None:
+    import importlib.util
+
+    from harness.bench import suite
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "control" else real(name, *a)
+    )
+    cfg = BenchConfig(n_states=2, n_closed_loop=2, repeats=1, n_ipopt=1, dask=False)
+    res = suite.run_bench(BenchConfig(**{**cfg.__dict__, "sections": ("solvers",)}))
+    for name in suite.PYTHON_CONTROL_ROWS:
+        row = res.row("solvers", name)
+        assert row is not None and "median_s" not in row
+        assert 'not measured: python-control is not installed (pip install -e ".[bench]"' in (
+            row["error"]
+        )
+    names = [t["name"] for t in res.targets]
+    assert "flat QP vs IPOPT same problem (speed-up)" in names
+    assert not any("python-control" in n for n in names)
+    assert "not measured" in results.format_results(res)

@@ -185,6 +185,8 @@ def evaluate_targets(res: Results) -> None:
     ip = res.row(*TARGET_ROWS["ipopt"])
     tr = res.row(*TARGET_ROWS["transcription"])
     pc = res.row(*TARGET_ROWS["python_control"])
+    if pc is not None and "median_s" not in pc:
+        pc = None  # not measured (python-control missing)
     if qp and ip:
         res.target(
             "flat QP vs IPOPT same problem (speed-up)",

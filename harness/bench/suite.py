@@ -30,6 +30,7 @@ with another machine's. ``--json PATH`` saves everything; ``docs/performance.md`
 from __future__ import annotations
 
 import cProfile
+import importlib.util
 import io
 import logging
 import math
@@ -73,6 +74,31 @@ QP_BACKENDS = ("daqp", "osqp", "qpoases")
 """QP backends of the ``bspline_flat`` solver that are benchmarked."""
 ROVER_X0 = (1.0, 0.0, -0.8, 0.0)
 """Initial off-axis point state of the rover runs (m, m/s): inside the 4 m arena."""
+
+
+OPTIONAL_PACKAGES: dict[str, tuple[str, str]] = {
+    "control": ("python-control", "bench"),
+    "distributed": ("dask.distributed", "distributed"),
+}
+"""Import name -> (package, extra of this project that installs it) of the optional baselines."""
+
+PYTHON_CONTROL_ROWS = (
+    "python-control flatsys.solve_flat_optimal, same B-spline basis (box)",
+    "python-control optimal.solve_optimal_trajectory (box)",
+)
+"""The python-control baseline rows of the ``solvers`` section."""
+
+
+def missing_baselines() -> dict[str, str]:
+    """Import name -> "not measured" message, for each :data:`OPTIONAL_PACKAGES` not installed."""
+    out = {}
+    for module, (package, extra) in OPTIONAL_PACKAGES.items():
+        if importlib.util.find_spec(module) is None:
+            out[module] = (
+                f"not measured: {package} is not installed "
+                f'(pip install -e ".[{extra}]", or pip install rhc-testbed[{extra}])'
+            )
+    return out
 
 
 # ------------------------------------------------------------------------------ configuration
@@ -235,7 +261,6 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
 
     prob = thesis_problem()
     box_states = list(initial_states(rng, cfg.n_states))
-    n = prob.n_intervals
     sec = "solvers"
 
     # The project's solvers, constrained, every backend.
@@ -334,6 +359,32 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
         )
 
     # python-control.
+    missing = missing_baselines().get("control")
+    if missing is not None:
+        for name in PYTHON_CONTROL_ROWS:
+            res.add(sec, name, None, error=missing)
+    else:
+        _bench_python_control(cfg, res, prob, box_states, daqp_plans, reference)
+
+    if cfg.profile:
+        res.profiles["bspline_flat QP daqp (box)"] = _profile(
+            lambda: [daqp_solver.solve(x) for x in box_states]
+        )
+        res.profiles["bspline_flat map (no box)"] = _profile(
+            lambda: [umap.solve(x) for x in box_states * 5]
+        )
+
+
+def _bench_python_control(
+    cfg: BenchConfig,
+    res: Results,
+    prob: ThesisProblem,
+    box_states: np.ndarray,
+    daqp_plans: Sequence[Plan],
+    reference: Sequence[float],
+) -> None:
+    """The python-control baselines on the thesis problem (rows :data:`PYTHON_CONTROL_ROWS`)."""
+    sec = "solvers"
     samples, rels, msgs = [], [], []
     for i, x0 in enumerate(box_states[: cfg.n_python_control]):
         u0 = daqp_plans[i].u[0]
@@ -345,7 +396,7 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
         msgs.append(str(traj.message))
     res.add(
         sec,
-        "python-control flatsys.solve_flat_optimal, same B-spline basis (box)",
+        PYTHON_CONTROL_ROWS[0],
         summarize_samples(samples),
         max_rel_cost_vs_qp=max(rels),
         parametrisation="same (u(0) fixed to the QP's, exact quadrature)",
@@ -363,20 +414,11 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
         )
     res.add(
         sec,
-        "python-control optimal.solve_optimal_trajectory (box)",
+        PYTHON_CONTROL_ROWS[1],
         summarize_samples(samples),
         median_rel_cost_vs_qp=float(np.median(rels)),
         parametrisation="same inputs (linear on knots), trapezoidal cost on the knots",
     )
-
-    if cfg.profile:
-        res.profiles["bspline_flat QP daqp (box)"] = _profile(
-            lambda: [daqp_solver.solve(x) for x in box_states]
-        )
-        res.profiles["bspline_flat map (no box)"] = _profile(
-            lambda: [umap.solve(x) for x in box_states * 5]
-        )
-    _ = n
 
 
 # ------------------------------------------------------------------------------ correction
@@ -641,11 +683,12 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
         _record_sweep(res, cfg, f"local, {n} worker{'s' if n > 1 else ''}", spec, workers=n)
     if not cfg.dask:
         return
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError as exc:
-        res.add("sweep", "dask LocalCluster", None, error=f"{type(exc).__name__}: {exc}")
+    missing = missing_baselines().get("distributed")
+    if missing is not None:
+        res.add("sweep", "dask LocalCluster", None, error=missing)
         return
+    from distributed import Client, LocalCluster
+
     logger = logging.getLogger("distributed")
     level = logger.level
     logger.setLevel(logging.ERROR)  # the scheduler's INFO lines would drown the report
