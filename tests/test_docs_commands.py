@@ -95,3 +95,27 @@ def test_documented_module_command_answers_help(module: str) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert "usage:" in done.stdout
+
+
+def _python_blocks() -> list[tuple[str, str]]:
+    blocks = []
+    for page in [*DOCS, *sorted((ROOT / "examples").glob("*.md"))]:
+        for block in re.findall(r"```python\n(.*?)```", page.read_text(encoding="utf-8"), re.S):
+            blocks.append((page.name, block))
+    return blocks
+
+
+def test_every_import_in_the_docs_python_examples_resolves() -> None:
+    import ast
+
+    blocks = _python_blocks()
+    assert blocks
+    for page, block in blocks:
+        tree = ast.parse(block)  # the example is valid Python
+        imports = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
+        for node in imports:
+            code = ast.unparse(node)
+            try:
+                exec(code, {})  # noqa: S102 - the project's own documentation
+            except ImportError as exc:
+                pytest.fail(f"{page}: `{code}` fails: {exc}")

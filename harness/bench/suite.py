@@ -580,7 +580,8 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> No
     ``qpos``), and the render / whole-call frame rates of that video. The pymunk rover logs a
     planar pose, not a MuJoCo ``qpos``, so only the MuJoCo rover is filmed here."""
     from harness.experiment import build_setup, run_mode
-    from harness.video.compose import VideoSettings, render_single_video, rover_scene_builder
+    from harness.video.compose import VideoSettings, render_single_video
+    from harness.video.scenes import rover_scene_builder
 
     vlog = run_mode(
         build_setup(scenario.with_overrides(duration=cfg.video_duration)), "corrected", 0

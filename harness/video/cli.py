@@ -78,13 +78,9 @@ def after_run(
         return 1
 
     from harness.plants.rover_model import geometry_from
-    from harness.video.compose import (
-        VideoSettings,
-        render_comparison_video,
-        render_snapshots,
-        rover_scene_builder,
-    )
+    from harness.video.compose import VideoSettings, render_comparison_video, render_snapshots
     from harness.video.render import RendererUnavailable
+    from harness.video.scenes import rover_scene_builder
 
     params = scenario.plant.params
     target = tuple(float(v) for v in getattr(params, "target", (0.0, 0.0)))

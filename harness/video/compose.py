@@ -623,7 +623,7 @@ def render_comparison_video(
         logs: Runs to show, in pane order; each needs ``t``, ``x``, ``u``, ``extra["qpos"]``.
         scene_builder: Builds the replay scene with one free-joint rover per run, coloured
             as given (in ``side_by_side`` each pane draws only its own rover); see
-            :func:`rover_scene_builder`.
+            :func:`harness.video.scenes.rover_scene_builder`.
         out_path: The ``.mp4`` to write (replaced atomically).
         settings: Frame rate, pane size, layout, camera, encoder quality.
         progress: Called as ``progress(frames_done, n_frames)`` after each frame.
