@@ -16,14 +16,16 @@ and an input box ``u_lb <= u <= u_ub`` containing the origin in its interior:
    on the set (their Lemma 1). The maximum of ``x'P phi - kappa x'Px`` over the
    ellipsoid is found by dense seeded sampling (half the points on the boundary, half
    inside), the largest admissible level by bisection on ``alpha`` with those samples,
-   and the result is then checked by IPOPT started from the worst samples; a violation
-   IPOPT finds caps the level and the bisection is repeated below it.
+   and the result is then checked by IPOPT started from the worst samples (over the set
+   and over its boundary); the direction of a violation IPOPT finds joins the samples and
+   the bisection is repeated below the level, until IPOPT finds none.
 
 A linear ``f`` with no input box gives ``alpha = inf`` (the whole space).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import casadi as ca
@@ -37,6 +39,18 @@ DEFAULT_KAPPA_FRACTION = 0.5
 makes ``P`` the Riccati matrix (best cost-to-go estimate) but leaves no room for the
 linearisation error of a nonlinear ``f`` (Lemma 1 then gives ``alpha -> 0``);
 ``kappa -> kappa_max`` makes ``P`` blow up. The midpoint balances the two."""
+
+
+_IPOPT_BOUND_RELAX = 1e-8
+"""IPOPT's ``bound_relax_factor`` in the Lemma-1 check (its default, stated): a constraint
+bound ``b`` is relaxed by this times ``max(1, |b|)``."""
+
+_WITNESS_SLACK = 10.0
+"""How many bound relaxations outside the set an IPOPT answer may end and still count as a
+witness (after scaling onto the boundary); farther out it did not converge."""
+
+_IPOPT_ROUNDS = 20
+"""Most IPOPT checks of one level search (each violation found joins the samples)."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +145,7 @@ class _Lemma1Check:
                 "ipopt.sb": "yes",
                 "ipopt.max_iter": 200,
                 "ipopt.tol": 1e-12,
+                "ipopt.bound_relax_factor": _IPOPT_BOUND_RELAX,
             },
         )
         self._batch: dict[int, ca.Function] = {}
@@ -142,17 +157,38 @@ class _Lemma1Check:
             self._batch[n] = self._g.map(n)
         return np.asarray(self._batch[n](xs.T), dtype=float).reshape(n)
 
-    def polish(self, alpha: float, starts: np.ndarray) -> tuple[float, np.ndarray]:
-        """Local maxima of ``g`` on ``{x'Px <= alpha}`` from ``starts`` ``(k, nx)``."""
+    def polish(
+        self, alpha: float, starts: np.ndarray, regions: Sequence[str] = ("set", "boundary")
+    ) -> tuple[float, np.ndarray]:
+        """Local maxima of ``g`` on ``{x'Px <= alpha}`` from ``starts`` ``(k, nx)``.
+
+        From each start IPOPT maximises ``g`` over each of ``regions``: ``"set"``
+        (``x'Px <= alpha``) and ``"boundary"`` (``x'Px = alpha``; the origin, where
+        ``g = 0`` is a local maximum, cannot attract that one). IPOPT relaxes inequality
+        bounds by ``_IPOPT_BOUND_RELAX max(1, alpha)``, so an answer up to
+        ``_WITNESS_SLACK`` times that outside is scaled onto the boundary and ``g``
+        evaluated there: every witness lies in the set. An answer farther out (IPOPT did
+        not converge) is dropped.
+
+        Returns:
+            ``(g_max, x_max)``: the largest ``g`` found (``-inf`` when every answer was
+            dropped) and its point ``(nx,)``.
+        """
+        lower = {"set": -np.inf, "boundary": alpha}
         best_g, best_x = -np.inf, starts[0]
+        slack = _WITNESS_SLACK * _IPOPT_BOUND_RELAX * max(1.0, alpha)
         for x0 in starts:
-            sol = self._ipopt(x0=x0, p=alpha, lbg=-np.inf, ubg=alpha)
-            xs = np.asarray(sol["x"], dtype=float).reshape(-1)
-            if float(self._quad(xs)) > alpha * (1 + 1e-9):
-                continue  # IPOPT ended outside the set: not a valid witness
-            gx = float(self._g(xs))
-            if gx > best_g:
-                best_g, best_x = gx, xs
+            for region in regions:
+                sol = self._ipopt(x0=x0, p=alpha, lbg=lower[region], ubg=alpha)
+                xs = np.asarray(sol["x"], dtype=float).reshape(-1)
+                level = float(self._quad(xs))
+                if level > alpha + slack:
+                    continue  # IPOPT ended outside the set: not a valid witness
+                if level > alpha:
+                    xs = xs * np.sqrt(alpha / level)
+                gx = float(self._g(xs))
+                if gx > best_g:
+                    best_g, best_x = gx, xs
         return best_g, best_x
 
 
@@ -195,7 +231,7 @@ def _lemma1_level(
             alpha_hi *= 4.0
         if alpha_hi >= alpha_cap:
             alpha_hi, note = alpha_cap, f"; no violation found up to the cap {alpha_cap:g}"
-    for _ in range(20):  # IPOPT rounds: each violation it finds lowers the ceiling
+    for _ in range(_IPOPT_ROUNDS):
         lo, hi = 0.0, alpha_hi
         if violated(worst(hi)[0], hi):
             while hi - lo > rel_tol * hi:
@@ -210,9 +246,16 @@ def _lemma1_level(
             return 0.0, "Lemma 1 fails arbitrarily close to the origin (try kappa > 0)"
         g_opt, x_opt = check.polish(lo, worst(lo)[1])
         if not violated(g_opt, lo):
-            return lo, note
-        alpha_hi = float(x_opt @ P @ x_opt) * (1 - rel_tol)
-    return lo, note + "; IPOPT kept finding violations, last level kept"
+            return lo, note if lo >= alpha_cap else ""
+        # IPOPT found a violation x_opt inside {x'Px <= lo}: it joins the (unit-level)
+        # samples as x_opt / sqrt(lo), so the next bisection, below lo, puts the level under
+        # it and every later level is checked against it too.
+        unit = np.vstack([unit, x_opt / np.sqrt(lo)])
+        alpha_hi = lo
+    raise RuntimeError(
+        f"the Lemma-1 level search did not settle: IPOPT still found violations after "
+        f"{_IPOPT_ROUNDS} rounds (last level {lo:.6g}); raise n_samples"
+    )
 
 
 def terminal_ingredients(
@@ -248,6 +291,8 @@ def terminal_ingredients(
     Raises:
         ValueError: bad shapes, ``f(0, 0) != 0``, a box not containing ``0`` in its
             interior, an unstabilisable linearisation or ``kappa`` out of range.
+        RuntimeError: the Lemma-1 search did not settle (IPOPT still found violations
+            after ``_IPOPT_ROUNDS`` rounds); no unverified level is returned.
     """
     nx, nu = model.nx, model.nu
     Q = _square("Q", Q, nx)

@@ -8,7 +8,7 @@ import pytest
 from scipy.linalg import solve_continuous_are
 
 from rhc.models import NominalModel, double_integrator_2d, van_der_pol
-from rhc.terminal import DEFAULT_KAPPA_FRACTION, terminal_ingredients
+from rhc.terminal import DEFAULT_KAPPA_FRACTION, _Lemma1Check, terminal_ingredients
 
 DI = double_integrator_2d()
 VDP = van_der_pol()
@@ -157,3 +157,59 @@ def test_nonlinear_model_with_linear_dynamics_keeps_the_box_level() -> None:
     ti = terminal_ingredients(model, np.eye(2), np.eye(1), -np.ones(1), np.ones(1))
     # phi is identically zero, so the margin is -kappa x'Px < 0 everywhere: alpha = box level.
     assert ti.alpha == pytest.approx(ti.alpha_input, rel=1e-12)
+
+
+@pytest.mark.parametrize("n_samples", [5, 50])
+def test_van_der_pol_few_samples_are_completed_by_the_ipopt_check(n_samples) -> None:
+    """With 5 or 50 samples the bisection alone keeps the box level (73.84), where Lemma 1
+    fails by up to 4.9 on the boundary; the IPOPT check must find that and lower alpha to the
+    level the dense default (4000 samples) finds."""
+    Q, R, box = np.eye(2), np.eye(1), 10 * np.ones(1)
+    dense = terminal_ingredients(VDP, Q, R, -box, box)
+    few = terminal_ingredients(VDP, Q, R, -box, box, n_samples=n_samples)
+    assert few.alpha < 0.9 * few.alpha_input
+    # Both end within the bisection tolerance (rel. 1e-6, a few steps of it) of each other.
+    assert few.alpha == pytest.approx(dense.alpha, rel=1e-5)
+    inside = ellipse_points(few.P, few.alpha, 2000, np.linspace(0.05, 1.0, 20))
+    assert lemma1_margin(few, VDP, inside).max() <= 1e-6  # see the dense test above
+    outside = ellipse_points(few.P, 1.01 * few.alpha, 4000, np.array([1.0]))
+    assert lemma1_margin(few, VDP, outside).max() > 0
+
+
+def test_ipopt_witness_lies_in_the_set_despite_bound_relaxation() -> None:
+    """Maximising over the set, IPOPT ends on the relaxed bound x'Px = alpha (1 + 1e-8); the
+    check must still return that maximum (scaled onto the set), not discard it as outside."""
+    ti = terminal_ingredients(VDP, np.eye(2), np.eye(1), kappa=0.5)
+    check = _Lemma1Check(VDP, np.asarray(ti.K), np.asarray(ti.A_K), np.asarray(ti.P), 0.5)
+    level = 1.2 * ti.alpha  # Lemma 1 fails on part of this boundary
+    ring = ellipse_points(ti.P, level, 400, np.array([1.0]))
+    margins = lemma1_margin(ti, VDP, ring)
+    assert margins.max() > 0
+    g_max, x_max = check.polish(level, ring[np.argsort(margins)[-3:]], regions=("set",))
+    assert x_max @ ti.P @ x_max <= level * (1 + 1e-14)
+    # A local maximum: at least the best grid point, and g re-evaluated by numpy agrees.
+    assert g_max >= margins.max() - 1e-9
+    assert lemma1_margin(ti, VDP, x_max[None, :])[0] == pytest.approx(g_max, rel=1e-9)
+
+
+def test_ipopt_check_finds_a_violation_inside_the_set() -> None:
+    """phi = x w(|x|^2), w(r) = 4 r (1 - r), P = I, kappa = 0.5: g = r (w(r) - 0.5) with
+    r = |x|^2 is -0.5 on the boundary r = 1 but positive inside, maximal at
+    r* = (8 + sqrt(40)) / 24 (dg/dr = 8 r - 12 r^2 - 0.5 = 0). The boundary search alone
+    misses it; the search over the set finds the closed-form maximum."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    r = ca.dot(x, x)
+    f = ca.Function("island", [x, u], [ca.vertcat(x[1], u[0]) + x * 4 * r * (1 - r)])
+    model = NominalModel(name="island", f=f, state_names=("a", "b"), input_names=("u",))
+    K = np.array([[-1.0, -1.0]])
+    A_K = np.array([[0.0, 1.0], [-1.0, -1.0]])  # A + B K of the linearisation
+    check = _Lemma1Check(model, K, A_K, np.eye(2), 0.5)
+    starts = np.array([[0.4, 0.0], [0.0, -0.5]])
+    r_star = (8 + np.sqrt(40.0)) / 24
+    g_star = r_star * (4 * r_star * (1 - r_star) - 0.5)
+    g_set, x_set = check.polish(1.0, starts)
+    assert g_set == pytest.approx(g_star, rel=1e-9)
+    assert x_set @ x_set == pytest.approx(r_star, rel=1e-6)
+    g_boundary, _ = check.polish(1.0, starts, regions=("boundary",))
+    assert g_boundary == pytest.approx(-0.5, rel=1e-9)
