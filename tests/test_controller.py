@@ -247,3 +247,84 @@ def test_failed_solve_falls_back_with_reason(lq_solver):
     assert decs[1].solve_status == "failed" and decs[1].fallback is None
     assert decs[2].fallback.startswith("solve failed")
     assert decs[3].fallback is None
+
+
+class _Clock:
+    """A fake ``time.perf_counter`` that moves only when told (deterministic busy times)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+
+class _TimedSolver:
+    """Wraps a solver; call ``i`` advances the fake clock by ``busy.get(i, 0)`` seconds."""
+
+    def __init__(self, inner, clock: _Clock, busy: dict[int, float]):
+        self.inner, self.ocp, self.name = inner, inner.ocp, "timed"
+        self.clock, self.busy, self.calls = clock, busy, 0
+
+    def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
+        self.clock.now += self.busy.get(self.calls, 0.0)
+        self.calls += 1
+        return self.inner.solve(x0, warm_start)
+
+
+def _missed_periods(monkeypatch, lq_solver, mode, solve_busy, sweep_busy=0.0, periods=5):
+    """``deadline_missed`` per period of a measured-delay controller whose solve call 2 takes
+    ``solve_busy`` s and every correction sweep ``sweep_busy`` s on a fake clock (h = 0.25 s)."""
+    import rhc.controller as controller_module
+    from rhc import extremal
+
+    clock = _Clock()
+    monkeypatch.setattr(controller_module, "time", clock)
+    prepare = extremal.prepare
+
+    def timed_prepare(*args, **kwargs):
+        clock.now += sweep_busy
+        return prepare(*args, **kwargs)
+
+    monkeypatch.setattr(extremal, "prepare", timed_prepare)
+    h = 0.25
+    solver = _TimedSolver(lq_solver, clock, {2: solve_busy})
+    ctrl = make_controller(
+        ControllerSettings(mode=mode, period=h, delay_source="measured", prediction_steps=5),
+        solver,
+    )
+    ctrl.reset()
+    return [ctrl.decide(k, k * h, X0).deadline_missed for k in range(periods)]
+
+
+@pytest.mark.parametrize("mode", ["delayed", "unmodified", "corrected"])
+@pytest.mark.parametrize(
+    ("busy_over_h", "missed"), [(0.99, False), (1.01, True), (1.5, True), (1.99, True)]
+)
+def test_deadline_is_one_period(monkeypatch, lq_solver, mode, busy_over_h, missed):
+    """A solve that takes longer than h, however little (1.01 h) and short of 2 h, misses; one
+    of 0.99 h does not. The miss shows in the period the plan was meant for (3)."""
+    got = _missed_periods(monkeypatch, lq_solver, mode, busy_over_h * 0.25)
+    assert got == [False, False, False, missed, False]
+
+
+@pytest.mark.parametrize(
+    ("solve_over_h", "sweep_over_h", "missed"),
+    [(0.6, 0.3, False), (0.6, 0.6, True), (0.0, 1.01, True)],
+)
+def test_correction_sweep_counts_toward_the_deadline(
+    monkeypatch, lq_solver, solve_over_h, sweep_over_h, missed
+):
+    """``corrected`` must finish solve and sweep within h: 0.6 h + 0.6 h misses though each
+    alone fits, and a sweep of 1.01 h misses on its own. unmodified, with no sweep, does not."""
+    h = 0.25
+    got = _missed_periods(monkeypatch, lq_solver, "corrected", solve_over_h * h, sweep_over_h * h)
+    # Every call sweeps: a sweep over h alone misses every period from 1 on; otherwise only
+    # period 3 (solve call 2 plus its sweep) can.
+    expected = [False] + [sweep_over_h > 1.0] * 4
+    expected[3] = missed
+    assert got == expected
+    plain = _missed_periods(
+        monkeypatch, lq_solver, "unmodified", solve_over_h * h, sweep_over_h * h
+    )
+    assert plain == [False] * 5
