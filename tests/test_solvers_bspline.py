@@ -150,6 +150,23 @@ def test_terminal_set_is_imposed_through_ipopt(p_are):
     )
 
 
+def test_costates_with_the_terminal_set_active_solve_the_adjoint(p_are):
+    """With x'Px <= alpha active, lam(T) = 2 (1 + mu) P x(T); along [0, T] the costates must
+    solve lam' = -(2 Q x + A' lam) backward from it. Truth: the backward adjoint of the same
+    trajectory with terminal weight (1 + mu) P (the adjoint sees P only at T)."""
+    ocp = _di(p_are, terminal_alpha=0.01, **BOX)
+    plan = make_solver("bspline_flat", ocp, {"n_intervals": 40}).solve(X0)
+    assert plan.success and "terminal set active" in plan.message, plan.message
+    mu = plan.multipliers["terminal_set"]
+    assert mu > 0.1  # the increment 2 mu P x(T) is not negligible
+    ref = costates_by_adjoint(_di((1 + mu) * p_are, **BOX), plan.t, plan.x, plan.u, plan.u_interp)
+    # As for the free problem: the adjoint integration tolerance (rtol 1e-10 on |lam| ~ 40).
+    np.testing.assert_allclose(plan.lam, ref, atol=1e-7)
+    # The terminal increment matters away from T: without it lam(0) is off by more than 0.1.
+    free = costates_by_adjoint(_di(p_are, **BOX), plan.t, plan.x, plan.u, plan.u_interp)
+    assert np.abs(free[0] - ref[0]).max() > 0.1
+
+
 def test_unreachable_terminal_set_is_reported_not_raised(p_are):
     ocp = _di(p_are, terminal_alpha=1e-6, **BOX)
     plan = make_solver("bspline_flat", ocp).solve(np.array([50.0, 0.0, 0.0, 0.0]))
