@@ -299,3 +299,45 @@ def test_like_mujoco_rover_converts_the_bearing_losses_to_the_ground():
     assert pr.Params.like_mujoco_rover(torque_limit=1.0).torque_limit == 1.0
     with pytest.raises(ValueError, match="bearing_damping must be a number >= 0, got -1"):
         pr.Params.like_mujoco_rover(bearing_damping=-1.0)
+
+
+@pytest.mark.parametrize(
+    ("cw", "crr", "v0", "w0"), [(0.5, 0.0, 0.3, 1.0), (0.1, 0.05, 0.05, -2.0)], ids=["arc", "spin"]
+)
+def test_turning_wheel_losses_follow_each_wheels_ground_speed(cw, crr, v0, w0):
+    """Turning, the right wheel (local y = -b) rolls at v_r = v + w b and the left at
+    v_l = v - w b; each loses f_k = -c_w v_k - c_rr N tanh(v_k / eps). In the body frame
+    p'' - u = [(f_r + f_l) / M, La b (f_r - f_l) / J]: the sum slows p along the heading, the
+    difference is a yaw torque that resists the turn (swapping the two speeds reverses it).
+    "arc": damping only, both wheels forward; "spin": the right wheel starts backward, so the
+    rolling resistance (eps = 0.2 m/s, smooth) adds to the torque."""
+    params = pr.Params.ideal(
+        wheel_damping=cw, rolling_resistance=crr, rolling_speed_scale=0.2, initial_heading=0.0
+    )
+    plant = _plant(params, x0=(0.0, v0, 0.0, params.la * w0))  # heading 0: v = v0, w = w0
+    seg = plant.advance(_const(0.0, 0.0), 300)
+    assert seg.failure is None
+    th = seg.extra["pose"][:-1, 2]
+    cth, sth = np.cos(th), np.sin(th)
+    vx, vy = seg.x[:-1, 1], seg.x[:-1, 3]
+    v = cth * vx + sth * vy  # p' = v e + La w e_perp (centre of mass on the axle)
+    w = (-sth * vx + cth * vy) / params.la
+    assert (v[0], w[0]) == pytest.approx((v0, w0), rel=1e-12)
+    b = params.half_track
+    n_wheel = 0.5 * params.wheel_load_fraction * params.mass * params.gravity
+
+    def wheel(vk: np.ndarray) -> np.ndarray:
+        return -cw * vk - crr * n_wheel * np.tanh(vk / params.rolling_speed_scale)
+
+    f_r, f_l = wheel(v + w * b), wheel(v - w * b)
+    along = (f_r + f_l) / params.mass
+    lateral = params.la * b * (f_r - f_l) / params.inertia
+    g = seg.extra["g"]
+    g_along = cth * g[:, 0] + sth * g[:, 1]
+    g_lateral = -sth * g[:, 0] + cth * g[:, 1]
+    # Explicit Euler steps of 2 ms while v, w change by up to 80 %: measured error 0.3 % of
+    # the lateral term and 1.4 % of the largest longitudinal one.
+    np.testing.assert_allclose(g_lateral, lateral, rtol=1e-2)
+    np.testing.assert_allclose(g_along, along, atol=2e-2 * np.abs(along).max())
+    assert np.all(np.sign(lateral) == -np.sign(w0))  # the losses resist the turn
+    assert np.abs(lateral).min() > 2e-2  # and are not negligible (m/s^2)
