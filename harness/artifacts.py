@@ -17,6 +17,22 @@ Atomicity: everything is first written to the sibling ``<out>.tmp-<pid>``, which
 folder is removed and no partial ``<out>`` exists. An existing ``<out>`` is refused unless
 ``force=True``; then it is replaced only after the new folder is complete (moved aside to
 ``<out>.old-<pid>``, the new one renamed in, the old one deleted).
+
+Safety of the output path (:func:`check_output_folder`, called by the command line before
+anything is simulated and again by :func:`write_run_folder`):
+
+* ``force`` replaces only a folder this tool made: one whose ``manifest.json`` is a run or
+  overlay folder's (format :data:`FORMAT`) or a sweep folder's (see :func:`tool_folder_kind`),
+  or an empty folder. Anything else is refused (:class:`OutputRefused`).
+* ``.``, ``..``, an existing file, and a path under an existing file are refused.
+* The folder that will hold ``<out>`` (its parent, or the nearest existing ancestor) must accept
+  a new entry: a probe directory is created and removed there; a read-only or
+  permission-denied location is an :class:`OutputError` before the run.
+* Leftovers of a killed writer (a sibling ``<out>.tmp-<pid>`` or ``<out>.old-<pid>`` whose
+  process is gone) are cleaned first: a temporary folder is removed; a moved-aside previous
+  folder is put back when ``<out>`` is missing (it is the last complete result), else removed.
+* Errors while writing (disk full, permission) become one :class:`OutputError` naming the
+  path, the file being written and the cause; the temporary folder is removed.
 """
 
 from __future__ import annotations
@@ -26,21 +42,187 @@ import math
 import os
 import re
 import shutil
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from harness.metrics import as_json_ready
-from harness.runner import RunLog
 from harness.typed_toml import plain, to_toml
 
-__all__ = ["FORMAT", "load_run_folder", "write_run_folder"]
+if TYPE_CHECKING:
+    from harness.runner import RunLog
+
+__all__ = [
+    "FORMAT",
+    "OutputError",
+    "OutputRefused",
+    "check_output_folder",
+    "clean_stale_siblings",
+    "error_cause",
+    "load_run_folder",
+    "pid_alive",
+    "tool_folder_kind",
+    "write_run_folder",
+]
 
 FORMAT = "rhc-run/1"
 """Format tag written to ``manifest.json``."""
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 _PNG_DPI = 120
+
+
+class OutputError(Exception):
+    """An output path cannot be written (read-only, permission, disk full); exit code 1.
+
+    The message is one line naming the path and the cause.
+    """
+
+    exit_code = 1
+
+
+class OutputRefused(OutputError):
+    """An output path that must not be used as given (``.``, a file, a folder this tool did
+    not make); exit code 2 (bad usage)."""
+
+    exit_code = 2
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this machine."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    except OSError:
+        return False
+    return True
+
+
+def tool_folder_kind(path: str | Path) -> str | None:
+    """``"run"`` (a run or overlay folder), ``"sweep"``, or None for anything else.
+
+    A run folder's ``manifest.json`` carries ``format`` = :data:`FORMAT`; a sweep folder's
+    (written by ``harness.sweeps``) an integer ``format`` with the keys ``fingerprint``,
+    ``points`` and ``seeds``.
+    """
+    manifest = Path(path) / "manifest.json"
+    try:
+        data = json.loads(manifest.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict):
+        return None
+    if data.get("format") == FORMAT:
+        return "run"
+    if isinstance(data.get("format"), int) and {"fingerprint", "points", "seeds"} <= set(data):
+        return "sweep"
+    return None
+
+
+def error_cause(err: BaseException) -> str:
+    """An error as one short phrase: ``"[Errno 28] No space left on device"`` for an OSError
+    (without its file name, which messages name separately), else ``"Type: message"``."""
+    if isinstance(err, OSError) and err.strerror:
+        return f"[Errno {err.errno}] {err.strerror}" if err.errno else err.strerror
+    return f"{type(err).__name__}: {err}"
+
+
+_STALE = re.compile(r"\.(tmp|old)-(\d+)")
+
+
+def clean_stale_siblings(target: str | Path) -> list[Path]:
+    """Remove what a killed writer of ``target`` left: ``<target>.tmp-<pid>`` folders of dead
+    processes; a dead writer's ``<target>.old-<pid>`` is renamed back to ``target`` when that
+    is missing (it is the previous complete folder), else removed.
+
+    Returns:
+        The leftovers handled.
+    """
+    target = Path(target)
+    parent = target.parent
+    if not target.name or not parent.is_dir():
+        return []
+    handled = []
+    try:
+        entries = sorted(parent.iterdir())
+    except OSError:
+        return []
+    for entry in entries:
+        if not entry.name.startswith(target.name):
+            continue
+        m = _STALE.fullmatch(entry.name[len(target.name) :])
+        if m is None or pid_alive(int(m.group(2))) and int(m.group(2)) != os.getpid():
+            continue
+        if m.group(1) == "old" and not target.exists():
+            os.replace(entry, target)
+        else:
+            shutil.rmtree(entry, ignore_errors=True)
+        handled.append(entry)
+    return handled
+
+
+def check_output_folder(out_dir: str | Path, force: bool = False) -> Path:
+    """Check before anything runs that ``out_dir`` can become a run folder (module docstring).
+
+    Returns:
+        ``out_dir`` as a Path.
+
+    Raises:
+        OutputRefused: ``.``/``..``/a root, an existing file, a path under a file, or an
+            existing non-empty folder this tool did not make (with or without ``force``).
+        FileExistsError: ``out_dir`` exists and ``force`` is False.
+        OutputError: The location cannot take a new folder (read-only, no permission).
+    """
+    target = Path(out_dir)
+    if target.name in ("", ".", ".."):
+        raise OutputRefused(
+            f"output folder {str(out_dir)!r} names an existing directory itself; "
+            "give a new folder name, e.g. --out runs/my_run"
+        )
+    ancestor = target.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputRefused(f"output folder {target}: {ancestor} is a file, not a folder")
+    clean_stale_siblings(target)
+    if target.exists() or target.is_symlink():
+        if not target.is_dir():
+            raise OutputRefused(f"output folder {target} is an existing file, not a folder")
+        _check_replaceable(target)
+        if not force:
+            raise FileExistsError(f"run folder {target} exists; pass force=True to replace it")
+    try:
+        probe = tempfile.mkdtemp(prefix=".rhc-probe-", dir=ancestor)
+        os.rmdir(probe)
+    except OSError as err:
+        raise OutputError(
+            f"cannot write output folder {target}: {ancestor}: {error_cause(err)}"
+        ) from None
+    return target
+
+
+def _check_replaceable(target: Path) -> None:
+    """Raise OutputRefused unless ``target`` is empty or a folder this tool made."""
+    if tool_folder_kind(target) is not None:
+        return
+    try:
+        names = sorted(p.name for p in target.iterdir())
+    except OSError as err:
+        raise OutputError(f"cannot read output folder {target}: {error_cause(err)}") from None
+    if not names:
+        return
+    shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+    entries = "1 entry" if len(names) == 1 else f"{len(names)} entries"
+    raise OutputRefused(
+        f"refusing to replace {target}: it holds no manifest of a run, overlay or sweep of "
+        f"this tool ({entries}: {shown}); choose another folder or remove it yourself"
+    )
 
 
 def _check_name(what: str, name: str) -> str:
@@ -68,6 +250,17 @@ def _write_text(path: Path, text: str) -> None:
         fh.write(text)
 
 
+class _Writing:
+    """The file being written (named in an error message)."""
+
+    def __init__(self) -> None:
+        self.name = ""
+
+    def __call__(self, name: str) -> str:
+        self.name = name
+        return name
+
+
 def _write_contents(
     folder: Path,
     resolved_scenario: Mapping[str, Any],
@@ -75,22 +268,25 @@ def _write_contents(
     metrics: Mapping[str, Mapping[str, float]],
     figures: Mapping[str, Any],
     extra_files: Mapping[str, str] | None = None,
+    at: _Writing | None = None,
 ) -> None:
+    at = _Writing() if at is None else at
     folder.mkdir()
     scenario = plain(dict(resolved_scenario))
-    _write_text(folder / "scenario.toml", to_toml(scenario))
+    _write_text(folder / at("scenario.toml"), to_toml(scenario))
     _write_text(
-        folder / "scenario.json", json.dumps(_json_safe(scenario), indent=2, allow_nan=False)
+        folder / at("scenario.json"), json.dumps(_json_safe(scenario), indent=2, allow_nan=False)
     )
     for mode, log in logs.items():
-        log.save_npz(folder / f"trajectories_{mode}.npz")
-        log.to_step_table().to_csv(folder / f"steps_{mode}.csv")
+        log.save_npz(folder / at(f"trajectories_{mode}.npz"))
+        log.to_step_table().to_csv(folder / at(f"steps_{mode}.csv"))
     metrics_out = {str(mode): as_json_ready(values) for mode, values in metrics.items()}
-    _write_text(folder / "metrics.json", json.dumps(metrics_out, indent=2, allow_nan=False))
+    _write_text(folder / at("metrics.json"), json.dumps(metrics_out, indent=2, allow_nan=False))
     for name, fig in figures.items():
-        fig.savefig(folder / f"{name}.png", dpi=_PNG_DPI, format="png")
+        fig.savefig(folder / at(f"{name}.png"), dpi=_PNG_DPI, format="png")
     for name, text in (extra_files or {}).items():
-        _write_text(folder / name, text)
+        _write_text(folder / at(name), text)
+    at("manifest.json")
     manifest = {
         "format": FORMAT,
         "modes": list(logs),
@@ -132,6 +328,8 @@ def write_run_folder(
 
     Raises:
         FileExistsError: ``out_dir`` exists and ``force`` is False.
+        OutputRefused, OutputError: See :func:`check_output_folder`; OutputError also for an
+            error while writing (the temporary folder removed, a replaced folder kept).
         ValueError: A mode or figure name unusable as a file name, or metrics for a mode
             without a log.
     """
@@ -145,26 +343,31 @@ def write_run_folder(
     extra = sorted(set(metrics) - set(logs))
     if extra:
         raise ValueError(f"metrics given for mode(s) {extra} that have no log; logs: {list(logs)}")
-    if target.exists() and not force:
-        raise FileExistsError(f"run folder {target} exists; pass force=True to replace it")
-    target.parent.mkdir(parents=True, exist_ok=True)
+    check_output_folder(target, force)
     pid = os.getpid()
     tmp = target.with_name(f"{target.name}.tmp-{pid}")
     old = target.with_name(f"{target.name}.old-{pid}")
-    for stale in (tmp, old):
-        if stale.exists():
-            shutil.rmtree(stale)
     moved_old = False
+    at = _Writing()
     try:
-        _write_contents(tmp, resolved_scenario, logs, metrics, figures, extra_files)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        _write_contents(tmp, resolved_scenario, logs, metrics, figures, extra_files, at)
         if target.exists():
+            at("(moving the previous folder aside)")
             os.replace(target, old)
             moved_old = True
+        at("(renaming the finished folder into place)")
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
         if moved_old and not target.exists():
             os.replace(old, target)  # put the previous folder back
+        if isinstance(err, OSError):
+            where = f" ({at.name})" if at.name else ""
+            raise OutputError(
+                f"cannot write run folder {target}{where}: {error_cause(err)}; "
+                + ("the previous folder is kept" if target.exists() else "no folder was left")
+            ) from None
         raise
     if moved_old:
         shutil.rmtree(old, ignore_errors=True)
@@ -187,6 +390,8 @@ def load_run_folder(path: str | Path) -> dict[str, Any]:
         raise ValueError(
             f"{folder}: run folder format {manifest.get('format')!r}, expected {FORMAT!r}"
         )
+    from harness.runner import RunLog
+
     metrics = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     return {
         "scenario": json.loads((folder / "scenario.json").read_text(encoding="utf-8")),

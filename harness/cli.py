@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from harness import tables
+from harness.artifacts import OutputError, check_output_folder
 from harness.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
 
 EXIT_OK = 0
@@ -195,9 +196,15 @@ def _announce(scenario: Scenario, modes: Sequence[str], seed: int, out: Path) ->
 
 def _out_dir(args: argparse.Namespace, scenario: Scenario, leaf: str) -> Path:
     out = Path(args.out) if args.out else DEFAULT_RUNS_DIR / scenario.name / leaf
-    if out.exists() and not args.force:
-        raise UsageError(f"output folder {out} exists; pass --force to replace it")
-    return out
+    return _checked_out(out, bool(args.force))
+
+
+def _checked_out(out: Path, force: bool) -> Path:
+    """``out`` checked before anything is simulated (``harness.artifacts.check_output_folder``)."""
+    try:
+        return check_output_folder(out, force)
+    except FileExistsError:
+        raise UsageError(f"output folder {out} exists; pass --force to replace it") from None
 
 
 def _finish(
@@ -339,9 +346,7 @@ def _cmd_overlay(args: argparse.Namespace) -> int:
                 f"overlay of {name} and {first.name}: their weights Q, R differ, so their "
                 "costs are not comparable"
             )
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise UsageError(f"output folder {out} exists; pass --force to replace it")
+    out = _checked_out(Path(args.out), bool(args.force))
     logs: dict[str, Any] = {}
     metrics: dict[str, dict[str, float]] = {}
     runs = []
@@ -518,6 +523,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as err:
         _err(str(err))
         return EXIT_USAGE
+    except OutputError as err:
+        _err(str(err))
+        return err.exit_code
     except FileExistsError as err:
         _err(f"{err}; pass --force to replace it")
         return EXIT_USAGE

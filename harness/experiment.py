@@ -149,10 +149,13 @@ def run_mode(
 ):
     """One closed-loop run of ``mode`` with a fresh plant, controller and Generator(seed).
 
+    The run is marked failed by ``harness.runner.FailurePolicy`` with the OCP's horizon as
+    the plan horizon (the failure policy of ``docs/architecture.md``).
+
     Returns:
         ``harness.runner.RunLog``.
     """
-    from harness.runner import run_closed_loop
+    from harness.runner import FailurePolicy, run_closed_loop
     from rhc.controller import make_controller
 
     scenario = setup.scenario
@@ -171,6 +174,7 @@ def run_mode(
         progress=progress,
         state_names=setup.model.state_names,
         input_names=setup.model.input_names,
+        failure_policy=FailurePolicy(plan_horizon=float(setup.ocp.horizon)),
     )
 
 

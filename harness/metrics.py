@@ -11,6 +11,10 @@ Conventions (shapes and quadrature):
   ``L = seconds``.
 * Ball metrics interpolate ``|x(t)|`` linearly between grid points, so crossing times are not
   quantised to the grid.
+* A log that covers no time (one sample: the plant failed on its first step) has no integrals:
+  :func:`integrated_cost`, :func:`iae` and :func:`ise` are ``nan`` for it (a 0 would read as a
+  perfect run), and :func:`summarize` also gives ``nan`` for an empty log's state metrics; its
+  ``failed`` key records the failure either way.
 """
 
 from __future__ import annotations
@@ -61,14 +65,28 @@ _TRAPEZOID = getattr(np, "trapezoid", None) or np.trapz  # numpy >= 2 renamed tr
 
 
 def _trapz(y: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Trapezoid integral along axis 0; ``nan`` (of shape ``y.shape[1:]``) with < 2 samples."""
     if len(t) < 2:
-        return np.zeros(y.shape[1:])
+        return np.full(y.shape[1:], np.nan)
     return _TRAPEZOID(y, t, axis=0)
 
 
+def _inputs(u: Any, n: int, nu: int) -> np.ndarray:
+    """Held inputs as ``(n, nu)``: a 2-D array as given, else reshaped (``nu`` from ``R``)."""
+    u = np.asarray(u, dtype=float)
+    if u.ndim == 2:
+        if u.shape[0] != n:
+            raise ValueError(f"u has {u.shape[0]} rows for {n} steps (t has {n + 1} samples)")
+        return u
+    return u.reshape(n, nu)
+
+
 def final_state_error(x: Any, target: Any = None) -> float:
-    """``|x[-1] - target|``; ``x`` ``(N+1, nx)``, target ``(nx,)`` (default the origin)."""
+    """``|x[-1] - target|``; ``x`` ``(N+1, nx)``, target ``(nx,)`` (default the origin);
+    ``nan`` for an empty ``x``."""
     x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return float("nan")
     last = x[-1] if x.ndim == 2 else x
     ref = np.zeros_like(last) if target is None else np.asarray(target, dtype=float)
     return float(np.linalg.norm(last - ref))
@@ -80,10 +98,13 @@ def integrated_cost(t: Any, x: Any, u: Any, Q: Any, R: Any) -> float:
     Args:
         t: ``(N+1,)`` s. x: ``(N+1, nx)``. u: ``(N, nu)`` held on each step.
         Q: ``(nx, nx)``. R: ``(nu, nu)``.
+
+    Returns:
+        The cost; ``nan`` when ``t`` has a single sample (no time elapsed).
     """
     t, x = _grid(t, x)
-    u = np.asarray(u, dtype=float).reshape(len(t) - 1, -1)
     Q, R = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
+    u = _inputs(u, len(t) - 1, R.shape[0] if R.ndim == 2 else 0)
     if Q.shape != (x.shape[1],) * 2 or R.shape != (u.shape[1],) * 2:
         raise ValueError(
             f"Q {Q.shape} / R {R.shape} do not match nx = {x.shape[1]}, nu = {u.shape[1]}"
@@ -94,13 +115,15 @@ def integrated_cost(t: Any, x: Any, u: Any, Q: Any, R: Any) -> float:
 
 
 def iae(t: Any, x: Any) -> np.ndarray:
-    """Integral of absolute error per state, ``int |x_i| dt`` ``(nx,)`` (trapezoid)."""
+    """Integral of absolute error per state, ``int |x_i| dt`` ``(nx,)`` (trapezoid; ``nan``
+    for a single sample)."""
     t, x = _grid(t, x)
     return _trapz(np.abs(x), t)
 
 
 def ise(t: Any, x: Any) -> np.ndarray:
-    """Integral of squared error per state, ``int x_i^2 dt`` ``(nx,)`` (trapezoid)."""
+    """Integral of squared error per state, ``int x_i^2 dt`` ``(nx,)`` (trapezoid; ``nan``
+    for a single sample)."""
     t, x = _grid(t, x)
     return _trapz(x**2, t)
 
@@ -263,26 +286,13 @@ def summarize(
     wall s).
     """
     tail = {"seconds": tail_seconds} if tail_seconds is not None else {"fraction": tail_fraction}
-    t, x, u = log.t, log.x, log.u
-    out: dict[str, float] = {"final_state_error": final_state_error(x)}
     if (Q is None) != (R is None):
         raise ValueError("summarize needs both Q and R for the integrated cost, or neither")
-    if Q is not None:
-        out["integrated_cost"] = integrated_cost(t, x, u, Q, R)
-    iae_v, ise_v = iae(t, x), ise(t, x)
-    out["iae_total"] = float(np.sum(iae_v))
-    out["ise_total"] = float(np.sum(ise_v))
-    peak_v, rms_v = peak_abs(t, x, **tail), rms(t, x, **tail)
-    for i, name in enumerate(log.state_names):
-        out[f"iae_{name}"] = float(iae_v[i])
-        out[f"ise_{name}"] = float(ise_v[i])
-        out[f"peak_{name}"] = float(peak_v[i])
-        out[f"rms_{name}"] = float(rms_v[i])
-    out["peak_norm_tail"] = float(np.max(_norms(x[last_part(t, **tail)])))
-    if r is not None:
-        out["ball_radius"] = float(r)
-        out["time_to_ball"] = time_to_enter_ball(t, x, r)
-        out["fraction_in_ball"] = fraction_inside_ball(t, x, r)
+    t, x, u = log.t, log.x, log.u
+    if np.asarray(t).size == 0:
+        out = _empty_trajectory_metrics(log.state_names, Q is not None, r)
+    else:
+        out = _trajectory_metrics(t, x, u, Q, R, log.state_names, tail, r)
     for key, value in solve_time_stats(log.solve_time).items():
         out[f"solve_time_{key}"] = value
     out["deadline_misses"] = float(deadline_misses(log.deadline_missed))
@@ -299,13 +309,58 @@ def summarize(
         finite = finite[np.isfinite(finite)]
         out[f"{name}_mean"] = float(np.mean(finite)) if len(finite) else float("nan")
         out[f"{name}_max"] = float(np.max(finite)) if len(finite) else float("nan")
-    out["t_end"] = float(t[-1])
+    out["t_end"] = float(t[-1]) if np.asarray(t).size else float("nan")
     out["failed"] = float(log.failure is not None)
     out["wall_time"] = float(log.wall_time)
     wall = float(log.wall_time)
-    out["real_time_factor"] = (
-        float((t[-1] - t[0]) / wall) if math.isfinite(wall) and wall > 0 else float("nan")
-    )
+    span = float(t[-1] - t[0]) if np.asarray(t).size else float("nan")
+    out["real_time_factor"] = span / wall if math.isfinite(wall) and wall > 0 else float("nan")
+    return out
+
+
+def _trajectory_metrics(
+    t: Any,
+    x: Any,
+    u: Any,
+    Q: Any,
+    R: Any,
+    state_names: tuple[str, ...],
+    tail: Mapping[str, float | None],
+    r: float | None,
+) -> dict[str, float]:
+    """The state and input metrics of :func:`summarize` for a log with samples."""
+    out: dict[str, float] = {"final_state_error": final_state_error(x)}
+    if Q is not None:
+        out["integrated_cost"] = integrated_cost(t, x, u, Q, R)
+    iae_v, ise_v = iae(t, x), ise(t, x)
+    out["iae_total"] = float(np.sum(iae_v))
+    out["ise_total"] = float(np.sum(ise_v))
+    peak_v, rms_v = peak_abs(t, x, **tail), rms(t, x, **tail)
+    for i, name in enumerate(state_names):
+        out[f"iae_{name}"] = float(iae_v[i])
+        out[f"ise_{name}"] = float(ise_v[i])
+        out[f"peak_{name}"] = float(peak_v[i])
+        out[f"rms_{name}"] = float(rms_v[i])
+    out["peak_norm_tail"] = float(np.max(_norms(np.asarray(x)[last_part(t, **tail)])))
+    if r is not None:
+        out["ball_radius"] = float(r)
+        out["time_to_ball"] = time_to_enter_ball(t, x, r)
+        out["fraction_in_ball"] = fraction_inside_ball(t, x, r)
+    return out
+
+
+def _empty_trajectory_metrics(
+    state_names: tuple[str, ...], with_cost: bool, r: float | None
+) -> dict[str, float]:
+    """The keys of :func:`_trajectory_metrics`, all ``nan``, for a log without samples."""
+    keys = ["final_state_error"] + (["integrated_cost"] if with_cost else [])
+    keys += ["iae_total", "ise_total"]
+    for name in state_names:
+        keys += [f"iae_{name}", f"ise_{name}", f"peak_{name}", f"rms_{name}"]
+    keys.append("peak_norm_tail")
+    out = dict.fromkeys(keys, float("nan"))
+    if r is not None:
+        out.update(ball_radius=float(r), time_to_ball=float("nan"), fraction_in_ball=float("nan"))
     return out
 
 
@@ -377,10 +432,13 @@ def window_amplitudes(t: Any, x: Any, window: float) -> tuple[np.ndarray, np.nda
 
 def window_costs(t: Any, x: Any, u: Any, Q: Any, R: Any, window: float) -> np.ndarray:
     """``int (x'Qx + u'Ru) dt`` over each window of :func:`window_edges` ``(n,)``; the windows
-    split the grid at the nearest sample, so the entries add up to :func:`integrated_cost`."""
+    split the grid at the nearest sample, so the entries add up to :func:`integrated_cost`
+    (``nan`` in the one window of a single-sample log)."""
     t, x = _grid(t, x)
-    u = np.asarray(u, dtype=float).reshape(len(t) - 1, -1)
+    u = _inputs(u, len(t) - 1, np.asarray(R).shape[0] if np.ndim(R) == 2 else 0)
     edges = window_edges(t, window)
+    if len(t) < 2:  # no time elapsed: one window without a cost
+        return np.full(len(edges) - 1, np.nan)
     idx = np.unique(np.clip(np.searchsorted(t, edges - 1e-9), 0, len(t) - 1))
     idx[-1] = len(t) - 1
     return np.array(

@@ -17,6 +17,11 @@ Robustness: a controller that raises, a plant that raises or a plant that report
 :class:`~harness.plants.base.PlantFailure` ends the run; the log so far is returned with
 ``RunLog.failure`` set. Nothing is raised through except ``KeyboardInterrupt`` (and other
 non-``Exception`` signals).
+
+Failure policy (:class:`FailurePolicy`, ``docs/architecture.md``): a controller that never
+succeeds also fails the run, with a cause starting ``"controller failed: "``: when the
+fallback plan runs out (no fresh plan for the plan horizon ``T``; the run stops there), or when
+more than :data:`MAX_STALE_SHARE` of the periods applied no fresh plan.
 """
 
 from __future__ import annotations
@@ -32,11 +37,36 @@ from typing import Any
 import numpy as np
 
 from harness.plants.base import Plant, PlantFailure, PlantSegment
-from rhc.controller import Controller
+from rhc.controller import Controller, applies_no_fresh_plan
 
-__all__ = ["RunLog", "StepTable", "check_timing", "logs_equal", "run_closed_loop"]
+__all__ = [
+    "MAX_STALE_SHARE",
+    "FailurePolicy",
+    "RunLog",
+    "StepTable",
+    "check_timing",
+    "logs_equal",
+    "whole_multiple",
+    "run_closed_loop",
+]
+
+MAX_STALE_SHARE = 0.5
+"""Default largest share of a run's periods that may apply no fresh plan (a failed solve or a
+missed deadline) before the run counts as failed."""
 
 _REL_TOL = 1e-9  # relative slack for "whole multiple" checks on float times
+
+
+def whole_multiple(span: float, step: float) -> int | None:
+    """``n`` when ``span = n step`` for a whole ``n >= 1`` (relative slack 1e-9), else None.
+
+    The one check of the timing contract's "whole multiple" rules (``h = n dt``, a scenario's
+    ``duration = m h``); both arguments in s, positive and finite.
+    """
+    n = round(span / step)
+    if n < 1 or abs(n * step - span) > _REL_TOL * span:
+        return None
+    return int(n)
 
 
 def check_timing(period: float, dt: float) -> int:
@@ -49,23 +79,23 @@ def check_timing(period: float, dt: float) -> int:
         raise ValueError(f"plant step dt must be a positive number of seconds, got {dt}")
     if not (math.isfinite(period) and period > 0):
         raise ValueError(f"control period h must be a positive number of seconds, got {period}")
-    n = round(period / dt)
-    if n < 1 or abs(n * dt - period) > _REL_TOL * period:
+    n = whole_multiple(period, dt)
+    if n is None:
         raise ValueError(
             f"h = {period:g} s is not a whole multiple of the plant step dt = {dt:g} s"
         )
-    return int(n)
+    return n
 
 
 def _steps_in(duration: float, dt: float) -> int:
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be a positive number of seconds, got {duration}")
-    n = round(duration / dt)
-    if n < 1 or abs(n * dt - duration) > _REL_TOL * duration:
+    n = whole_multiple(duration, dt)
+    if n is None:
         raise ValueError(
             f"duration = {duration:g} s is not a whole multiple of the plant step dt = {dt:g} s"
         )
-    return int(n)
+    return n
 
 
 def _ro(a: Any, dtype: Any = None) -> np.ndarray:
@@ -378,6 +408,76 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+@dataclass(frozen=True)
+class FailurePolicy:
+    """When the controller, not the plant, has failed a run.
+
+    A period is *stale* when its decision applies no fresh plan
+    (:func:`rhc.controller.applies_no_fresh_plan`: a failed solve or a missed deadline).
+
+    Attributes:
+        max_stale_share: The run fails at its end when more than this share of its periods
+            (dimensionless, in ``[0, 1]``) were stale.
+        plan_horizon: The plans' horizon ``T`` in s. The run fails, and stops before the plant
+            advances, at the first stale period that starts ``T`` or more after the last period
+            with a fresh plan (or after the start): the fallback plan has run out. None: not
+            checked.
+    """
+
+    max_stale_share: float = MAX_STALE_SHARE
+    plan_horizon: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.max_stale_share, int | float) and 0 <= self.max_stale_share <= 1):
+            raise ValueError(
+                f"FailurePolicy.max_stale_share must be in [0, 1], got {self.max_stale_share!r}"
+            )
+        horizon = self.plan_horizon
+        if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
+            raise ValueError(f"FailurePolicy.plan_horizon must be > 0 s or None, got {horizon!r}")
+
+
+class _StaleWatch:
+    """Applies a :class:`FailurePolicy` period by period."""
+
+    def __init__(self, policy: FailurePolicy, t0: float) -> None:
+        self.policy = policy
+        self.fresh_since = t0
+        self.stale = 0
+        self.periods = 0
+        self.last_reason = ""
+
+    def period(self, t_k: float, fallback: str | None) -> PlantFailure | None:
+        """Count one decided period; the failure when the fallback plan has run out."""
+        self.periods += 1
+        if not applies_no_fresh_plan(fallback):
+            self.fresh_since = t_k
+            return None
+        self.stale += 1
+        self.last_reason = str(fallback)
+        horizon = self.policy.plan_horizon
+        without = t_k - self.fresh_since
+        if horizon is not None and without >= horizon * (1.0 - _REL_TOL):
+            return PlantFailure(
+                t_k,
+                f"controller failed: no fresh plan for {without:.6g} s, the plan horizon "
+                f"T = {horizon:.6g} s, so the fallback plan ran out; last: {self.last_reason}",
+            )
+        return None
+
+    def at_end(self, t_end: float) -> PlantFailure | None:
+        """The failure when too large a share of the periods was stale."""
+        share = self.stale / self.periods if self.periods else 0.0
+        if share <= self.policy.max_stale_share:
+            return None
+        return PlantFailure(
+            t_end,
+            f"controller failed: {self.stale} of {self.periods} periods ({share:.0%}) applied "
+            f"no fresh plan, more than {self.policy.max_stale_share:.0%}; "
+            f"last: {self.last_reason}",
+        )
+
+
 def run_closed_loop(
     plant: Plant,
     controller: Controller,
@@ -388,6 +488,7 @@ def run_closed_loop(
     *,
     state_names: Sequence[str] | None = None,
     input_names: Sequence[str] | None = None,
+    failure_policy: FailurePolicy | None = None,
 ) -> RunLog:
     """Run ``controller`` on ``plant`` from ``x0`` for ``duration`` s.
 
@@ -400,9 +501,12 @@ def run_closed_loop(
         progress: Called as ``progress(t, duration)`` after every period.
         state_names, input_names: Column names; default the plant's ``state_names`` /
             ``input_names`` attributes, else ``x1..``, ``u1..``.
+        failure_policy: When the controller has failed the run (default
+            ``FailurePolicy()``: the stale share only, no plan horizon).
 
     Returns:
-        The :class:`RunLog`; ``failure`` is set when the controller or the plant stopped the run.
+        The :class:`RunLog`; ``failure`` is set when the controller or the plant stopped the
+        run, or the failure policy failed it.
 
     Raises:
         ValueError: Bad timing (see the module docstring) or ``x0`` of the wrong shape, before
@@ -425,6 +529,7 @@ def run_closed_loop(
     plant.reset(x0, rng)
     controller.reset()
     rec = _Recorder(plant.nx, plant.nu, plant.measure(), float(plant.time))
+    watch = _StaleWatch(failure_policy or FailurePolicy(), float(plant.time))
     failure: PlantFailure | None = None
     done = 0
     k = 0
@@ -437,6 +542,9 @@ def run_closed_loop(
             rec.record_decision(decision)
         except Exception as exc:  # a broken controller ends the run; the data is kept
             failure = PlantFailure(t_k, f"controller raised {_describe(exc)}")
+            break
+        failure = watch.period(t_k, decision.fallback)
+        if failure is not None:
             break
         n = min(n_per, n_total - done)
         try:
@@ -452,6 +560,8 @@ def run_closed_loop(
         k += 1
         if progress is not None:
             progress(float(plant.time), float(duration))
+    if failure is None:
+        failure = watch.at_end(float(plant.time))
     return rec.build(
         mode=str(getattr(controller, "mode", "unknown")),
         period=period,

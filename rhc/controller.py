@@ -434,6 +434,16 @@ def _failure_reason(plan: Plan) -> str:
     return f"solve failed: {plan.status.value}: {plan.message}"
 
 
+def applies_no_fresh_plan(fallback: str | None) -> bool:
+    """Whether a decision with this ``fallback`` reason applies no fresh plan's input: a failed
+    solve or a missed deadline (the previous plan's tail, or ``u = 0`` without one). The
+    deferred modes' designed first period and a failed correction sweep (the fresh nominal
+    plan is applied) are not such periods."""
+    return bool(fallback) and (
+        str(fallback).startswith("solve failed") or fallback == "deadline missed"
+    )
+
+
 class IdealController(_BaseController):
     """``ideal``: solve from ``x_k`` at ``t_k`` and apply at once (zero computation time)."""
 

@@ -11,7 +11,16 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from harness.artifacts import FORMAT, load_run_folder, write_run_folder
+from harness.artifacts import (
+    FORMAT,
+    OutputError,
+    OutputRefused,
+    check_output_folder,
+    load_run_folder,
+    pid_alive,
+    tool_folder_kind,
+    write_run_folder,
+)
 from harness.metrics import summarize
 from harness.plants.disturbances import make_disturbance
 from harness.plants.ode import Params, build
@@ -110,10 +119,15 @@ def test_folder_contents_round_trip(tmp_path, logs) -> None:
     assert _siblings(out) == []  # no temporary folders left behind
 
 
+def _previous_run(out, logs):
+    """A run folder of this tool at ``out`` with a marker file added to it."""
+    write_run_folder(out, SCENARIO, {"a": logs["a"]}, {}, {})
+    (out / "keep.txt").write_text("previous")
+
+
 def test_existing_folder_is_refused_without_force(tmp_path, logs) -> None:
     out = tmp_path / "r"
-    out.mkdir()
-    (out / "keep.txt").write_text("previous")
+    _previous_run(out, logs)
     with pytest.raises(FileExistsError, match="exists; pass force=True"):
         write_run_folder(out, SCENARIO, logs, {}, {})
     assert (out / "keep.txt").read_text() == "previous"
@@ -121,11 +135,88 @@ def test_existing_folder_is_refused_without_force(tmp_path, logs) -> None:
 
 def test_force_replaces_only_after_completion(tmp_path, logs) -> None:
     out = tmp_path / "r"
-    out.mkdir()
-    (out / "keep.txt").write_text("previous")
+    _previous_run(out, logs)
     write_run_folder(out, SCENARIO, logs, _metrics(logs), {}, force=True)
-    assert not (out / "keep.txt").exists() and (out / "trajectories_a.npz").exists()
+    assert not (out / "keep.txt").exists() and (out / "trajectories_b.npz").exists()
     assert _siblings(out) == []
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_a_folder_this_tool_did_not_make_is_never_replaced(tmp_path, logs, force) -> None:
+    out = tmp_path / "precious"
+    out.mkdir()
+    (out / "thesis.tex").write_text("\\documentclass{book}")
+    with pytest.raises(OutputRefused, match=r"refusing to replace .*precious: it holds no "):
+        write_run_folder(out, SCENARIO, logs, {}, {}, force=force)
+    assert (out / "thesis.tex").read_text() == "\\documentclass{book}"
+    assert _siblings(out) == []
+    # a manifest.json that is not this tool's does not make the folder replaceable either
+    (out / "manifest.json").write_text('{"format": "someone-else/1"}')
+    with pytest.raises(OutputRefused):
+        write_run_folder(out, SCENARIO, logs, {}, {}, force=True)
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "thesis.tex"]
+
+
+def test_an_empty_folder_and_a_sweep_folder_are_replaceable(tmp_path, logs) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    write_run_folder(empty, SCENARIO, logs, {}, {}, force=True)
+    assert tool_folder_kind(empty) == "run"
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    manifest = {"format": 1, "fingerprint": "ab", "points": [{}], "seeds": [0]}
+    (sweep / "manifest.json").write_text(json.dumps(manifest))
+    assert tool_folder_kind(sweep) == "sweep"
+    write_run_folder(sweep, SCENARIO, logs, {}, {}, force=True)
+    assert tool_folder_kind(sweep) == "run"
+
+
+def test_stale_leftovers_of_a_killed_writer_are_cleaned(tmp_path, logs) -> None:
+    dead = _dead_pid()
+    out = tmp_path / "r1"
+    tmp = tmp_path / f"r1.tmp-{dead}"
+    tmp.mkdir()
+    (tmp / "scenario.toml").write_text("half")
+    old = tmp_path / f"r1.old-{dead}"  # the previous result, moved aside when the writer died
+    _previous_run(old, logs)
+    with pytest.raises(FileExistsError):  # cleans up first: the previous result is put back
+        check_output_folder(out, force=False)
+    assert not tmp.exists() and not old.exists()
+    assert (out / "keep.txt").read_text() == "previous"
+    other = tmp_path / f"r10.tmp-{dead}"  # another target's leftover is not touched
+    other.mkdir()
+    write_run_folder(out, SCENARIO, logs, {}, {}, force=True)
+    assert _siblings(out) == [other.name]
+
+
+def _dead_pid() -> int:
+    """The id of a process that has exited (and been reaped)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], check=True,
+                          capture_output=True, text=True)  # fmt: skip
+    pid = int(proc.stdout)
+    assert not pid_alive(pid)
+    return pid
+
+
+def test_disk_full_while_writing_is_one_output_error(tmp_path, logs, monkeypatch) -> None:
+    out = tmp_path / "r"
+    _previous_run(out, logs)
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez_compressed", full)  # zipfile's write inside RunLog.save_npz
+    with pytest.raises(OutputError) as err:
+        write_run_folder(out, SCENARIO, logs, {}, {}, force=True)
+    message = str(err.value)
+    assert message == (
+        f"cannot write run folder {out} (trajectories_a.npz): [Errno 28] No space left on "
+        "device; the previous folder is kept"
+    )
+    assert (out / "keep.txt").read_text() == "previous" and _siblings(out) == []
 
 
 @pytest.mark.parametrize("exc", [RuntimeError("render failed"), KeyboardInterrupt()])
@@ -140,8 +231,7 @@ def test_failure_midway_leaves_no_partial_folder(tmp_path, logs, exc) -> None:
 
 def test_failure_midway_with_force_keeps_the_old_folder(tmp_path, logs) -> None:
     out = tmp_path / "r"
-    out.mkdir()
-    (out / "keep.txt").write_text("previous")
+    _previous_run(out, logs)
     with pytest.raises(RuntimeError, match="render failed"):
         write_run_folder(
             out, SCENARIO, logs, {}, {"bad": _ExplodingFigure(RuntimeError("render failed"))},

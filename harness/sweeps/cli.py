@@ -4,13 +4,39 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from harness.artifacts import OutputError, error_cause
 from harness.sweeps.run import run_sweep
 from harness.sweeps.spec import SweepError, load_sweep
+
+_PROG = "rhc-harness sweep"
+_HOST_PORT = re.compile(r"(?:\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):(\d{1,5})")
+_PORTED_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
+
+
+def check_scheduler(address: str) -> str:
+    """A dask scheduler address as ``[tcp|tls|ws|wss|ucx://]HOST:PORT`` or ``inproc://...``.
+
+    Raises:
+        SweepError: Anything else, with what was expected.
+    """
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    if scheme == "inproc" and rest:
+        return address
+    m = _HOST_PORT.fullmatch(rest) if scheme in _PORTED_SCHEMES else None
+    if m is None or not 1 <= int(m.group(1)) <= 65535:
+        raise SweepError(
+            f"--scheduler {address!r} is not a dask scheduler address; expected "
+            "[tcp://]HOST:PORT with a port in 1..65535, e.g. tcp://10.0.0.5:8786"
+        )
+    return address
 
 
 def add_command(subparsers: Any) -> argparse.ArgumentParser:
@@ -36,19 +62,35 @@ def add_command(subparsers: Any) -> argparse.ArgumentParser:
     return parser
 
 
+def _error(message: str) -> None:
+    print(f"{_PROG}: error: {message}", file=sys.stderr)
+
+
 def sweep_main(args: argparse.Namespace) -> int:
     """Entry point of ``rhc-harness sweep``; returns the process exit code."""
     from tqdm import tqdm
 
+    if args.workers < 0:
+        _error(f"--workers must be 0 (in this process) or more, got {args.workers}")
+        return 2
     try:
+        if args.scheduler is not None:
+            check_scheduler(args.scheduler)
         spec = load_sweep(args.spec)
     except SweepError as err:
-        print(f"rhc-harness sweep: error: {err}", file=sys.stderr)
+        _error(str(err))
         return 2
     out = Path(args.out) if args.out else Path("runs") / "sweeps" / spec.name
-    bar = tqdm(total=len(spec.points) * len(spec.seeds) * len(spec.modes), unit="run")
+    bars: list[Any] = []  # drawn from the first finished run (after the folder checks)
+
+    def close_bar() -> None:
+        for bar in bars:
+            bar.close()
 
     def progress(record: Mapping[str, Any], finished: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, unit="run"))
+        bar = bars[0]
         bar.n = finished
         bar.set_postfix_str(f"{record['mode']} seed {record['seed']}: {record['status']}")
         bar.refresh()
@@ -63,22 +105,31 @@ def sweep_main(args: argparse.Namespace) -> int:
             progress=progress,
         )
     except SweepError as err:
-        bar.close()
-        print(f"rhc-harness sweep: error: {err}", file=sys.stderr)
+        close_bar()
+        _error(str(err))
         return 2
+    except OutputError as err:
+        close_bar()
+        _error(str(err))
+        return err.exit_code
     except KeyboardInterrupt:
-        bar.close()
+        close_bar()
         print(f"interrupted; finished runs are kept in {out}; continue with --resume")
         return 130
-    bar.close()
+    close_bar()
     if not args.no_plots:
         from harness.sweeps.plots import write_sweep_plots
 
-        write_sweep_plots(out)
+        try:
+            write_sweep_plots(out)
+        except OSError as err:
+            _error(f"cannot write the sweep plots in {out}: {error_cause(err)}; records kept")
+            return 1
     print(
         f"{result.finished} runs done, {result.skipped} already there, {result.failed} not ok, "
         f"{result.pending} pending; {result.throughput:.3g} runs/s; summary {result.summary}"
     )
+
     if result.pending:
         print(f"sweep incomplete ({result.interruption}); continue with --resume")
         return 1

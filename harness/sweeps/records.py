@@ -4,6 +4,11 @@ Layout: ``<out>/manifest.json`` (what the sweep is), ``<out>/runs/<run id>.json`
 per finished run, written atomically), ``<out>/summary.csv`` (one row per run). Readers
 (:mod:`harness.sweeps.plots`, :mod:`harness.sweeps.campaign`) and the executor
 (:mod:`harness.sweeps.run`) share this module, so neither imports the other.
+
+Every file is written to a temporary ``.<name>.<pid>.tmp`` (``logs/.<id>.<pid>.npz`` for a
+saved log) and renamed into place. An error while writing (disk full, permission) removes the
+temporary file and raises one :class:`~harness.artifacts.OutputError` naming the file and the
+cause; temporaries a killed process left behind are removed by :func:`clean_stale_temps`.
 """
 
 from __future__ import annotations
@@ -13,27 +18,76 @@ import io
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
+from harness.artifacts import OutputError, error_cause, pid_alive
 from harness.sweeps.spec import SweepSpec
 
 STATUSES = ("ok", "failed", "error")
-"""``ok``: ran to the end; ``failed``: the plant failed (diverged, flipped, spun);
-``error``: the run raised (bad parameters, a solver or controller exception)."""
+"""``ok``: ran to the end; ``failed``: the plant failed (diverged, flipped, spun) or the
+controller did (the failure policy of ``docs/architecture.md``: no fresh plan for a horizon,
+or too many periods without one); ``error``: the run raised (bad parameters, a solver or
+controller exception)."""
 
 RECORD_FORMAT = 1
 """Version of the on-disk record layout (``manifest.json`` and ``runs/*.json``)."""
 
 
+def _temp_for(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temp file, fsync and rename (never torn).
+
+    Raises:
+        OutputError: The write failed (the temp file is removed; ``path`` is unchanged).
+    """
+    tmp = _temp_for(path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"cannot write {path}: {error_cause(err)}") from None
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temp file, fsync and rename (never torn)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True, allow_nan=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """Write ``obj`` as JSON to ``path`` atomically (:func:`write_text_atomic`)."""
+    write_text_atomic(path, json.dumps(obj, indent=1, sort_keys=True, allow_nan=False))
+
+
+_TEMP = re.compile(r"\..+\.(\d+)\.(tmp|npz)")
+
+
+def clean_stale_temps(out_dir: str | Path) -> list[Path]:
+    """Remove the temporary files a killed process left in a sweep folder.
+
+    Those are ``.<name>.<pid>.tmp`` in the folder and in ``runs/``, ``logs/.<id>.<pid>.npz``
+    and the older ``.summary.csv.tmp``, whose process no longer runs on this machine.
+
+    Returns:
+        The files removed.
+    """
+    out_dir = Path(out_dir)
+    removed = []
+    for folder in (out_dir, out_dir / "runs", out_dir / "logs"):
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            m = _TEMP.fullmatch(path.name)
+            stale = path.name == ".summary.csv.tmp" or (
+                m is not None and not pid_alive(int(m.group(1)))
+            )
+            if stale and path.is_file():
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
 
 
 def load_records(out_dir: str | Path) -> dict[str, dict[str, Any]]:
@@ -56,6 +110,9 @@ def write_summary(out_dir: str | Path, spec: SweepSpec | None = None) -> Path:
     """Write ``summary.csv``: one row per finished run (parameters, seed, mode, status, metrics).
 
     Rows follow the sweep's task order when ``spec`` is given, else the run-id order.
+
+    Raises:
+        OutputError: The file cannot be written (its temp file is removed).
     """
     out_dir = Path(out_dir)
     records = load_records(out_dir)
@@ -85,7 +142,5 @@ def write_summary(out_dir: str | Path, spec: SweepSpec | None = None) -> Path:
             ]
         )
     path = out_dir / "summary.csv"
-    tmp = out_dir / ".summary.csv.tmp"
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)
+    write_text_atomic(path, buf.getvalue())
     return path

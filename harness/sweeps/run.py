@@ -8,9 +8,15 @@ and resumes an interrupted sweep.
 Every run (one parameter point, one seed, one mode) has a stable id derived from those three.
 Its result is written atomically to ``<out>/runs/<id>.json`` the moment it arrives, so an
 interrupted sweep (Ctrl-C, a killed worker, a lost cluster) keeps everything finished and
-``resume=True`` runs only what is missing. A run that raises, or whose plant fails, is recorded
-with ``status`` ``"error"`` / ``"failed"`` and its cause; the sweep goes on. At the end
-``<out>/summary.csv`` has one row per run.
+``resume=True`` runs only what is missing. A run that raises, or whose plant or controller
+fails, is recorded with ``status`` ``"error"`` / ``"failed"`` and its cause; the sweep goes on.
+At the end ``<out>/summary.csv`` has one row per run.
+
+Output safety: the folder is checked before any run starts (not a file, not under a file, not
+a non-empty folder of something else, writable); temporaries of a killed process are removed;
+an error while writing a record or the summary (disk full) stops the sweep with one
+:class:`~harness.artifacts.OutputError` naming the file, every record already on disk kept.
+Local workers exit by themselves when the parent process dies (:func:`_worker_init`).
 """
 
 from __future__ import annotations
@@ -33,11 +39,13 @@ from typing import Any
 
 import numpy as np
 
+from harness.artifacts import OutputError, OutputRefused, error_cause, tool_folder_kind
 from harness.experiment import build_setup, robustness_certificate, run_mode
 from harness.metrics import summarize
 from harness.scenario import parse_scenario
 from harness.sweeps.records import (
     RECORD_FORMAT,
+    clean_stale_temps,
     load_records,
     write_json_atomic,
     write_summary,
@@ -200,8 +208,11 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
             logs = Path(out_dir) / "logs"
             logs.mkdir(exist_ok=True)
             tmp = logs / f".{task.run_id}.{os.getpid()}.npz"
-            log.save_npz(tmp)
-            os.replace(tmp, logs / f"{task.run_id}.npz")
+            try:
+                log.save_npz(tmp)
+                os.replace(tmp, logs / f"{task.run_id}.npz")
+            finally:
+                tmp.unlink(missing_ok=True)
     except Exception as exc:
         record["status"] = "error"
         record["cause"] = f"{type(exc).__name__}: {exc}"
@@ -219,7 +230,30 @@ def _is_number(v: Any) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
+def _check_out(out_dir: Path) -> None:
+    """Refuse a sweep folder that is a file, lies under a file or holds something else, and
+    create it (OutputRefused / OutputError, before any run starts)."""
+    ancestor = out_dir
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if ancestor.exists() and not ancestor.is_dir():
+        what = "is an existing file" if ancestor == out_dir else f"lies under the file {ancestor}"
+        raise OutputRefused(f"sweep folder {out_dir} {what}, not a folder")
+    if out_dir.is_dir() and tool_folder_kind(out_dir) != "sweep" and any(out_dir.iterdir()):
+        kind = tool_folder_kind(out_dir)
+        held = "a run folder" if kind == "run" else "files that are not a sweep's"
+        raise OutputRefused(
+            f"sweep folder {out_dir} holds {held}; choose another --out (an empty or new folder)"
+        )
+    try:
+        (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"cannot write sweep folder {out_dir}: {error_cause(err)}") from None
+
+
 def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool) -> None:
+    _check_out(out_dir)
+    clean_stale_temps(out_dir)
     manifest = out_dir / "manifest.json"
     if manifest.exists():
         try:
@@ -236,7 +270,6 @@ def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool) -> None:
                 f"{out_dir} holds a sweep of another base scenario ({old.get('name')!r}); "
                 "refusing to mix results"
             )
-    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         manifest,
         {
@@ -295,9 +328,27 @@ class SweepResult:
         return self.finished / self.wall_time if self.wall_time > 0 else math.nan
 
 
-def _ignore_sigint() -> None:
-    """Pool worker initializer: Ctrl-C is the parent's to handle (it cancels and exits)."""
+PARENT_POLL_S = 0.5
+"""How often (s) a local worker checks that the process that started it is still alive."""
+
+
+def _worker_init(parent_pid: int) -> None:
+    """Pool worker initializer: Ctrl-C is the parent's to handle (it cancels and exits), and
+    the worker exits by itself once its parent is gone (killed with ``kill -9``, say), so no
+    worker outlives the sweep (the pool's queues then lose their last writer, and
+    multiprocessing's resource tracker exits too)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    watcher = threading.Thread(
+        target=_exit_when_orphaned, args=(parent_pid,), name="rhc-parent-watch", daemon=True
+    )
+    watcher.start()
+
+
+def _exit_when_orphaned(parent_pid: int) -> None:
+    """Poll ``os.getppid()``; a changed parent (the child was re-parented) ends the process."""
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(1)
 
 
 WORKER_THREAD_ENV = (
@@ -340,7 +391,9 @@ def _iter_local(tasks: Sequence[RunTask], workers: int, out_dir: str) -> Any:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+    pool = cf.ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+    )
     try:
         with single_threaded_children():  # spawn-context workers start during submit
             futures = {pool.submit(execute_run, task, out_dir): task for task in tasks}
@@ -394,6 +447,13 @@ def run_sweep(
         A SweepResult; ``pending > 0`` (with ``interruption``) if a worker died or the cluster
         went away: call again with ``resume=True``. ``KeyboardInterrupt`` propagates after the
         finished runs are on disk and the summary is written.
+
+    Raises:
+        OutputRefused: ``out_dir`` is a file, lies under one, or holds files of something
+            other than a sweep (before any run).
+        OutputError: ``out_dir`` cannot be created or written (before any run), or a record
+            or the summary could not be written (the sweep stops; the records on disk stay).
+        SweepError: The folder holds another sweep, or one without ``resume``.
     """
     if not isinstance(spec, SweepSpec):
         spec = load_sweep(spec)
@@ -401,7 +461,6 @@ def run_sweep(
         raise ValueError(f"workers must be an int >= 0, got {workers!r}")
     started = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     _prepare_folder(spec, out, resume)
     tasks = spec.tasks()
     ids = [t.run_id for t in tasks]
@@ -431,6 +490,14 @@ def run_sweep(
             stream.close()
         write_summary(out, spec)
         raise
+    except OutputError as err:  # a record could not be written: stop, keep what is on disk
+        if hasattr(stream, "close"):
+            stream.close()
+        kept = len(load_records(out))
+        raise OutputError(
+            f"{err}; the sweep stopped with {kept} finished runs kept in {out}; "
+            "free the space and continue with --resume"
+        ) from None
     except (cf.BrokenExecutor, OSError) as exc:
         interruption = f"{type(exc).__name__}: {exc}"
     except Exception as exc:
