@@ -83,7 +83,7 @@ def test_ideal_controller_through_the_gym_env_reproduces_run_mode_on_the_ode_pla
 
 
 def test_ideal_controller_through_the_gym_env_reproduces_run_mode_on_the_mujoco_rover() -> None:
-    _assert_same_as_run(_short(ROVER, 2.0), seed=0)
+    _assert_same_as_run(_short(ROVER, 5.0), seed=0)
 
 
 def test_dm_env_first_episode_is_the_run_of_its_seed() -> None:
