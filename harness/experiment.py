@@ -18,6 +18,7 @@ import numpy as np
 from harness.plants import build_plant
 from harness.plants.base import Disturbance, Plant
 from harness.scenario import Scenario, ScenarioError
+from rhc.controller import Controller
 from rhc.models import NominalModel, make_model
 from rhc.ocp import OCP
 from rhc.solvers.base import OCPSolver
@@ -134,11 +135,37 @@ def build_plant_for(scenario: Scenario, model: NominalModel) -> Plant:
     )
 
 
-def _check_mode(mode: str) -> None:
-    from rhc.controller import MODES
+def _check_mode(mode: str, scenario: Scenario | None = None) -> None:
+    """``mode`` is a thesis mode or a registered external one whose packages are installed.
 
-    if mode not in MODES:
-        raise ValueError(f"unknown controller mode {mode!r}; known modes: {', '.join(MODES)}")
+    Raises:
+        ValueError: unknown mode.
+        ScenarioError: an external mode's package is missing (named with the scenario file).
+    """
+    from harness.controllers import CONTROLLERS, known_modes
+
+    if mode not in known_modes():
+        raise ValueError(
+            f"unknown controller mode {mode!r}; known modes: {', '.join(known_modes())}"
+        )
+    entry = CONTROLLERS.get(mode)
+    reason = None if entry is None else entry.missing()
+    if reason is not None:
+        where = "<scenario>" if scenario is None else scenario.source
+        raise ScenarioError(f"{where}: controller.modes: mode {mode!r} {reason}")
+
+
+def build_controller(setup: Setup, mode: str) -> Controller:
+    """A fresh controller of ``mode`` for one run: a thesis mode around ``setup.solver``
+    (:func:`rhc.controller.make_controller`), or an external mode from the table of
+    :mod:`harness.controllers` with the scenario's ``[controller.<mode>]`` fields."""
+    from harness import controllers
+    from rhc.controller import make_controller
+
+    spec = setup.scenario.controller
+    if controllers.is_external(mode):
+        return controllers.make_external(mode, setup, spec.period, spec.params(mode))
+    return make_controller(spec.settings(mode), setup.solver)
 
 
 def run_mode(
@@ -156,14 +183,13 @@ def run_mode(
         ``harness.runner.RunLog``.
     """
     from harness.runner import FailurePolicy, run_closed_loop
-    from rhc.controller import make_controller
 
     scenario = setup.scenario
-    _check_mode(mode)
+    _check_mode(mode, scenario)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     plant = build_plant_for(scenario, setup.model)
-    controller = make_controller(scenario.controller.settings(mode), setup.solver)
+    controller = build_controller(setup, mode)
     rng = np.random.default_rng(int(seed))
     return run_closed_loop(
         plant,
@@ -217,7 +243,7 @@ def compare_scenario(
     if len(set(modes)) != len(modes):
         raise ValueError(f"modes must be distinct, got {list(modes)}")
     for mode in modes:
-        _check_mode(mode)
+        _check_mode(mode, scenario)
     seed = scenario.seed if seed is None else seed
     setup = build_setup(scenario)
     return {

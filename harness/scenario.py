@@ -193,21 +193,36 @@ class ControllerSpec:
     period: float
     options: Mapping[str, Any] = field(default_factory=dict)
     """Validated ``ControllerSettings`` fields other than ``mode`` and ``period``."""
+    external: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """External mode -> its validated ``[controller.<mode>]`` fields (``harness.controllers``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "options", types.MappingProxyType(dict(self.options)))
+        object.__setattr__(
+            self,
+            "external",
+            types.MappingProxyType(
+                {k: types.MappingProxyType(dict(v)) for k, v in self.external.items()}
+            ),
+        )
 
     def __hash__(self) -> int:
-        return hash((self.modes, self.period, json.dumps(plain(self.options), sort_keys=True)))
+        key = json.dumps(plain({"o": self.options, "e": self.external}), sort_keys=True)
+        return hash((self.modes, self.period, key))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ControllerSpec):
             return NotImplemented
-        return (self.modes, self.period, dict(self.options)) == (
-            other.modes,
-            other.period,
-            dict(other.options),
-        )
+
+        def parts(c: ControllerSpec) -> tuple[Any, ...]:
+            ext = {k: dict(v) for k, v in c.external.items()}
+            return (c.modes, c.period, dict(c.options), ext)
+
+        return parts(self) == parts(other)
+
+    def params(self, mode: str) -> dict[str, Any]:
+        """The ``[controller.<mode>]`` fields of an external mode (empty when not given)."""
+        return dict(self.external.get(mode, {}))
 
     def settings(self, mode: str) -> Any:
         """The ``rhc.controller.ControllerSettings`` for one mode."""
@@ -321,6 +336,7 @@ class Scenario:
                 "modes": list(self.controller.modes),
                 "period": self.controller.period,
                 **drop_none(plain(dict(self.controller.options))),
+                **plain(dict(self.controller.external)),
             },
             "disturbance": [
                 {"kind": d.kind, **drop_none(plain(d.params))} for d in self.disturbances
@@ -588,6 +604,7 @@ def _parse_solver(data: Mapping[str, Any]) -> SolverSpec:
 
 
 def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
+    from harness.controllers import CONTROLLERS, known_modes
     from rhc import controller as ctl
 
     table = _required_table(data, "controller")
@@ -602,7 +619,7 @@ def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
             f"found {describe(modes_raw)}; expected a non-empty array of mode names",
         )
     for i, mode in enumerate(modes_raw):
-        _choice(mode, f"controller.modes[{i}]", list(ctl.MODES), "controller mode")
+        _choice(mode, f"controller.modes[{i}]", list(known_modes()), "controller mode")
     if len(set(modes_raw)) != len(modes_raw):
         raise FieldError("controller.modes", f"found duplicates in {modes_raw}; expected each once")
     period = _number(
@@ -610,26 +627,50 @@ def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
         "controller.period",
         positive=True,
     )
-    rest = {k: v for k, v in table.items() if k not in ("modes", "period")}
+    external = _external_params(table)
+    rest = {k: v for k, v in table.items() if k not in ("modes", "period", *external)}
     hints = typing.get_type_hints(ctl.ControllerSettings)
     fields = {
         f.name: f
         for f in dataclasses.fields(ctl.ControllerSettings)
         if f.init and f.name not in ("mode", "period")
     }
-    check_keys(rest, "controller", ["modes", "period", *fields])
+    check_keys(rest, "controller", ["modes", "period", *fields, *CONTROLLERS])
     options = {
         k: coerce(v, hints.get(k, Any), join_path("controller", k), None) for k, v in rest.items()
     }
     built = None
-    for mode in modes_raw:
+    # external modes take no ControllerSettings; the options are checked with a thesis mode
+    for mode in [m for m in modes_raw if m in ctl.MODES] or [ctl.MODES[0]]:
         try:
             built = ctl.ControllerSettings(mode=mode, period=period, **options)
         except (ValueError, TypeError) as err:
             raise FieldError("controller", f"rejected for mode {mode!r}: {err}") from None
     # every ControllerSettings field, defaults filled in, so resolved() is complete
     options = {name: getattr(built, name) for name in fields}
-    return ControllerSpec(modes=tuple(modes_raw), period=period, options=options)
+    return ControllerSpec(modes=tuple(modes_raw), period=period, options=options, external=external)
+
+
+def _external_params(table: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """The ``[controller.<mode>]`` tables of external controller modes, validated against
+    their entries' settings dataclasses, every field filled in (plain values)."""
+    from harness.controllers import CONTROLLERS
+
+    out: dict[str, dict[str, Any]] = {}
+    for name, entry in CONTROLLERS.items():
+        if name not in table:
+            continue
+        path = join_path("controller", name)
+        raw = table[name]
+        if not isinstance(raw, dict):
+            raise FieldError(path, f"found {describe(raw)}; expected a table [{path}]")
+        if entry.settings is None:
+            if raw:
+                raise FieldError(path, f"found keys {sorted(raw)}; mode {name!r} takes none")
+            out[name] = {}
+            continue
+        out[name] = plain(build_dataclass(entry.settings, raw, path))
+    return out
 
 
 def _parse_disturbances(data: Mapping[str, Any], nx: int) -> tuple[DisturbanceSpec, ...]:
