@@ -145,8 +145,11 @@ def test_divergence_is_reported_with_time_and_data_kept() -> None:
     assert "state_limit 10" in seg.failure.cause
     assert len(seg.t) == 11 and seg.t[-1] == pytest.approx(0.1, abs=1e-15)
     assert np.all(np.abs(seg.x) <= 10.0)
-    with pytest.raises(RuntimeError, match="failed at t = 0.11 s"):
-        plant.advance(_held(np.zeros(2)), 1)
+    again = plant.advance(_held(np.zeros(2)), 5)  # a failed plant stays failed, steps nothing
+    assert again.failure == seg.failure and again.u.shape == (0, 2)
+    np.testing.assert_array_equal(again.t, seg.t[-1:])
+    np.testing.assert_array_equal(again.x, seg.x[-1:])
+    assert plant.time == seg.t[-1] and np.array_equal(plant.measure(), seg.x[-1])
 
 
 def test_non_finite_state_is_a_failure() -> None:

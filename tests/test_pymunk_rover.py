@@ -256,9 +256,13 @@ def test_non_finite_input_fails_and_keeps_data():
 
     seg = plant.advance(sched, 50)
     assert seg.failure is not None
-    assert "non-finite" in seg.failure.cause
+    assert seg.failure.cause == "input not finite at t = 0.02 s: u = [0.1, nan]"
     assert seg.failure.time == pytest.approx(10 * plant.dt)
     assert seg.x.shape == (11, 4) and seg.u.shape == (10, 2) and seg.extra["g"].shape == (10, 2)
+    again = plant.advance(sched, 50)  # a failed plant stays failed and steps nothing
+    assert again.failure == seg.failure and again.u.shape == (0, 2)
+    assert again.extra["pose"].shape == (1, 3) and again.extra["g"].shape == (0, 2)
+    np.testing.assert_array_equal(again.x, seg.x[-1:])
 
 
 def test_spin_in_place_is_a_failure():
@@ -269,6 +273,9 @@ def test_spin_in_place_is_a_failure():
     assert seg.failure is not None
     assert "spinning in place" in seg.failure.cause
     assert seg.t[-1] < plant.dt * 2000
+    # time and measure() stay at the last good state (the failing step is not kept)
+    assert plant.time == seg.t[-1] and np.array_equal(plant.measure(), seg.x[-1])
+    assert seg.failure.time == pytest.approx(seg.t[-1] + plant.dt)
 
 
 def test_validation_messages():

@@ -47,7 +47,7 @@ def _push(plant: MujocoRoverPlant, ctrl_right: float, ctrl_left: float, steps: i
     d.ctrl[m.actuator("rover/left_motor").id] = ctrl_left
     for _ in range(steps):
         mujoco.mj_step(m, d)
-    plant._fresh = False  # raw stepping bypassed the plant's step bookkeeping
+    plant.physics.fresh = False  # raw stepping bypassed the plant's step bookkeeping
 
 
 def test_plant_satisfies_the_protocol_and_places_x0_exactly() -> None:
@@ -189,7 +189,7 @@ def test_nan_state_is_a_failure_with_time_and_cause() -> None:
     plant.reset(X0, np.random.default_rng(0))
     plant.advance(lambda tau: np.zeros(2), 10)
     plant.data.qvel[2] = np.nan
-    plant._fresh = False  # let MuJoCo's own check see it: it resets and warns
+    plant.physics.fresh = False  # let MuJoCo's own check see it: it resets and warns
     seg = plant.advance(lambda tau: np.zeros(2), 10)
     assert seg.failure is not None
     assert seg.failure.time == pytest.approx(0.02)

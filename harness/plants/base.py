@@ -7,11 +7,32 @@ period with the input schedule the controller chose for that period.
 Coordinates: ``measure()`` returns the state in the *nominal model's*
 coordinates (for the rovers: the off-axis point's ``[p_x, v_x, p_y, v_y]``), so
 the controller never sees plant internals.
+
+The contract every plant keeps (checked for any plant by
+:func:`harness.plants.conformance.check_plant`, and by the test suite for every
+registered kind):
+
+* ``advance(schedule, n)`` takes an integer ``n >= 1`` (anything else: ``ValueError``) and
+  evaluates the schedule only at the step starts ``tau = i * dt``, ``i = 0..n-1``; the input
+  is held over each step and ``segment.u[i]`` is ``schedule(i * dt)``.
+* The segment's ``t`` is ``time`` before the call plus ``k * dt`` (``t[0]`` the old time,
+  float64), ``x`` is ``(m+1, nx)``, ``u`` is ``(m, nu)`` and every ``extra`` channel has
+  ``m`` or ``m+1`` rows, with ``m = n`` unless the plant failed. Afterwards ``time`` is
+  ``t[-1]`` and ``measure()`` is ``x[-1]``, exactly.
+* A failure (diverged, flipped, a non-finite input, ...) is never raised: the segment
+  carries a :class:`PlantFailure` whose time lies in ``[t[-1], t[0] + n dt]``, its arrays end
+  at the last good step. **A failure sticks:** every later ``advance`` steps nothing and
+  returns :func:`stopped_segment` (one node at the unchanged ``time`` and ``measure()``, no
+  steps) with the same failure, until ``reset``. A failure found during ``reset`` is
+  reported this way by the first ``advance``.
+* ``reset(x0, rng)`` restores everything: a reset plant and a freshly built one give
+  bit-identical segments for the same seed and inputs, and all randomness comes from ``rng``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -72,6 +93,46 @@ def sample_schedule(schedule: InputSchedule, n_steps: int, dt: float, nu: int) -
     return u
 
 
+def check_n_steps(n_steps: object) -> int:
+    """The step count of :meth:`Plant.advance` as an ``int``.
+
+    Raises:
+        ValueError: ``n_steps`` is not an integer >= 1 (bools are refused).
+    """
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
+        raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+    return int(n_steps)
+
+
+def input_at(schedule: InputSchedule, tau: float, nu: int) -> np.ndarray:
+    """``schedule(tau)`` as a float64 ``(nu,)`` array (the schedule's own array when it is
+    one already, else converted).
+
+    Args:
+        schedule: The period's input schedule.
+        tau: Time in s since the period's start.
+        nu: Input dimension.
+
+    Raises:
+        ValueError: The value does not have ``nu`` entries.
+    """
+    u = schedule(tau)
+    if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (nu,):
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape != (nu,):
+            raise ValueError(
+                f"input schedule returned shape {u.shape} at tau = {tau:.6g} s, expected ({nu},)"
+            )
+    return u
+
+
+def input_failure(t: float, u: tuple[float, ...] | np.ndarray) -> PlantFailure | None:
+    """The failure for an input with a non-finite entry at time ``t`` s, else None."""
+    if all(map(math.isfinite, u)):
+        return None
+    return PlantFailure(t, f"input not finite at t = {t:.6g} s: u = {list(map(float, u))}")
+
+
 @dataclass(frozen=True)
 class PlantFailure:
     """Why a plant stopped: simulated time in s and a cause a user can act on."""
@@ -101,6 +162,38 @@ class PlantSegment:
     failure: PlantFailure | None = None
 
 
+def stopped_segment(
+    time: float,
+    x: np.ndarray,
+    nu: int,
+    failure: PlantFailure | None,
+    node: Mapping[str, np.ndarray],
+    step_rows: Mapping[str, tuple[int, ...]],
+) -> PlantSegment:
+    """The segment of an :meth:`Plant.advance` that steps nothing (a failed plant).
+
+    Args:
+        time: The plant's (unchanged) time in s.
+        x: Its last good state ``(nx,)``.
+        nu: Input dimension.
+        failure: The failure that stopped it.
+        node: The ``(m+1)``-row channels' values at the last good state (one row each).
+        step_rows: The ``m``-row channels and the shape of one row (they get no row).
+
+    Returns:
+        ``t (1,)``, ``x (1, nx)``, ``u (0, nu)`` and the channels with 0 and 1 rows.
+    """
+    extra = {key: np.zeros((0, *shape)) for key, shape in step_rows.items()}
+    extra.update({key: np.array(value)[None, ...] for key, value in node.items()})
+    return PlantSegment(
+        t=np.array([float(time)]),
+        x=np.array(x, dtype=float).reshape(1, -1),
+        u=np.zeros((0, nu)),
+        extra=extra,
+        failure=failure,
+    )
+
+
 @runtime_checkable
 class Plant(Protocol):
     """A simulated real system driven by nominal-model inputs."""
@@ -126,7 +219,8 @@ class Plant(Protocol):
         ...
 
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
-        """Run ``n_steps`` physics steps applying ``schedule(tau)`` sampled at each step."""
+        """Run ``n_steps`` physics steps applying ``schedule(tau)`` sampled at each step
+        (see the contract in the module docstring)."""
         ...
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import acos, atan2, cos, isfinite, sin
 from typing import TYPE_CHECKING
 
 import mujoco
@@ -43,7 +44,10 @@ from harness.plants.base import (
     InputSchedule,
     PlantFailure,
     PlantSegment,
+    check_n_steps,
+    input_at,
     sample_schedule,
+    stopped_segment,
 )
 from harness.plants.rover_model import (
     ROVER_NQ,
@@ -174,26 +178,36 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-class MujocoRoverPlant:
-    """A MuJoCo diff-drive rover behind the :class:`~harness.plants.base.Plant` protocol.
+Reading = tuple[float, float, float, float, float, float, float, float, float, float, bool]
+"""One physics step's reading, :meth:`RoverPhysics.sense`: ``(p_x, v_x, p_y, v_y, th, v, w,
+c33, slip_r, slip_l, finite)`` -- the off-axis point (m, m/s), heading (rad), forward speed
+(m/s), world yaw rate (rad/s), the z component of the chassis z axis (cosine of the tilt),
+wheel slip (right, left; m/s) and whether the point and every ``qvel`` entry are finite."""
+
+_STEP_CHANNELS = {"accel": (2,), "g": (2,), "wheel_torque": (2,), "external_force": (2,)}
+"""The (n)-row channels of a segment and the shape of one row."""
+
+
+class RoverPhysics:
+    """The MuJoCo side of the rover plant: the compiled one-rover scene, its data, the sensor
+    addresses, and every read from and write to them in a physics step.
+
+    It knows nothing of the controller: the input map, the failure rules and the logging
+    belong to :class:`MujocoRoverPlant` (the split of dm_control's ``Physics`` and ``Task``).
+    Everything read per step comes from views bound once (``MjData`` never reallocates).
 
     Attributes:
-        dt: Physics step in s.
-        nx, nu: 4 and 2 (the double integrator's dimensions).
-        params: The parameters it was built with.
-        model, data: The raw MuJoCo model and data (scene with one rover named ``"rover"``).
+        model, data: The raw MuJoCo model and data (one rover named ``"rover"``).
+        index: :class:`~harness.plants.rover_model.RoverIndex` of the rover.
         constants: :class:`~harness.plants.rover_model.RoverConstants` of the compiled rover.
-        flat: The nominal flat-map parameters (``M``, ``J`` with the mismatch factors).
-        failure: The failure that ended the run, or None.
+        qpos_rover: View of the rover's 9 ``qpos`` entries (m, unit quaternion, rad).
+        fresh: True while ``data`` holds ``mj_step1`` of the current state, so that
+            :meth:`sense` reads belong to it; set by :meth:`step1` and :meth:`step`, cleared
+            by :meth:`settle`, :meth:`place` and :meth:`reset_data`
+            (whoever steps ``data`` directly must clear it).
     """
 
-    nx = 4
-    nu = 2
-
-    def __init__(self, params: Params, disturbance: Disturbance | None = None) -> None:
-        self.params = params
-        self.dt = float(params.dt)
-        self.disturbance = disturbance
+    def __init__(self, params: Params) -> None:
         scene = build_scene(
             [params.geometry()],
             names=[_NAME],
@@ -203,119 +217,266 @@ class MujocoRoverPlant:
         )
         _add_sensors(scene)
         self.model = compile_scene(scene)
-        self.data = mujoco.MjData(self.model)
-        self._warn_numbers = self.data.warning.number  # a live view of the counters
-        self.index = rover_index(self.model, _NAME)
+        self.data = d = mujoco.MjData(self.model)
+        self.index = idx = rover_index(self.model, _NAME)
         self.constants = rover_constants(self.model, _NAME)
+        self.fresh = False
+        adr = {name: int(self.model.sensor(_NAME + "_" + name).adr[0]) for name, *_ in _SENSORS}
+        self._a_pos, self._a_vel = adr["offaxis_pos"], adr["offaxis_linvel"]
+        self._a_ang, self._a_xax = adr["offaxis_angvel"], adr["chassis_xaxis"]
+        self._a_zax = adr["chassis_zaxis"]
+        w_r, w_l = adr["right_wheel_linvel"], adr["left_wheel_linvel"]
+        self._sensordata = d.sensordata
+        self._lin_r, self._lin_l = d.sensordata[w_r : w_r + 2], d.sensordata[w_l : w_l + 2]
+        self.qpos_rover = d.qpos[idx.qpos_adr : idx.qpos_adr + ROVER_NQ]  # (9,)
+        self._qvel, self._ctrl, self._qfrc = d.qvel, d.ctrl, d.qfrc_actuator
+        self._dof_r, self._dof_l = idx.wheel_dofs
+        self._act_r, self._act_l = idx.actuators
+        self._radius = self.constants.wheel_radius
+        self._ctrl_lim = params.torque_limit / params.gear  # actuator range (motor units)
+        self._heading_dir = np.zeros(2)  # [cos th, sin th] for the slip projection
+        self._warn_numbers = d.warning.number  # a live view of the counters
+        self._warn_baseline = 0
+        self._warn_ok = b""  # counter bytes known not to exceed the baseline: see warned
+
+    # -- stepping ---------------------------------------------------------------------
+
+    def reset_data(self) -> None:
+        """``mj_resetData``: the model's reference configuration, time 0, no warnings."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.fresh = False
+
+    def settle(self, n: int) -> None:
+        """``n`` whole ``mj_step`` calls with the present controls (no reads in between)."""
+        for _ in range(n):
+            mujoco.mj_step(self.model, self.data)
+        self.fresh = False
+
+    def step1(self) -> None:
+        """``mj_step1`` of the current state, unless already done (:attr:`fresh`)."""
+        if not self.fresh:
+            mujoco.mj_step1(self.model, self.data)
+            self.fresh = True
+
+    def step(self, cmd_r: float, cmd_l: float) -> tuple[float, float]:
+        """One physics step from a :meth:`step1` state with the motor commands (right,
+        left; N m at the motor) clipped to the actuator range (NaN passes: MuJoCo then
+        warns): ``mj_step2``, then ``mj_step1`` of the new state (its reading point).
+
+        Returns:
+            The joint torques (right, left) in N m the step applied.
+        """
+        lim, ctrl = self._ctrl_lim, self._ctrl
+        ctrl[self._act_r] = lim if cmd_r > lim else -lim if cmd_r < -lim else cmd_r
+        ctrl[self._act_l] = lim if cmd_l > lim else -lim if cmd_l < -lim else cmd_l
+        m, d = self.model, self.data
+        mujoco.mj_step2(m, d)
+        qf = self._qfrc.tolist()
+        mujoco.mj_step1(m, d)
+        self.fresh = True
+        return qf[self._dof_r], qf[self._dof_l]
+
+    # -- reading ----------------------------------------------------------------------
+
+    def sense(self) -> Reading:
+        """The :data:`Reading` of the current state from the step1-consistent data.
+
+        The slip projection stays a numpy dot (BLAS rounding), as in every slip value
+        ever logged; a finite sum has finite terms, so only a non-finite sum needs the
+        elementwise test.
+        """
+        sd = self._sensordata.tolist()
+        a_pos, a_vel, a_xax = self._a_pos, self._a_vel, self._a_xax
+        px, py, vx, vy = sd[a_pos], sd[a_pos + 1], sd[a_vel], sd[a_vel + 1]
+        th = atan2(sd[a_xax + 1], sd[a_xax])
+        c, s = cos(th), sin(th)
+        qv = self._qvel.tolist()
+        e, r = self._heading_dir, self._radius
+        e[0] = c
+        e[1] = s
+        finite = isfinite(sum(qv, px + vx + py + vy)) or (
+            all(map(isfinite, (px, vx, py, vy))) and all(map(isfinite, qv))
+        )
+        return (
+            px,
+            vx,
+            py,
+            vy,
+            th,
+            c * vx + s * vy,
+            sd[self._a_ang + 2],
+            sd[self._a_zax + 2],
+            float(qv[self._dof_r] * r - e.dot(self._lin_r)),
+            float(qv[self._dof_l] * r - e.dot(self._lin_l)),
+            finite,
+        )
+
+    def warning_count(self) -> int:
+        """Sum of MuJoCo's warning counters."""
+        return int(self._warn_numbers.sum())
+
+    def mark_warnings(self) -> None:
+        """Take the present counters as the baseline of :meth:`warned`."""
+        self._warn_baseline = self.warning_count()
+        self._warn_ok = b""
+
+    def warned(self) -> bool:
+        """True when MuJoCo's warning counters exceed the :meth:`mark_warnings` baseline.
+
+        Counters whose bytes were already found below it (every step of a healthy run)
+        cost one byte comparison instead of a reduction.
+        """
+        raw = self._warn_numbers.tobytes()
+        if raw == self._warn_ok:
+            return False
+        if self.warning_count() > self._warn_baseline:
+            return True
+        self._warn_ok = raw
+        return False
+
+    def warning_cause(self) -> str:
+        """The warnings raised so far, as a failure cause."""
+        names = [mujoco.mjtWarning(i).name for i in np.flatnonzero(self._warn_numbers)]
+        return "MuJoCo warning " + ", ".join(names) + " (MuJoCo reset or zeroed part of its state)"
+
+    # -- writing ----------------------------------------------------------------------
+
+    def zero_controls(self) -> None:
+        """Motor commands and actuator states (lag) to zero."""
+        d = self.data
+        if d.act.size:
+            d.act[:] = 0.0
+        d.ctrl[:] = 0.0
+
+    def push(self, fx: float, fy: float) -> None:
+        """Apply the horizontal force ``(fx, fy)`` N at the off-axis point for the next step
+        (a force and its moment on the chassis)."""
+        d, idx = self.data, self.index
+        chassis = idx.chassis_body
+        f = np.array([fx, fy, 0.0])
+        arm = d.site_xpos[idx.offaxis_site] - d.xipos[chassis]
+        d.xfrc_applied[chassis, :3] = f
+        d.xfrc_applied[chassis, 3:] = np.cross(arm, f)
+
+    def place(
+        self, axle_xy: np.ndarray, th: float, v: float, w: float, settled: np.ndarray | None = None
+    ) -> None:
+        """Set the planar pose (axle midpoint ``(2,)`` m, heading ``th`` rad) and a
+        no-side-slip velocity (forward ``v`` m/s, yaw rate ``w`` rad/s).
+
+        With ``settled`` (a rover ``qpos[2:7]``: height and orientation of a pose that rested
+        on its wheels) the height and tilt are kept, rotated to the heading ``th``.
+        """
+        d, idx, c = self.data, self.index, self.constants
+        q = idx.qpos_adr
+        d.qpos[q : q + 2] = axle_xy
+        d.qpos[q + 3 : q + 7] = [math.cos(th / 2), 0.0, 0.0, math.sin(th / 2)]
+        dof = idx.dof_adr
+        d.qvel[dof : dof + 3] = [v * math.cos(th), v * math.sin(th), 0.0]
+        d.qvel[dof + 3 : dof + 6] = [0.0, 0.0, w]
+        r, b = c.wheel_radius, c.half_track
+        d.qvel[idx.wheel_dofs[0]] = (v + b * w) / r
+        d.qvel[idx.wheel_dofs[1]] = (v - b * w) / r
+        if settled is not None:
+            d.qpos[q + 2] = settled[0]
+            d.qpos[q + 3 : q + 7] = _quat_mul(
+                np.array([math.cos(th / 2), 0.0, 0.0, math.sin(th / 2)]), _yaw_free(settled[1:])
+            )
+        self.fresh = False
+
+
+class _FailureRules:
+    """The rover's physical failure rules (flip, wheels spinning in place, chassis spin)
+    with the timers of the last two."""
+
+    def __init__(self, params: Params) -> None:
+        self.params = params
+        self._dt, self._max_tilt = params.dt, params.max_tilt
+        self._slip_speed, self._slip_duration = params.slip_speed, params.slip_duration
+        self._spin_rate, self._spin_duration = params.spin_rate, params.spin_duration
+        self.reset()
+
+    def reset(self) -> None:
+        """Timers to zero (a new run)."""
+        self.slip_time = (0.0, 0.0)  # s above slip_speed, (right, left)
+        self.spin_time = 0.0  # s above spin_rate
+
+    def check(
+        self, t: float, elapsed: bool, tilt_cos: float, slip_r: float, slip_l: float, w: float
+    ) -> PlantFailure | None:
+        """The failure at the state read at time ``t`` s, or None.
+
+        Args:
+            t: Time of the state in s.
+            elapsed: Whether one physics step passed since the last check (the timers count
+                it); False for a segment's first state, which ended the previous segment.
+            tilt_cos, slip_r, slip_l, w: From the state's :data:`Reading`.
+        """
+        tilt = acos(max(-1.0, min(1.0, tilt_cos)))
+        if tilt > self._max_tilt:
+            return PlantFailure(t, _flip_cause(tilt, self._max_tilt))
+        st_r, st_l = self.slip_time
+        if elapsed:
+            dt, slip_speed = self._dt, self._slip_speed
+            st_r = st_r + dt if abs(slip_r) > slip_speed else 0.0
+            st_l = st_l + dt if abs(slip_l) > slip_speed else 0.0
+            self.slip_time = (st_r, st_l)
+            self.spin_time = self.spin_time + dt if abs(w) > self._spin_rate else 0.0
+        if st_r > self._slip_duration or st_l > self._slip_duration:
+            return PlantFailure(t, _slip_cause(max(abs(slip_r), abs(slip_l)), self.params))
+        if self.spin_time > self._spin_duration:
+            return PlantFailure(t, _spin_cause(w, self.params))
+        return None
+
+
+class MujocoRoverPlant:
+    """A MuJoCo diff-drive rover behind the :class:`~harness.plants.base.Plant` protocol.
+
+    The plant is the task side of the rover: the input map (flat map with the nominal
+    ``M``, ``J``, the wheel split, the nominal gear), the failure rules and the per-step
+    log; :attr:`physics` owns MuJoCo.
+
+    Attributes:
+        dt: Physics step in s.
+        nx, nu: 4 and 2 (the double integrator's dimensions).
+        params: The parameters it was built with.
+        physics: The :class:`RoverPhysics` (MuJoCo model, data, reads and writes).
+        model, data, index, constants: Those of :attr:`physics`.
+        flat: The nominal flat-map parameters (``M``, ``J`` with the mismatch factors).
+        failure: The failure that stopped the plant, or None.
+    """
+
+    nx = 4
+    nu = 2
+
+    def __init__(self, params: Params, disturbance: Disturbance | None = None) -> None:
+        self.params = params
+        self.dt = float(params.dt)
+        self.disturbance = disturbance
+        self.physics = RoverPhysics(params)
+        self.model, self.data = self.physics.model, self.physics.data
+        self.index, self.constants = self.physics.index, self.physics.constants
         c = self.constants
         self.flat = FlatParams(
             mass=params.mass_factor * c.m_eff,
             inertia=params.inertia_factor * c.j_eff,
             la=c.la,
         )
+        self._half_r, self._half_track = 0.5 * c.wheel_radius, c.half_track
         self._gear_nominal = params.gear * params.nominal_gear_factor
-        self._ctrl_lim = params.torque_limit / params.gear
-        self._heading_dir = np.zeros(2)  # [cos th, sin th] for the slip projection
-        self._bind_views()
+        self._rules = _FailureRules(params)
         self._time = 0.0
-        self._fresh = False
-        self._warnings = 0
-        self._warn_seen = (b"", False)  # (counter bytes, their verdict): see _warned
-        self._slip_time = [0.0, 0.0]  # s above slip_speed, (right, left)
-        self._spin_time = 0.0
         self.failure: PlantFailure | None = None
         self._x = np.zeros(4)
         self.reset(np.zeros(4), np.random.default_rng(0))
 
-    # -- reading the truth ------------------------------------------------------------
+    # -- the input map ----------------------------------------------------------------
 
-    def _bind_views(self) -> None:
-        """Views into ``self.data`` used every physics step (MjData never reallocates)."""
-        d, idx = self.data, self.index
-        self._sensordata = d.sensordata
-        adr = {name: int(self.model.sensor(_NAME + "_" + name).adr[0]) for name, *_ in _SENSORS}
-        self._adr = adr
-        w_r, w_l = adr["right_wheel_linvel"], adr["left_wheel_linvel"]
-        self._wheel_lin = (d.sensordata[w_r : w_r + 2], d.sensordata[w_l : w_l + 2])
-        self._qpos_rover = d.qpos[idx.qpos_adr : idx.qpos_adr + ROVER_NQ]  # (9,)
-        self._qvel = d.qvel  # (nv,)
-        self._ctrl = d.ctrl  # (nu,)
-        self._qfrc_actuator = d.qfrc_actuator  # (nv,)
-
-    def _read_scalars(self) -> tuple[float, float, float, float, float, float, float, float]:
-        """``(p_x, v_x, p_y, v_y, th, v, w, c33)`` as floats from the step1-consistent data.
-
-        ``c33`` is the z component of the chassis z axis (the cosine of its tilt).
-        """
-        sd, adr = self._sensordata.tolist(), self._adr
-        px, py = sd[adr["offaxis_pos"]], sd[adr["offaxis_pos"] + 1]
-        vx, vy = sd[adr["offaxis_linvel"]], sd[adr["offaxis_linvel"] + 1]
-        w = sd[adr["offaxis_angvel"] + 2]
-        th = math.atan2(sd[adr["chassis_xaxis"] + 1], sd[adr["chassis_xaxis"]])
-        v = math.cos(th) * vx + math.sin(th) * vy
-        return px, vx, py, vy, th, v, w, sd[adr["chassis_zaxis"] + 2]
-
-    def _read(self) -> tuple[np.ndarray, float, float, float]:
-        """``(x (4,), th, v, w)`` from the current (step1-consistent) data."""
-        px, vx, py, vy, th, v, w, _ = self._read_scalars()
-        return np.array([px, vx, py, vy]), th, v, w
-
-    def _warning_count(self) -> int:
-        return int(self._warn_numbers.sum())
-
-    def _warned(self) -> bool:
-        """True when MuJoCo's warning counters exceed those at reset.
-
-        The verdict is memoised on the counters' bytes: unchanged counters (every step of a
-        healthy run) cost one byte comparison instead of a reduction.
-        """
-        raw = self._warn_numbers.tobytes()
-        seen, verdict = self._warn_seen
-        if raw != seen:
-            verdict = self._warning_count() > self._warnings
-            self._warn_seen = (raw, verdict)
-        return verdict
-
-    def _warned_bytes(self) -> bytes:
-        """Counter bytes for which :meth:`_warned` is known to be False (b"" if none): while
-        the counters keep these bytes, no step needs to ask."""
-        self._warned()
-        raw, verdict = self._warn_seen
-        return b"" if verdict else raw
-
-    def _warning_cause(self) -> str:
-        names = [mujoco.mjtWarning(i).name for i in np.flatnonzero(self._warn_numbers)]
-        return "MuJoCo warning " + ", ".join(names) + " (MuJoCo reset or zeroed part of its state)"
-
-    def _wheel_slip(self, th: float) -> np.ndarray:
-        """Rim speed minus wheel-centre forward speed ``(2,)`` m/s, (right, left)."""
-        return np.array(self._wheel_slip_scalars(th))
-
-    def _wheel_slip_scalars(self, th: float) -> tuple[float, float]:
-        e, (lin_r, lin_l) = self._heading_dir, self._wheel_lin
-        e[0] = math.cos(th)
-        e[1] = math.sin(th)
-        r = self.constants.wheel_radius
-        dof_r, dof_l = self.index.wheel_dofs
-        qvel = self._qvel
-        # the projection stays a numpy dot (BLAS rounding), as every slip value ever logged
-        return float(qvel[dof_r] * r - e.dot(lin_r)), float(qvel[dof_l] * r - e.dot(lin_l))
-
-    def _wheel_torques(self, force: float, torque: float) -> np.ndarray:
-        r, b = self.constants.wheel_radius, self.constants.half_track
-        return np.array([0.5 * r * (force + torque / b), 0.5 * r * (force - torque / b)])
-
-    def _set_ctrl(self, wheel_torque: np.ndarray) -> None:
-        self._set_ctrl_scalars(float(wheel_torque[0]), float(wheel_torque[1]))
-
-    def _set_ctrl_scalars(self, torque_r: float, torque_l: float) -> None:
-        """Motor commands ``tau_wheel / gear`` clipped to the actuator range (NaN passes)."""
-        lim, gear = self._ctrl_lim, self._gear_nominal
-        act_r, act_l = self.index.actuators
-        c = torque_r / gear
-        self._ctrl[act_r] = lim if c > lim else -lim if c < -lim else c
-        c = torque_l / gear
-        self._ctrl[act_l] = lim if c > lim else -lim if c < -lim else c
+    def _motor_commands(self, force: float, torque: float) -> tuple[float, float]:
+        """Wrench ``(F, tau)`` (N, N m) -> wheel torques ``r/2 (F +- tau/b)`` -> motor
+        commands ``tau_wheel / gear`` with the nominal gear (right, left)."""
+        half_r, b, gear = self._half_r, self._half_track, self._gear_nominal
+        return half_r * (force + torque / b) / gear, half_r * (force - torque / b) / gear
 
     # -- Plant protocol ---------------------------------------------------------------
 
@@ -327,18 +488,20 @@ class MujocoRoverPlant:
     @property
     def heading(self) -> float:
         """Current chassis heading in rad (internal state the double integrator lacks)."""
-        self._step1()
         return self._read()[1]
 
     def measure(self) -> np.ndarray:
-        """Off-axis point ``[p_x, v_x, p_y, v_y]`` (m, m/s), shape ``(4,)``."""
-        self._step1()
+        """Off-axis point ``[p_x, v_x, p_y, v_y]`` (m, m/s), shape ``(4,)``; after a failure
+        the last good state."""
+        if self.failure is not None:
+            return self._x.copy()
         return self._read()[0]
 
-    def _step1(self) -> None:
-        if not self._fresh:
-            mujoco.mj_step1(self.model, self.data)
-            self._fresh = True
+    def _read(self) -> tuple[np.ndarray, float, float, float]:
+        """``(x (4,), th, v, w)`` of the current state (runs ``mj_step1`` if needed)."""
+        self.physics.step1()
+        px, vx, py, vy, th, v, w, *_ = self.physics.sense()
+        return np.array([px, vx, py, vy]), th, v, w
 
     def _initial_heading(self, x0: np.ndarray, rng: np.random.Generator) -> float:
         p = self.params
@@ -356,19 +519,6 @@ class MujocoRoverPlant:
         dx, dy = self.params.target[0] - x0[0], self.params.target[1] - x0[2]
         return math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-12 else 0.0
 
-    def _place(self, axle_xy: np.ndarray, th: float, v: float, w: float) -> None:
-        """Set the planar pose (axle midpoint, heading) and a no-side-slip velocity."""
-        d, idx, c = self.data, self.index, self.constants
-        q = idx.qpos_adr
-        d.qpos[q : q + 2] = axle_xy
-        d.qpos[q + 3 : q + 7] = [math.cos(th / 2), 0.0, 0.0, math.sin(th / 2)]
-        dof = idx.dof_adr
-        d.qvel[dof : dof + 3] = [v * math.cos(th), v * math.sin(th), 0.0]
-        d.qvel[dof + 3 : dof + 6] = [0.0, 0.0, w]
-        r, b = c.wheel_radius, c.half_track
-        d.qvel[idx.wheel_dofs[0]] = (v + b * w) / r
-        d.qvel[idx.wheel_dofs[1]] = (v - b * w) / r
-
     def reset(self, x0: np.ndarray, rng: np.random.Generator) -> None:
         """Place the rover with its off-axis point at ``(x0[0], x0[2])`` moving at
         ``(x0[1], x0[3])`` (no side slip: ``v``, ``w`` from the flat state map), time 0.
@@ -382,7 +532,7 @@ class MujocoRoverPlant:
             raise ValueError(f"x0 must be a finite [p_x, v_x, p_y, v_y] of shape (4,), got {x0}")
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        p, la = self.params, self.constants.la
+        p, la, physics = self.params, self.constants.la, self.physics
         moving = math.hypot(x0[1], x0[3]) > _VEL_EPS
         if p.align_time > 0 and moving:
             raise ValueError(
@@ -393,83 +543,68 @@ class MujocoRoverPlant:
         th_goal = self._toward_target(x0) if p.align_time > 0 else th
         if self.disturbance is not None:
             self.disturbance.reset(rng)
-        d = self.data
-        mujoco.mj_resetData(self.model, d)
+        physics.reset_data()
         axle = np.array([x0[0] - la * math.cos(th_goal), x0[2] - la * math.sin(th_goal)])
-        self._place(axle, th, 0.0, 0.0)
-        for _ in range(int(round(p.settle_time / self.dt))):
-            mujoco.mj_step(self.model, d)
+        physics.place(axle, th, 0.0, 0.0)
+        physics.settle(int(round(p.settle_time / self.dt)))
         self.failure = None
         if p.align_time > 0:
             self._align(th_goal)
         else:
-            z_quat = np.array(d.qpos[self.index.qpos_adr + 2 : self.index.qpos_adr + 7])
             s = np.array([x0[0], x0[1], x0[2], x0[3]])
             v = math.cos(th) * s[1] + math.sin(th) * s[3]
             w = (-math.sin(th) * s[1] + math.cos(th) * s[3]) / la
             axle = np.array([x0[0] - la * math.cos(th), x0[2] - la * math.sin(th)])
-            self._place(axle, th, v, w)
-            # keep the settled height and tilt, rotated to the exact heading
-            q = self.index.qpos_adr
-            d.qpos[q + 2] = z_quat[0]
-            tilt = _yaw_free(z_quat[1:])
-            d.qpos[q + 3 : q + 7] = _quat_mul(
-                np.array([math.cos(th / 2), 0.0, 0.0, math.sin(th / 2)]), tilt
-            )
-            if d.act.size:
-                d.act[:] = 0.0
-            d.ctrl[:] = 0.0
-        d.time = 0.0
+            physics.place(axle, th, v, w, settled=np.array(physics.qpos_rover[2:7]))
+            physics.zero_controls()
+        self.data.time = 0.0
+        physics.fresh = False
         self._time = 0.0
-        self._fresh = False
-        self._slip_time = [0.0, 0.0]
-        self._spin_time = 0.0
-        self._step1()
-        x, th, _, w = self._read()
-        self._x = x
-        q = self.index.qpos_adr
+        self._rules.reset()
+        physics.step1()
+        px, vx, py, vy, th, _, w, _, slip_r, slip_l, _ = physics.sense()
+        self._x = np.array([px, vx, py, vy])
         self._last_node = {
-            "qpos": np.array(d.qpos[q : q + ROVER_NQ]),
+            "qpos": np.array(physics.qpos_rover),
             "heading": np.array(th),
             "yaw_rate": np.array(w),
-            "wheel_slip": self._wheel_slip(th),
+            "wheel_slip": np.array([slip_r, slip_l]),
         }
-        self._warnings = self._warning_count()
-        self._warn_seen = (b"", False)
-        if self.failure is None and self._warnings > 0:
-            self.failure = PlantFailure(0.0, self._warning_cause() + " during reset")
+        physics.mark_warnings()
+        if self.failure is None and physics.warning_count() > 0:
+            self.failure = PlantFailure(0.0, physics.warning_cause() + " during reset")
 
     def _align(self, th_goal: float) -> None:
-        """Turn on the spot toward ``th_goal`` for ``align_time`` with a PD yaw law."""
-        p, d = self.params, self.data
+        """Turn on the spot toward ``th_goal`` for ``align_time`` with a PD yaw law (true
+        ``M_eff``, ``J_eff``)."""
+        p, physics = self.params, self.physics
         m, j = self.constants.m_eff, self.constants.j_eff
+        physics.step1()
         for _ in range(int(round(p.align_time / self.dt))):
-            mujoco.mj_step1(self.model, d)
-            _, th, v, w = self._read()
+            _, _, _, _, th, v, w, *_ = physics.sense()
             force = -m * p.align_kd * v
             torque = j * (p.align_kp * _wrap(th_goal - th) - p.align_kd * w)
-            self._set_ctrl(self._wheel_torques(force, torque))
-            mujoco.mj_step2(self.model, d)
-        d.ctrl[:] = 0.0
-        if not np.all(np.isfinite(d.qpos)) or self._warning_count() > 0:
-            self.failure = PlantFailure(0.0, "alignment phase diverged: " + self._warning_cause())
+            physics.step(*self._motor_commands(force, torque))
+        self.data.ctrl[:] = 0.0
+        if not np.all(np.isfinite(self.data.qpos)) or physics.warning_count() > 0:
+            self.failure = PlantFailure(0.0, "alignment phase diverged: " + physics.warning_cause())
 
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
         """Run ``n_steps`` physics steps applying ``schedule(tau)`` (held over each step).
 
         A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
         at all step times ``i * dt`` in one call before the first step; a plain callable is
-        called at each step.
+        called at each step. A failed plant returns :func:`~harness.plants.base.stopped_segment`.
 
-        Every step works on Python floats and preallocated views of the MuJoCo data (the
-        per-step cost is a few microseconds besides ``mj_step1`` / ``mj_step2``); every
-        failure condition is checked at the step it occurs.
+        Each step is the warning check, ``physics.sense``, the failure rules, the input map
+        and ``physics.step``, on Python floats and views of the MuJoCo data bound once (a few
+        microseconds besides ``mj_step1`` / ``mj_step2``); every failure condition is checked
+        at the step it occurs.
         """
-        if not (isinstance(n_steps, int | np.integer) and n_steps >= 1):
-            raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
-        n = int(n_steps)
-        d, m, idx = self.data, self.model, self.index
-        p, dt = self.params, self.dt
+        n = check_n_steps(n_steps)
+        if self.failure is not None:
+            return self._stopped(self.failure)
+        physics, rules, dt = self.physics, self._rules, self.dt
         # per-step rows collected as tuples of floats, stacked once after the loop
         t: list[float] = []
         xs: list[tuple[float, float, float, float]] = []
@@ -480,52 +615,28 @@ class MujocoRoverPlant:
         torque: list[tuple[float, float]] = []
         slip: list[tuple[float, float]] = []
         fext = np.zeros((n, 2))
-        dof_r, dof_l = idx.wheel_dofs
-        chassis, site = idx.chassis_body, idx.offaxis_site
-        m_eff = self.constants.m_eff
-        mass, inertia, la = self.flat.mass, self.flat.inertia, self.flat.la
-        radius = self.constants.wheel_radius
-        half_r, half_track = 0.5 * radius, self.constants.half_track
-        qvel, qpos_rover, qfrc = self._qvel, self._qpos_rover, self._qfrc_actuator
-        sensordata, adr = self._sensordata, self._adr
-        a_pos, a_vel, a_ang = adr["offaxis_pos"], adr["offaxis_linvel"], adr["offaxis_angvel"]
-        a_xax, a_zax = adr["chassis_xaxis"], adr["chassis_zaxis"]
-        e, (lin_r, lin_l) = self._heading_dir, self._wheel_lin
-        max_tilt, spin_rate, spin_duration = p.max_tilt, p.spin_rate, p.spin_duration
-        slip_speed, slip_duration = p.slip_speed, p.slip_duration
-        disturbance = self.disturbance
-        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
-        ctrl, (act_r, act_l) = self._ctrl, idx.actuators
-        lim, gear = self._ctrl_lim, self._gear_nominal
-        warn_numbers = self._warn_numbers
-        warn_bytes = self._warned_bytes()
-        cos, sin, atan2, acos, isfinite = math.cos, math.sin, math.atan2, math.acos, math.isfinite
+        sense, warned, step, qpos_rover = (
+            physics.sense,
+            physics.warned,
+            physics.step,
+            physics.qpos_rover,
+        )
+        check, commands, flat = rules.check, self._motor_commands, self.flat
+        mass, inertia, la = flat.mass, flat.inertia, flat.la
+        disturbance, m_eff = self.disturbance, self.constants.m_eff
         t0 = self._time
-        failure = self.failure
+        failure = None
         # an open-loop schedule with ``sample`` is evaluated for the whole segment at once
         u_all = sample_schedule(schedule, n, dt, 2)
         sampled = None if u_all is None else u_all.tolist()
-        last = -1  # index of the last good state
+        physics.step1()  # then each step ends with the next state's mj_step1
         for i in range(n + 1):
-            if not self._fresh:
-                step1(m, d)
-                self._fresh = True
             ti = t0 + i * dt
-            if warn_numbers.tobytes() != warn_bytes and self._warned():  # as _warned, inlined
-                failure = PlantFailure(ti, self._warning_cause())
+            if warned():
+                failure = PlantFailure(ti, physics.warning_cause())
                 break
-            # the measurement, as in _read_scalars
-            sd = sensordata.tolist()
-            px, py, vx, vy = sd[a_pos], sd[a_pos + 1], sd[a_vel], sd[a_vel + 1]
-            w, tilt_cos = sd[a_ang + 2], sd[a_zax + 2]
-            th = atan2(sd[a_xax + 1], sd[a_xax])
-            c, s = cos(th), sin(th)
-            v = c * vx + s * vy
-            qv = qvel.tolist()
-            # a finite sum has finite terms; only a non-finite sum needs the elementwise test
-            if not isfinite(sum(qv, px + vx + py + vy)) and not (
-                all(map(isfinite, (px, vx, py, vy))) and all(map(isfinite, qv))
-            ):
+            px, vx, py, vy, th, v, w, tilt_cos, slip_r, slip_l, finite = sense()
+            if not finite:
                 failure = PlantFailure(ti, "non-finite rover state")
                 break
             t.append(ti)
@@ -533,95 +644,55 @@ class MujocoRoverPlant:
             heading.append(th)
             yaw_rate.append(w)
             qpos.append(qpos_rover.tolist())
-            # wheel slip, as in _wheel_slip_scalars (the projection a numpy dot, BLAS rounding)
-            e[0] = c
-            e[1] = s
-            slip_r = float(qv[dof_r] * radius - e.dot(lin_r))
-            slip_l = float(qv[dof_l] * radius - e.dot(lin_l))
             slip.append((slip_r, slip_l))
-            last = i
-            if failure is not None:  # a failure carried over from reset
-                break
-            # physical failures: flip, wheels spinning in place, chassis spinning
-            tilt = acos(max(-1.0, min(1.0, tilt_cos)))
-            if tilt > max_tilt:
-                failure = PlantFailure(ti, _flip_cause(tilt, max_tilt))
-                break
-            st_r, st_l = self._slip_time
-            if i > 0:
-                st_r = st_r + dt if abs(slip_r) > slip_speed else 0.0
-                st_l = st_l + dt if abs(slip_l) > slip_speed else 0.0
-                self._slip_time = [st_r, st_l]
-                self._spin_time = self._spin_time + dt if abs(w) > spin_rate else 0.0
-            if st_r > slip_duration or st_l > slip_duration:
-                failure = PlantFailure(ti, _slip_cause(max(abs(slip_r), abs(slip_l)), p))
-                break
-            if self._spin_time > spin_duration:
-                failure = PlantFailure(ti, _spin_cause(w, p))
-                break
-            if i == n:
+            failure = check(ti, i > 0, tilt_cos, slip_r, slip_l, w)
+            if failure is not None or i == n:
                 break
             if sampled is None:
-                u = schedule(i * dt)
-                if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (2,)):
-                    u = np.asarray(u, dtype=float).reshape(2)
+                u = input_at(schedule, i * dt, 2)
                 u1, u2 = u.tolist()
             else:
                 u1, u2 = sampled[i]
             us.append((u1, u2))
             force, tq = flat_input_to_wrench_scalar(u1, u2, th, v, w, mass, inertia, la)
-            # motor commands as in _set_ctrl_scalars: tau_wheel / gear, clipped (NaN passes)
-            c = half_r * (force + tq / half_track) / gear
-            ctrl[act_r] = lim if c > lim else -lim if c < -lim else c
-            c = half_r * (force - tq / half_track) / gear
-            ctrl[act_l] = lim if c > lim else -lim if c < -lim else c
             if disturbance is not None:
                 if sampled is not None:
                     u = np.array([u1, u2])
-                x = np.array([px, vx, py, vy])
-                g = np.asarray(disturbance(ti, x, u), dtype=float).reshape(4)
-                f = np.array([m_eff * g[1], m_eff * g[3], 0.0])
-                arm = d.site_xpos[site] - d.xipos[chassis]
-                d.xfrc_applied[chassis, :3] = f
-                d.xfrc_applied[chassis, 3:] = np.cross(arm, f)
-                fext[i] = f[:2]
-            step2(m, d)
-            self._fresh = False
-            qf = qfrc.tolist()
-            torque.append((qf[dof_r], qf[dof_l]))
-        k = last + 1  # number of good states
-        nu = max(k - 1, 0)
-        t_arr = np.array(t[:k], dtype=float)
-        x_arr = np.array(xs[:k], dtype=float).reshape(k, 4)
-        self._time = t0 + max(last, 0) * dt
-        if failure is not None:
+                g = np.asarray(disturbance(ti, np.array([px, vx, py, vy]), u), dtype=float)
+                g = g.reshape(4)
+                fext[i] = (m_eff * g[1], m_eff * g[3])
+                physics.push(m_eff * g[1], m_eff * g[3])
+            cmd_r, cmd_l = commands(force, tq)
+            torque.append(step(cmd_r, cmd_l))
+        k = len(t)  # number of good states
+        if k == 0:  # nothing valid this segment: the last known state, no steps
             self.failure = failure
-            self._x = x_arr[last] if last >= 0 else self._x
+            return self._stopped(failure)
+        nu = k - 1
+        x_arr = np.array(xs, dtype=float).reshape(k, 4)
         u_arr = np.array(us[:nu], dtype=float).reshape(nu, 2)
         vel = x_arr[:, [1, 3]]
         accel = np.diff(vel, axis=0) / dt
         extra = {
             "accel": accel,
             "g": accel - u_arr,
-            "qpos": np.array(qpos[:k], dtype=float).reshape(k, ROVER_NQ),
-            "heading": np.array(heading[:k], dtype=float),
-            "yaw_rate": np.array(yaw_rate[:k], dtype=float),
+            "qpos": np.array(qpos, dtype=float).reshape(k, ROVER_NQ),
+            "heading": np.array(heading, dtype=float),
+            "yaw_rate": np.array(yaw_rate, dtype=float),
             "wheel_torque": np.array(torque[:nu], dtype=float).reshape(nu, 2),
-            "wheel_slip": np.array(slip[:k], dtype=float).reshape(k, 2),
+            "wheel_slip": np.array(slip, dtype=float).reshape(k, 2),
             "external_force": fext[:nu].copy(),
         }
-        if k == 0:  # nothing valid this segment: repeat the last known state, no steps
-            node = {key: val[None, ...].copy() for key, val in self._last_node.items()}
-            return PlantSegment(
-                t=np.array([t0]),
-                x=self._x[None, :].copy(),
-                u=np.zeros((0, 2)),
-                extra={key: val[:0] for key, val in extra.items()} | node,
-                failure=failure,
-            )
+        self._time = t[-1]
+        self.failure = failure
         self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
-        self._x = x_arr[last].copy()
-        return PlantSegment(t=t_arr, x=x_arr, u=u_arr, extra=extra, failure=failure)
+        self._x = x_arr[-1].copy()
+        return PlantSegment(
+            t=np.array(t, dtype=float), x=x_arr, u=u_arr, extra=extra, failure=failure
+        )
+
+    def _stopped(self, failure: PlantFailure | None) -> PlantSegment:
+        return stopped_segment(self._time, self._x, 2, failure, self._last_node, _STEP_CHANNELS)
 
 
 def _add_sensors(scene: mjcf.RootElement) -> None:

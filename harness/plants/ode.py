@@ -23,8 +23,9 @@ Integration (between physics steps ``dt``, input held over each step):
 ``(1/dt) int g dt``, integrated alongside the state by the same method, so that
 ``x(t + dt) = x(t) + int (f + g) dt`` holds with the recorded ``g``.
 
-Failure: a non-finite state or ``max |x_i| > state_limit`` ends the segment with a
-:class:`~harness.plants.base.PlantFailure` (time, cause); the arrays stop at the last good step.
+Failure: a non-finite input, a non-finite state or ``max |x_i| > state_limit`` ends the segment
+with a :class:`~harness.plants.base.PlantFailure` (time, cause); the arrays stop at the last good
+step, and the plant stays failed until ``reset`` (:mod:`harness.plants.base`).
 """
 
 from __future__ import annotations
@@ -36,7 +37,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from harness.plants.base import Disturbance, InputSchedule, PlantFailure, PlantSegment
+from harness.plants.base import (
+    Disturbance,
+    InputSchedule,
+    PlantFailure,
+    PlantSegment,
+    check_n_steps,
+    input_at,
+    input_failure,
+    stopped_segment,
+)
 from rhc.models import NominalModel
 
 INTEGRATORS = ("rk4", "dop853")
@@ -147,21 +157,20 @@ class OdePlant:
         """Run ``n_steps`` physics steps; ``u = schedule(i dt)`` is held over step ``i``.
 
         Returns a segment with ``t (m+1,)``, ``x (m+1, nx)``, ``u (m, nu)`` and
-        ``extra["g"] (m, nx)``; ``m = n_steps`` unless the state diverged.
+        ``extra["g"] (m, nx)``; ``m = n_steps`` unless the plant failed. A failed plant returns
+        :func:`~harness.plants.base.stopped_segment`.
 
         Raises:
-            RuntimeError: Before reset or after a failure.
-            ValueError: ``n_steps < 0`` or a schedule value of the wrong shape.
+            RuntimeError: Before reset.
+            ValueError: ``n_steps`` not an integer >= 1 or a schedule value of the wrong shape.
         """
+        n_steps = check_n_steps(n_steps)
         if not self._ready:
             raise RuntimeError("ode plant advanced before reset(x0, rng)")
         if self._failure is not None:
-            raise RuntimeError(
-                f"ode plant failed at t = {self._failure.time:.6g} s ({self._failure.cause}); "
-                "reset it before advancing again"
+            return stopped_segment(
+                self.time, self._x, self.nu, self._failure, {}, {"g": (self.nx,)}
             )
-        if n_steps < 0:
-            raise ValueError(f"n_steps must be >= 0, got {n_steps}")
         dt = self.dt
         ts = [self.time]
         xs = [self._x.copy()]
@@ -169,16 +178,11 @@ class OdePlant:
         gs: list[np.ndarray] = []
         failure = None
         for i in range(n_steps):
-            u = np.asarray(schedule(i * dt), dtype=float).reshape(-1)
-            if u.shape != (self.nu,):
-                raise ValueError(
-                    f"input schedule returned shape {u.shape} at tau = {i * dt:.6g} s, "
-                    f"expected ({self.nu},)"
-                )
-            t0 = self._step * dt
+            u = input_at(schedule, i * dt, self.nu)
+            t0 = self.time
             t1 = (self._step + 1) * dt
-            if not np.all(np.isfinite(u)):
-                failure = PlantFailure(t0, f"input not finite at t = {t0:.6g} s: u = {u}")
+            failure = input_failure(t0, u)
+            if failure is not None:
                 break
             x1, g_mean = self._step_once(self._x, u, t0, t1)
             cause = self._divergence(x1)

@@ -50,12 +50,18 @@ from harness.plants.base import (
     InputSchedule,
     PlantFailure,
     PlantSegment,
+    check_n_steps,
+    input_at,
+    input_failure,
     sample_schedule,
+    stopped_segment,
 )
 from rhc.flat import flat_input_to_wrench_scalar
 from rhc.models import NominalModel
 
 _INF = math.inf
+_STEP_CHANNELS = {"g": (2,), "accel": (2,), "wheel_torque": (2,)}
+"""The (n)-row channels of a segment and the shape of one row."""
 
 
 @dataclass(frozen=True)
@@ -271,6 +277,9 @@ class PymunkRoverPlant:
         self._torque = [0.0, 0.0]
         self._spin_time = 0.0
         self._drift = (0.0, 0.0)
+        self.failure: PlantFailure | None = None
+        """The failure that stopped the plant, or None."""
+        self._stopped_at: tuple[np.ndarray, np.ndarray] | None = None  # (x, pose) at a failure
 
     # -- Plant protocol ------------------------------------------------------------------------
 
@@ -320,19 +329,22 @@ class PymunkRoverPlant:
         self._torque = [0.0, 0.0]
         self._spin_time = 0.0
         self._drift = (0.0, 0.0)
+        self.failure = None
+        self._stopped_at = None
         if self.disturbance is not None:
             self.disturbance.reset(rng)
 
     def measure(self) -> np.ndarray:
-        """Off-axis point ``[p_x, v_x, p_y, v_y]`` (m, m/s)."""
+        """Off-axis point ``[p_x, v_x, p_y, v_y]`` (m, m/s); after a failure the last good
+        state."""
+        if self._stopped_at is not None:
+            return self._stopped_at[0].copy()
         px, vx, py, vy = self._point_state()
         return np.array([px, vx, py, vy])
 
     def pose(self) -> np.ndarray:
         """Axle midpoint and heading ``(x, y, th)`` (m, m, rad)."""
-        body = self._require_body()
-        x, y = body.position
-        return np.array([x, y, body.angle])
+        return np.array(self._pose())
 
     def unicycle_state(self) -> np.ndarray:
         """The unicycle's state ``[x, y, th, v, w]`` (m, m, rad, m/s, rad/s) at the axle."""
@@ -347,13 +359,16 @@ class PymunkRoverPlant:
         A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
         at all step times in one call before the first step; a plain callable per step.
 
-        Returns the segment; on divergence (non-finite state, runaway speed) or a spin in place
-        the arrays end at the last good step and ``failure`` says when and why.
+        Returns the segment; on a non-finite input, divergence (non-finite state, runaway
+        speed) or a spin in place the arrays end at the last good step and ``failure`` says
+        when and why; a failed plant returns :func:`~harness.plants.base.stopped_segment`.
         """
-        if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 1:
-            raise ValueError(f"pymunk_rover advance needs n_steps >= 1 (int), got {n_steps!r}")
-        n_steps = int(n_steps)
+        n_steps = check_n_steps(n_steps)
         body = self._require_body()
+        if self._stopped_at is not None:
+            x_last, pose_last = self._stopped_at
+            node = {"pose": pose_last, "qpos": pose_last}
+            return stopped_segment(self.time, x_last, 2, self.failure, node, _STEP_CHANNELS)
         space = self._space
         dt = self.dt
         t = np.empty(n_steps + 1)
@@ -364,7 +379,7 @@ class PymunkRoverPlant:
         pose = np.empty((n_steps + 1, 3))
         t[0] = self.time
         x[0] = self._point_state()
-        pose[0] = (*body.position, body.angle)
+        pose[0] = self._pose()
         failure: PlantFailure | None = None
         done = 0
         # an open-loop schedule with ``sample`` is evaluated for the whole segment at once
@@ -372,16 +387,11 @@ class PymunkRoverPlant:
         sampled = None if u_all is None else u_all.tolist()
         for i in range(n_steps):
             if sampled is None:
-                ui = np.asarray(schedule(i * dt), dtype=float).reshape(-1)
-                if ui.shape != (2,):
-                    raise ValueError(
-                        f"pymunk_rover schedule must return shape (2,), got {ui.shape}"
-                    )
-                u1, u2 = float(ui[0]), float(ui[1])
+                u1, u2 = input_at(schedule, i * dt, 2).tolist()
             else:
                 u1, u2 = sampled[i]
-            if not (math.isfinite(u1) and math.isfinite(u2)):
-                failure = PlantFailure(self.time, f"non-finite input u = {[u1, u2]}")
+            failure = input_failure(self.time, (u1, u2))
+            if failure is not None:
                 break
             self._apply_forces(u1, u2, x[i])
             tq = self._torque
@@ -394,14 +404,18 @@ class PymunkRoverPlant:
             cause = self._check(xi)
             if cause is not None:
                 failure = PlantFailure(self.time, cause)
+                self._steps -= 1  # time and measure() stay at the last good state
                 break
             x[i + 1] = xi
             t[i + 1] = self.time
-            pose[i + 1] = (*body.position, body.angle)
+            pose[i + 1] = self._pose()
             u[i] = (u1, u2)
             accel[i] = ((xi[1] - x[i, 1]) / dt, (xi[3] - x[i, 3]) / dt)
             torque[i] = tq
             done += 1
+        if failure is not None:
+            self.failure = failure
+            self._stopped_at = (x[done].copy(), pose[done].copy())
         g = accel[:done] - u[:done]
         extra = {
             "g": g,
@@ -425,28 +439,31 @@ class PymunkRoverPlant:
             raise RuntimeError("pymunk_rover: call reset(x0, rng) before using the plant")
         return self._body
 
+    def _pose(self) -> tuple[float, float, float]:
+        """Axle midpoint and heading ``(x, y, th)`` (m, m, rad)."""
+        body = self._require_body()
+        x, y = body.position
+        return x, y, body.angle
+
     def _heading_speed_rate(self) -> tuple[float, float, float]:
         """Heading (rad), axle forward speed (m/s), yaw rate (rad/s)."""
         body = self._require_body()
         th = body.angle
         c, s = math.cos(th), math.sin(th)
         w = body.angular_velocity
-        vx, vy = body.velocity  # centre of mass
-        d = self.params.com_offset
-        # axle velocity = v_cog + w x (axle - cog), axle - cog = d (c, s)
-        ax, ay = vx - w * d * s, vy + w * d * c
+        ax, ay = _velocity_ahead(body, w, self.params.com_offset, c, s)  # the axle
         return th, c * ax + s * ay, w
 
     def _point_state(self) -> tuple[float, float, float, float]:
+        """The off-axis point ``(p_x, v_x, p_y, v_y)`` (m, m/s)."""
         body = self._require_body()
         th = body.angle
         c, s = math.cos(th), math.sin(th)
-        w = body.angular_velocity
-        vx, vy = body.velocity
+        lever = self.params.la + self.params.com_offset  # from the centre of mass to p
+        vx, vy = _velocity_ahead(body, body.angular_velocity, lever, c, s)
         bx, by = body.position
-        r = self.params.la + self.params.com_offset  # lever from the centre of mass to p
         la = self.params.la
-        return (bx + la * c, vx - w * r * s, by + la * s, vy + w * r * c)
+        return (bx + la * c, vx, by + la * s, vy)
 
     def _apply_forces(self, u1: float, u2: float, xk: np.ndarray) -> None:
         """Set the body's force and torque for the coming step from the input ``(u1, u2)``."""
@@ -538,6 +555,15 @@ class PymunkRoverPlant:
         else:
             self._spin_time = 0.0
         return None
+
+
+def _velocity_ahead(
+    body: pymunk.Body, w: float, lever: float, c: float, s: float
+) -> tuple[float, float]:
+    """Velocity (m/s) of the body point ``lever`` m ahead of the centre of mass along the
+    heading ``(c, s) = (cos th, sin th)``: ``v_cog + w x lever (c, s)`` at yaw rate ``w``."""
+    vx, vy = body.velocity
+    return vx - w * lever * s, vy + w * lever * c
 
 
 def build(
