@@ -138,6 +138,20 @@ def test_unusable_out_paths_are_one_line_errors(tmp_path, capsys, monkeypatch, o
     assert sorted(p.name for p in tmp_path.iterdir()) == ["work"]
 
 
+def test_overlay_force_refuses_a_users_folder_before_running(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    case = _case(tmp_path)
+    (tmp_path / "precious").mkdir()
+    (tmp_path / "precious" / "notes.md").write_text("mine")
+    code, _, err = _main(
+        capsys, "overlay", f"{case}:ideal=a", f"{case}:corrected=b", "--out", "precious", "--force"
+    )
+    assert code == 2
+    assert _one_line(err).startswith("rhc-harness: error: refusing to replace precious")
+    assert "running" not in err
+    assert (tmp_path / "precious" / "notes.md").read_text() == "mine"
+
+
 def test_force_refusal_through_the_installed_command(tmp_path):
     case = _case(tmp_path)
     (tmp_path / "precious").mkdir()

@@ -148,3 +148,46 @@ def test_json_ready_replaces_non_finite() -> None:
         "b": None,
         "c": None,
     }
+
+
+def _one_sample_log(n_samples: int) -> RunLog:
+    """A run whose plant failed on its first step (one sample: x0) or before it (none)."""
+    x = np.array([[6.0, 2.0, 5.0, -4.0]])[:n_samples]
+    return RunLog(
+        mode="ideal",
+        period=0.5,
+        dt=0.01,
+        duration=2.0,
+        t_k=np.zeros(n_samples),
+        x_k=x,
+        u_k=np.full((n_samples, 2), np.nan),
+        solve_time=np.full(n_samples, 0.001),
+        solve_status=np.array(["optimal"] * n_samples),
+        fallback=np.array([""] * n_samples),
+        deadline_missed=np.zeros(n_samples, dtype=bool),
+        t=np.zeros(n_samples),
+        x=x.reshape(n_samples, 4),
+        u=np.zeros((0, 2)),
+        failure=PlantFailure(0.01, "state diverged"),
+        wall_time=0.01,
+    )
+
+
+def test_metrics_of_a_log_that_covers_no_time_are_nan_and_the_failure_is_kept() -> None:
+    log = _one_sample_log(1)
+    assert math.isnan(M.integrated_cost(log.t, log.x, log.u, np.eye(4), np.eye(2)))
+    assert np.isnan(M.iae(log.t, log.x)).all() and np.isnan(M.ise(log.t, log.x)).all()
+    edges, amp = M.window_amplitudes(log.t, log.x, 5.0)
+    costs = M.window_costs(log.t, log.x, log.u, np.eye(4), np.eye(2), 5.0)
+    assert len(costs) == len(amp) == 1 and math.isnan(costs[0]) and (amp == 0).all()
+    s = M.summarize(log, np.eye(4), np.eye(2), r=1.0)
+    assert s["final_state_error"] == 9.0  # |x0| = sqrt(36 + 4 + 25 + 16)
+    assert math.isnan(s["integrated_cost"]) and math.isnan(s["iae_total"])
+    assert s["failed"] == 1.0 and s["t_end"] == 0.0 and s["n_periods"] == 1.0
+    assert math.isnan(s["time_to_ball"])  # it ends outside B_1
+    empty = M.summarize(_one_sample_log(0), np.eye(4), np.eye(2), r=1.0)
+    assert set(empty) == set(s)  # the same keys, every trajectory value nan
+    assert all(math.isnan(empty[k]) for k in ("final_state_error", "integrated_cost", "t_end"))
+    assert empty["failed"] == 1.0 and empty["n_periods"] == 0.0
+    # a flat 1-D input of a one-sample log takes its width from R
+    assert math.isnan(M.integrated_cost([0.0], [[1.0, 2.0]], [], np.eye(2), np.eye(3)))

@@ -262,3 +262,64 @@ def test_changing_extra_channels_is_recorded_as_plant_failure() -> None:
     )
     assert log.failure is not None and "extra channels changed" in log.failure.cause
     assert log.t.shape == (3,) and log.extra["node"].shape == (3,)  # first period kept
+
+
+class _Scripted:
+    """Test controller: ``u = -K x`` held; periods in ``stale`` report a failed solve."""
+
+    mode = "scripted"
+
+    def __init__(self, period: float, stale: set[int], reason: str = "solve failed: x") -> None:
+        self.period, self.stale, self.reason = period, stale, reason
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
+        u = -GAIN @ x
+        return ControlDecision(lambda tau: u, fallback=self.reason if k in self.stale else None)
+
+
+def test_failure_policy_share_of_stale_periods() -> None:
+    plant, rng = _plant(dt=0.1), np.random.default_rng(0)
+    x0 = np.array([1.0, 0.0, -1.0, 0.0])
+    # 10 periods of h = 0.1 s; 5 stale (half) is allowed, 6 is more than half
+    ok = run_closed_loop(plant, _Scripted(0.1, {1, 3, 5, 7, 9}), x0, 1.0, rng)
+    assert ok.failure is None and ok.t_end == pytest.approx(1.0)
+    bad = run_closed_loop(_plant(dt=0.1), _Scripted(0.1, {0, 1, 3, 5, 7, 9}), x0, 1.0, rng)
+    assert bad.failure is not None and bad.failure.time == pytest.approx(1.0)
+    assert bad.failure.cause == (
+        "controller failed: 6 of 10 periods (60%) applied no fresh plan, more than 50%; "
+        "last: solve failed: x"
+    )
+    assert bad.t_end == pytest.approx(1.0)  # the share rule keeps the whole run
+    # the deferred modes' designed first period and a failed sweep are not stale
+    first = _Scripted(0.1, set(range(10)), reason="first period: u = 0")
+    assert run_closed_loop(_plant(dt=0.1), first, x0, 1.0, rng).failure is None
+    missed = _Scripted(0.1, set(range(10)), reason="deadline missed")
+    assert run_closed_loop(_plant(dt=0.1), missed, x0, 1.0, rng).failure is not None
+
+
+def test_failure_policy_fallback_plan_runs_out_after_the_horizon() -> None:
+    from harness.runner import FailurePolicy
+
+    x0 = np.array([1.0, 0.0, -1.0, 0.0])
+    policy = FailurePolicy(max_stale_share=1.0, plan_horizon=0.35)
+    # fresh at k = 0 (t = 0), stale from k = 1: at t = 0.4 no plan covers the period any more
+    log = run_closed_loop(
+        _plant(dt=0.1), _Scripted(0.1, set(range(1, 10))), x0, 1.0, np.random.default_rng(0),
+        failure_policy=policy,
+    )  # fmt: skip
+    assert log.failure is not None and log.failure.time == pytest.approx(0.4)
+    assert log.failure.cause.startswith("controller failed: no fresh plan for 0.4 s, the plan ")
+    assert log.n_periods == 5 and log.t_end == pytest.approx(0.4)  # stopped before advancing
+    # a fresh plan in between restarts the clock: stale 1-3 and 5-8, never 0.35 s without one
+    log = run_closed_loop(
+        _plant(dt=0.1), _Scripted(0.1, {1, 2, 3, 5, 6, 7}), x0, 1.0, np.random.default_rng(0),
+        failure_policy=policy,
+    )  # fmt: skip
+    assert log.failure is None and log.t_end == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="max_stale_share must be in"):
+        FailurePolicy(max_stale_share=1.5)
+    with pytest.raises(ValueError, match="plan_horizon must be > 0 s"):
+        FailurePolicy(plan_horizon=0.0)

@@ -168,7 +168,8 @@ def clear_setup_cache() -> None:
 def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
     """Run one task and return its record; never raises for a failing run.
 
-    ``status`` is ``"ok"``, ``"failed"`` (the plant failed; ``cause`` says why) or ``"error"``
+    ``status`` is ``"ok"``, ``"failed"`` (the plant failed, or the controller by the failure
+    policy of ``docs/architecture.md``; ``cause`` says why) or ``"error"``
     (an exception; ``cause`` is its message, ``traceback`` the last frames).
     """
     started = time.perf_counter()
