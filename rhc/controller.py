@@ -75,9 +75,21 @@ class ControlDecision:
 
 @runtime_checkable
 class Controller(Protocol):
-    """A receding horizon controller in one mode."""
+    """A receding horizon controller in one mode: the one protocol the runner drives.
+
+    The thesis modes below and any external controller (``harness.controllers``,
+    ``docs/controllers.md``) implement it. Per run: ``reset()`` once, then at every
+    ``t_k = k h`` one ``decide(k, t_k, x_k)`` -- the slow *plan*, which may solve, predict or
+    correct, and reports the wall time of its solve -- whose ``schedule`` is the fast *act*:
+    the plant calls ``schedule(tau)`` (or its optional vectorised ``sample(taus)``) at each
+    physics step start ``tau = i dt``, ``0 <= tau < h``, and holds the value over the step.
+    A schedule must be cheap, depend on ``tau`` only, and return ``(nu,)`` floats. Randomness
+    belongs to the plant (its Generator), so equal runs give equal logs; an exception from
+    ``decide`` ends the run as a controller failure with the data kept.
+    """
 
     mode: str
+    """The mode's name; the run log is labelled with it."""
     period: float
     """Control / execution period ``h`` in s."""
 
