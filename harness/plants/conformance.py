@@ -461,8 +461,15 @@ def check_plant(
     Raises:
         PlantConformanceError: One line per violation.
     """
+    names: list[str] = []
+
+    def build() -> Plant:
+        plant = factory()
+        names.append(type(plant).__name__)
+        return plant
+
     problems = plant_problems(
-        factory,
+        build,
         x0,
         random=random,
         n_steps=n_steps,
@@ -472,5 +479,4 @@ def check_plant(
         failing_input=failing_input,
     )
     if problems:
-        name = type(factory()).__name__
-        raise PlantConformanceError(name, problems)
+        raise PlantConformanceError(names[0], problems)

@@ -14,6 +14,13 @@ it, the heading and the wheel velocities from frame sensors it adds to the scene
 (:data:`_SENSORS`, evaluated inside ``mj_step1``), and runs each physics step on Python
 floats; the failure checks run at every step.
 
+Structure (dm_control's ``Physics`` / ``Task`` split): :class:`RoverPhysics` owns MuJoCo --
+the model, the data, the sensor addresses and the one home of each read and write of a
+step (:meth:`~RoverPhysics.sense`, :meth:`~RoverPhysics.warned`,
+:meth:`~RoverPhysics.step`, :meth:`~RoverPhysics.push`); :class:`MujocoRoverPlant` is the
+task: the input map, the failure rules (``_FailureRules``) and the per-step log, and its
+``advance`` only orchestrates them.
+
 Per-step channels in :attr:`PlantSegment.extra`:
 
 | key              | shape        | unit    | meaning                                             |
@@ -21,7 +28,7 @@ Per-step channels in :attr:`PlantSegment.extra`:
 | ``accel``        | (n, 2)       | m/s^2   | measured ``p''``: finite difference of the measured |
 |                  |              |         | off-axis velocities over each step                  |
 | ``g``            | (n, 2)       | m/s^2   | ``accel - u``: the model mismatch                   |
-| ``qpos``         | (n+1, 9)     | m, -, rad | rover pose for replay (:class:`ReplayScene`)      |
+| ``qpos``         | (n+1, 9)     | m, -, rad | rover pose for replay (``RoverReplayScene``)      |
 | ``heading``      | (n+1,)       | rad     | chassis heading ``th``                              |
 | ``yaw_rate``     | (n+1,)       | rad/s   | world yaw rate ``w``                                |
 | ``wheel_torque`` | (n, 2)       | N m     | applied joint torques (right, left)                 |
