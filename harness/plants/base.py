@@ -15,11 +15,12 @@ registered kind):
 * ``advance(schedule, n)`` takes an integer ``n >= 1`` (anything else: ``ValueError``) and
   evaluates the schedule only at the step starts ``tau = i * dt``, ``i = 0..n-1``; the input
   is held over each step and ``segment.u[i]`` is ``schedule(i * dt)``.
-* The segment's ``t`` is ``time`` before the call plus ``k * dt`` (``t[0]`` the old time,
-  float64), ``x`` is ``(m+1, nx)``, ``u`` is ``(m, nu)`` and every ``extra`` channel has
-  ``m`` or ``m+1`` rows, with ``m = n`` unless the plant failed. Afterwards ``time`` is
-  ``t[-1]`` and ``measure()`` is ``x[-1]``, exactly.
-* A failure (diverged, flipped, a non-finite input, ...) is never raised: the segment
+* The segment's ``t`` is float64, ``t[0]`` the ``time`` before the call and ``t[k]`` that
+  plus ``k * dt`` (to rounding); ``x`` is ``(m+1, nx)``, ``u`` is ``(m, nu)`` and every
+  ``extra`` channel has ``m`` or ``m+1`` rows, with ``m = n`` unless the plant failed.
+  Afterwards ``time`` is ``t[-1]`` and ``measure()`` is ``x[-1]``, exactly.
+* A plant failure (diverged, flipped, a non-finite input, ...) is never raised (a schedule
+  value of the wrong shape is a programming error and raises ``ValueError``): the segment
   carries a :class:`PlantFailure` whose time lies in ``[t[-1], t[0] + n dt]``, its arrays end
   at the last good step. **A failure sticks:** every later ``advance`` steps nothing and
   returns :func:`stopped_segment` (one node at the unchanged ``time`` and ``measure()``, no
