@@ -2,11 +2,16 @@
 
 A golden file ``harness/goldens/<scenario>.json`` stores, per controller mode, the
 final-state error norm ``|x(t_end)|_2`` and the integrated cost
-``int_0^t_end (x'Qx + u'Ru) dt`` of one seeded run, with the tolerance band
-``|got - want| <= abs + rel |want|`` stated in the file (taken from the scenario's
-``[goldens]`` table when blessed). :func:`bless` rewrites a file deterministically
-(sorted keys, fixed indentation, values rounded to 12 significant digits) so its diff
-is reviewable; :func:`check` re-runs the scenario and compares.
+``int_0^t_end (x'Qx + u'Ru) dt`` of one seeded run, and the modes whose run ended in a
+plant failure. The tolerance band ``|got - want| <= abs + rel |want|`` is always the
+scenario's ``[goldens]`` table (validated there: finite, non-negative, capped); the file
+repeats the band it was blessed with, for the reader, and a file whose band differs from
+the scenario's is reported, never used. :func:`bless` rewrites a file deterministically
+(sorted keys, fixed indentation, values rounded to 12 significant digits) so its diff is
+reviewable; :func:`check` re-runs the scenario's modes and compares: a number outside its
+band, a mode whose plant-failure status changed, a mode in the golden that was not run or a
+run mode without a golden each fail the check. A malformed golden file is one line naming
+the file, the field, what was found and what was expected.
 """
 
 from __future__ import annotations
@@ -20,10 +25,13 @@ from pathlib import Path
 from typing import Any
 
 from harness import metrics
-from harness.scenario import Scenario, load_scenario
+from harness.scenario import GoldenSpec, Scenario, load_scenario
 
 GOLDENS_DIR = Path(str(resources.files("harness") / "goldens"))
 """Folder of the golden files (``<scenario name>.json``)."""
+
+QUANTITIES = ("final_state_error", "integrated_cost")
+"""What a golden stores per mode (the keys of :func:`measure_log`)."""
 
 FORMAT_VERSION = 1
 """Version of the golden file layout."""
@@ -53,8 +61,9 @@ class Golden:
     Attributes:
         scenario: Scenario name (also the file name).
         seed: Seed of the runs.
-        rel: Relative tolerance.
-        abs: Absolute tolerance (units of each quantity).
+        rel: Relative tolerance it was blessed with (informative: checks use the
+            scenario's ``[goldens]``).
+        abs: Absolute tolerance it was blessed with (units of each quantity; informative).
         values: ``{mode: {quantity: value}}``.
         failed: Modes whose run ended in a plant failure when blessed (kept, flagged).
     """
@@ -87,26 +96,80 @@ class Golden:
 
     @classmethod
     def from_json(cls, text: str, source: str = "<string>") -> Golden:
-        """Parse a golden file; raises ValueError naming ``source`` on a malformed one."""
-        try:
-            data = json.loads(text)
-            if data.get("format") != FORMAT_VERSION:
-                raise ValueError(f"format {data.get('format')!r}, expected {FORMAT_VERSION}")
-            tol = data["tolerance"]
-            values = {
-                str(m): {str(q): float(v) for q, v in vals.items()}
-                for m, vals in data["modes"].items()
-            }
-            return cls(
-                scenario=str(data["scenario"]),
-                seed=int(data["seed"]),
-                rel=float(tol["rel"]),
-                abs=float(tol["abs"]),
-                values=values,
-                failed=tuple(data.get("failed_modes", ())),
+        """Parse and validate a golden file.
+
+        Raises:
+            GoldenFileError: not JSON, or a field missing, of the wrong type or not finite;
+                one line naming ``source``, the field, what was found and what was expected.
+        """
+
+        def bad(field: str, found: object, expected: str) -> GoldenFileError:
+            shown = repr(found)
+            shown = shown if len(shown) <= 60 else shown[:57] + "..."
+            return GoldenFileError(
+                f"{source}: malformed golden file: {field}: found {shown}; expected {expected}"
             )
-        except (ValueError, KeyError, TypeError, AttributeError) as err:
-            raise ValueError(f"{source}: malformed golden file: {err}") from None
+
+        def constant(name: str) -> float:
+            raise bad("(text)", name, "finite JSON numbers (NaN and Infinity are not JSON)")
+
+        try:
+            data = json.loads(text, parse_constant=constant)
+        except json.JSONDecodeError as err:
+            raise GoldenFileError(f"{source}: malformed golden file: not JSON: {err}") from None
+        except RecursionError:
+            raise bad("(text)", "arrays or objects nested too deeply", "a golden file") from None
+        if not isinstance(data, dict):
+            raise bad("(top level)", type(data).__name__, "a JSON object")
+        for key in ("format", "scenario", "seed", "tolerance", "modes"):
+            if key not in data:
+                raise bad(key, "nothing", "the field (re-bless to rewrite the file)")
+        if data["format"] != FORMAT_VERSION:
+            raise bad("format", data["format"], str(FORMAT_VERSION))
+        if not isinstance(data["scenario"], str):
+            raise bad("scenario", data["scenario"], "the scenario name, a string")
+        seed = data["seed"]
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise bad("seed", seed, "an integer >= 0")
+        tol = data["tolerance"]
+        if not isinstance(tol, dict):
+            raise bad("tolerance", tol, "an object with rel and abs")
+        for key in ("rel", "abs"):
+            if not _is_finite_number(tol.get(key)):
+                raise bad(f"tolerance.{key}", tol.get(key, "nothing"), "a finite number")
+        modes = data["modes"]
+        if not isinstance(modes, dict) or not modes:
+            raise bad("modes", modes, "a non-empty object {mode: {quantity: value}}")
+        values: dict[str, dict[str, float]] = {}
+        for mode, vals in modes.items():
+            if not isinstance(vals, dict) or set(vals) != set(QUANTITIES):
+                found = sorted(vals) if isinstance(vals, dict) else vals
+                raise bad(f"modes.{mode}", found, f"exactly the quantities {list(QUANTITIES)}")
+            for quantity, value in vals.items():
+                if not _is_finite_number(value):
+                    raise bad(f"modes.{mode}.{quantity}", value, "a finite number")
+            values[mode] = {q: float(v) for q, v in vals.items()}
+        failed = data.get("failed_modes", [])
+        if not isinstance(failed, list) or not all(
+            isinstance(m, str) and m in values for m in failed
+        ):
+            raise bad("failed_modes", failed, f"a list of modes among {sorted(values)}")
+        return cls(
+            scenario=data["scenario"],
+            seed=seed,
+            rel=float(tol["rel"]),
+            abs=float(tol["abs"]),
+            values=values,
+            failed=tuple(failed),
+        )
+
+
+class GoldenFileError(ValueError):
+    """A golden file is unreadable or malformed; the message is one line naming the file."""
+
+
+def _is_finite_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _round(value: float) -> float:
@@ -165,9 +228,20 @@ def scenarios_with_goldens(goldens_dir: Path | str = GOLDENS_DIR) -> list[str]:
 
 
 def load_golden(name: str, goldens_dir: Path | str = GOLDENS_DIR) -> Golden:
-    """Read the golden of scenario ``name``; FileNotFoundError when it has none."""
+    """Read the golden of scenario ``name``.
+
+    Raises:
+        FileNotFoundError: the scenario has no golden file.
+        GoldenFileError: the file is unreadable or malformed (one line naming it).
+    """
     path = golden_path(name, goldens_dir)
-    return Golden.from_json(path.read_text(encoding="utf-8"), source=str(path))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise
+    except (OSError, UnicodeDecodeError) as err:
+        raise GoldenFileError(f"{path}: unreadable golden file: {err}") from None
+    return Golden.from_json(text, source=str(path))
 
 
 def measure(
@@ -208,24 +282,42 @@ def bless(
 
 
 def compare(
-    golden: Golden, values: Mapping[str, Mapping[str, float]], failed: Sequence[str] = ()
+    golden: Golden,
+    values: Mapping[str, Mapping[str, float]],
+    failed: Sequence[str] = (),
+    *,
+    band: GoldenSpec,
 ) -> Report:
-    """Compare measured values with a golden."""
+    """Compare measured values with a golden, in the scenario's tolerance ``band``.
+
+    Args:
+        golden: The golden.
+        values: ``{mode: {quantity: value}}`` of the modes that were run.
+        failed: Modes whose run ended in a plant failure.
+        band: The scenario's ``[goldens]`` table, ``|got - want| <= abs + rel |want|``; a
+            golden file recording another band is reported as a problem.
+    """
     problems = []
+    if (golden.rel, golden.abs) != (band.rel, band.abs):
+        problems.append(
+            f"the golden file records the band rel {golden.rel:g}, abs {golden.abs:g} but the "
+            f"scenario's [goldens] is rel {band.rel:g}, abs {band.abs:g} (used); re-bless to "
+            "record it"
+        )
     for mode in sorted(set(golden.values) - set(values)):
         problems.append(f"mode {mode!r} has a golden but was not run")
     for mode in sorted(set(values) - set(golden.values)):
         problems.append(f"mode {mode!r} was run but has no golden (re-bless to add it)")
-    for mode in sorted(set(failed) ^ set(golden.failed)):
-        was = "failed" if mode in golden.failed else "succeeded"
-        problems.append(f"mode {mode!r} {was} when blessed and does not now")
+    for mode in sorted((set(failed) ^ set(golden.failed)) & set(values) & set(golden.values)):
+        was, now = ("failed", "succeeded") if mode in golden.failed else ("succeeded", "failed")
+        problems.append(f"mode {mode!r} {was} (plant failure) when blessed and now {now}")
     comparisons = []
     for mode in golden.values:
         if mode not in values:
             continue
         for quantity, want in sorted(golden.values[mode].items()):
             got = float(values[mode].get(quantity, math.nan))
-            tol = golden.abs + golden.rel * abs(want)
+            tol = band.abs + band.rel * abs(want)
             comparisons.append(Comparison(mode, quantity, want, got, tol))
     return Report(golden.scenario, tuple(comparisons), tuple(problems))
 
@@ -235,11 +327,15 @@ def check(
     modes: Sequence[str] | None = None,
     goldens_dir: Path | str = GOLDENS_DIR,
 ) -> Report:
-    """Re-run a scenario with its golden's seed and compare.
+    """Re-run a scenario's modes with its golden's seed and compare in its ``[goldens]`` band.
+
+    A malformed golden file, or one for another scenario, gives a report with that one
+    problem and nothing run.
 
     Args:
         scenario: A scenario, or a library name / file path, with a golden file.
-        modes: Only these modes (default: every mode in the golden).
+        modes: Only these modes (default: the scenario's ``controller.modes``); the golden's
+            other modes are then not compared.
         goldens_dir: Folder of the golden files.
 
     Raises:
@@ -247,9 +343,18 @@ def check(
     """
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
-    golden = load_golden(scenario.name, goldens_dir)
-    run_modes = tuple(golden.values) if modes is None else tuple(modes)
-    values, failed = measure(scenario, golden.seed, run_modes)
+    try:
+        golden = load_golden(scenario.name, goldens_dir)
+    except GoldenFileError as err:
+        return Report(scenario.name, (), (str(err),))
+    if golden.scenario != scenario.name:
+        path = golden_path(scenario.name, goldens_dir)
+        return Report(
+            scenario.name,
+            (),
+            (f"{path}: golden file is for scenario {golden.scenario!r}, not {scenario.name!r}",),
+        )
+    run_modes = tuple(scenario.modes if modes is None else modes)
     if modes is not None:
         golden = Golden(
             scenario=golden.scenario,
@@ -259,4 +364,5 @@ def check(
             values={m: v for m, v in golden.values.items() if m in run_modes},
             failed=tuple(m for m in golden.failed if m in run_modes),
         )
-    return compare(golden, values, failed)
+    values, failed = measure(scenario, golden.seed, run_modes)
+    return compare(golden, values, failed, band=scenario.goldens)

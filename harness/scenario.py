@@ -747,14 +747,20 @@ def _parse_robustness(data: Mapping[str, Any]) -> RobustnessSpec | None:
     return spec
 
 
+GOLDEN_CAPS = {"rel": 0.1, "abs": 0.1}
+"""Largest ``[goldens]`` tolerances: a band wider than 10 % (or 0.1 in a quantity's units)
+checks nothing; goldens are for deterministic runs, whose bands are far below."""
+
+
 def _parse_goldens(data: Mapping[str, Any]) -> GoldenSpec:
     table = _optional_table(data, "goldens")
     if table is None:
         return GoldenSpec()
     spec = build_dataclass(GoldenSpec, table, "goldens")
-    for key in ("rel", "abs"):
-        if getattr(spec, key) < 0:
-            raise FieldError(f"goldens.{key}", f"found {getattr(spec, key)}; expected >= 0")
+    for key, cap in GOLDEN_CAPS.items():
+        value = getattr(spec, key)
+        if not 0 <= value <= cap:  # NaN fails it too
+            raise FieldError(f"goldens.{key}", f"found {value}; expected a number in [0, {cap}]")
     return spec
 
 

@@ -21,6 +21,7 @@ from harness.scenario import list_scenarios, load_scenario, parse_scenario
 REPO = Path(__file__).resolve().parents[1]
 LIBRARY_CH4 = REPO / "harness" / "scenarios" / "thesis_ch4_delay_v1.toml"
 LIBRARY_CH3 = REPO / "harness" / "scenarios" / "thesis_ch3_bounded_perturbation_v1.toml"
+LIBRARY_CH2 = REPO / "harness" / "scenarios" / "thesis_ch2_double_integrator_v1.toml"
 SUBPROCESS_TIMEOUT = 300  # s; a hang guard only, never a performance threshold
 
 
@@ -154,6 +155,35 @@ def test_regress_ok_then_mismatch_after_tampering(tmp_path):
     assert "FAIL corrected" in bad.stdout
 
 
+def test_regress_a_loosened_or_malformed_golden_fails_in_one_line(tmp_path):
+    """The file's own band of 1e9 does not make regress pass a changed value, and a golden
+    that is not JSON is one FAIL line (exit 1, no traceback)."""
+    case = _short_case(tmp_path, LIBRARY_CH2, duration=1.0)
+    goldens = tmp_path / "goldens"
+    bless = _cli("regress", "--bless", "--goldens", str(goldens), str(case), cwd=tmp_path)
+    assert bless.returncode == 0, bless.stderr
+    path = goldens / "thesis_ch2_double_integrator_v1.json"
+    data = json.loads(path.read_text(encoding="utf-8"))
+    data["tolerance"] = {"rel": 1e9, "abs": 1e9}
+    data["modes"]["ideal"]["integrated_cost"] *= 1.5
+    path.write_text(json.dumps(data), encoding="utf-8")
+    loose = _cli("regress", "--goldens", str(goldens), str(case), cwd=tmp_path)
+    assert loose.returncode == 1, loose.stdout + loose.stderr
+    assert "FAIL ideal       integrated_cost" in loose.stdout
+    assert "FAIL the golden file records the band rel 1e+09, abs 1e+09" in loose.stdout
+    path.write_text('{"format": 1, "modes": ', encoding="utf-8")
+    bad = _cli("regress", "--goldens", str(goldens), str(case), cwd=tmp_path)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr, bad.stderr
+    fails = [line for line in bad.stdout.splitlines() if "FAIL" in line]
+    why = "not JSON: Expecting value: line 1 column 24 (char 23)"
+    assert fails == [f"  FAIL {path}: malformed golden file: {why}"]
+
+
+def _default_sigint() -> None:
+    """In the child before it starts: SIGINT back to its default action."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_exits_130_and_writes_nothing(tmp_path):
     case = _short_case(tmp_path, duration=2000.0)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -164,6 +194,9 @@ def test_ctrl_c_exits_130_and_writes_nothing(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # A child inherits an ignored SIGINT (pytest started in the background, nohup, some CI
+        # runners) and Python then keeps ignoring it: restore the default so Ctrl-C arrives.
+        preexec_fn=_default_sigint,
     )
     try:
         line = proc.stderr.readline()  # the start message: the runs are under way
