@@ -338,3 +338,42 @@ def test_dompc_mode_closed_loop_matches_ideal(do_mpc_available):
     assert dompc["integrated_cost"] == pytest.approx(ideal["integrated_cost"], rel=1e-3)
     assert math.isfinite(dompc["solve_time_p95"]) and dompc["solve_time_median"] > 0
     assert np.all(np.isfinite(logs["dompc"].info["nlp_iterations"]))
+
+
+def test_cli_compare_runs_an_external_mode_and_refuses_a_missing_package(
+    lqr_hold, tmp_path, capsys
+):
+    import json
+
+    from harness.cli import EXIT_OK, EXIT_USAGE, main
+
+    out = tmp_path / "cmp"
+    code = main(
+        ["compare", "thesis_ch4_delay_v1", "--modes", f"ideal,{lqr_hold}", "--out", str(out)]
+    )
+    assert code == EXIT_OK
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"ideal", lqr_hold}
+    assert metrics[lqr_hold]["solve_time_median"] == 0.0
+    assert (out / f"trajectories_{lqr_hold}.npz").is_file()
+    capsys.readouterr()
+    CONTROLLERS["needs_pkg"] = ControllerEntry(
+        factory=_hold_factory, requires=("no_such_module_for_rhc",), extra="nothing"
+    )
+    try:
+        code = main(
+            [
+                "compare",
+                "thesis_ch4_delay_v1",
+                "--modes",
+                "ideal,needs_pkg",
+                "--out",
+                str(tmp_path / "refused"),
+            ]
+        )
+    finally:
+        CONTROLLERS.pop("needs_pkg", None)
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE
+    assert "mode 'needs_pkg' needs the package(s) no_such_module_for_rhc" in err
+    assert "Traceback" not in err and not (tmp_path / "refused").exists()
