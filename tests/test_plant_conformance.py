@@ -8,7 +8,12 @@ import pytest
 
 from harness.plants import PLANTS, build_plant, params_type
 from harness.plants.base import PlantFailure, PlantSegment, check_n_steps, stopped_segment
-from harness.plants.conformance import PlantConformanceError, check_plant, plant_problems
+from harness.plants.conformance import (
+    CheckSettings,
+    PlantConformanceError,
+    check_plant,
+    plant_problems,
+)
 from harness.plants.disturbances import make_disturbance
 from rhc.models import double_integrator_2d
 
@@ -30,7 +35,7 @@ def _factory(kind: str, noisy: bool):
 @pytest.mark.parametrize("noisy", [False, True], ids=["deterministic", "random"])
 @pytest.mark.parametrize("kind", sorted(PLANTS))
 def test_every_registered_plant_keeps_the_contract(kind: str, noisy: bool) -> None:
-    check_plant(_factory(kind, noisy), X0, random=noisy, n_steps=12, segments=3)
+    check_plant(_factory(kind, noisy), X0, CheckSettings(random=noisy, n_steps=12))
 
 
 # -- a correct toy plant and broken variants of it ------------------------------------------
@@ -174,8 +179,9 @@ class _Float32(_Toy):
 
 
 def test_a_correct_toy_plant_passes_and_its_steps_are_the_exact_zoh_solution() -> None:
-    assert plant_problems(_Toy, np.array([1.0, -0.5]), random=False) == []
-    assert plant_problems(lambda: _Toy(noise=0.1), np.array([1.0, -0.5]), random=True) == []
+    x0, settings = np.array([1.0, -0.5]), CheckSettings(random=False)
+    assert plant_problems(_Toy, x0, settings) == []
+    assert plant_problems(lambda: _Toy(noise=0.1), x0, CheckSettings(random=True)) == []
     # independent truth for the toy itself: x(t) = x0 + v0 t + u t^2 / 2 at constant u
     plant = _Toy()
     plant.reset(np.array([1.0, -0.5]), np.random.default_rng(0))
@@ -190,7 +196,7 @@ def test_a_correct_toy_plant_passes_and_its_steps_are_the_exact_zoh_solution() -
         (_SamplesMidStep, False, "the schedule must be asked only at the step starts i dt"),
         (_DriftingClock, False, "t[1] must be t[0] + 1 dt"),
         (_LeakyReset, False, "time after reset must be 0.0 s"),
-        (_HiddenRandom, True, "two fresh plants with seed 0 differ in segment 0, x"),
+        (_HiddenRandom, True, "two fresh plants with seed 0 differ: segment 0 differs in x"),
         (_Forgetful, False, "advance 1 after the failure: must carry the same failure"),
         (_Raising, False, "raised FloatingPointError: input is NaN"),
         (_StaleMeasure, False, "measure() after advance must equal x[-1]"),
@@ -200,21 +206,22 @@ def test_a_correct_toy_plant_passes_and_its_steps_are_the_exact_zoh_solution() -
     ids=lambda v: v.__name__ if isinstance(v, type) else None,
 )
 def test_the_check_catches_a_broken_plant(broken: type, random: bool, expected: str) -> None:
-    problems = plant_problems(broken, np.array([1.0, -0.5]), random=random)
+    settings = CheckSettings(random=random)
+    problems = plant_problems(broken, np.array([1.0, -0.5]), settings)
     assert any(expected in p for p in problems), problems
     with pytest.raises(PlantConformanceError, match="breaks the plant contract"):
-        check_plant(broken, np.array([1.0, -0.5]), random=random)
+        check_plant(broken, np.array([1.0, -0.5]), settings)
 
 
 def test_a_deterministic_plant_claimed_random_is_caught() -> None:
-    problems = plant_problems(_Toy, np.array([1.0, -0.5]), random=True)
+    problems = plant_problems(_Toy, np.array([1.0, -0.5]), CheckSettings(random=True))
     assert problems == [
         "determinism: seeds 0 and 1 give identical segments, expected different ones (random=True)"
     ]
 
 
 def test_bad_arguments_are_refused() -> None:
-    with pytest.raises(ValueError, match="n_steps must be an integer >= 1, got 0"):
-        plant_problems(_Toy, n_steps=0)
+    with pytest.raises(ValueError, match="CheckSettings.n_steps must be an integer >= 1, got 0"):
+        CheckSettings(n_steps=0)
     with pytest.raises(ValueError, match=r"seeds must be two different integers, got \(3, 3\)"):
-        plant_problems(_Toy, seeds=(3, 3))
+        CheckSettings(seeds=(3, 3))

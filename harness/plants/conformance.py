@@ -4,9 +4,9 @@ The contract is written down in :mod:`harness.plants.base`; :func:`check_plant` 
 any plant, the way Gymnasium's ``env_checker`` runs an environment through its API, and
 the test suite runs it on every registered plant kind. Use it on a plant of your own::
 
-    from harness.plants.conformance import check_plant
+    from harness.plants.conformance import CheckSettings, check_plant
 
-    check_plant(lambda: MyPlant(...), x0=np.zeros(4), random=False)
+    check_plant(lambda: MyPlant(...), np.zeros(4), CheckSettings(random=False))
 
 What is checked (each violation is one line of :class:`PlantConformanceError`):
 
@@ -110,24 +110,32 @@ class _Checker:
     """Collects the violations of one :func:`check_plant` call."""
 
     def __init__(
-        self,
-        factory: PlantFactory,
-        x0: np.ndarray | None,
-        n_steps: int,
-        segments: int,
-        seeds: tuple[int, int],
-        input_scale: float,
+        self, factory: PlantFactory, x0: np.ndarray | None, settings: CheckSettings
     ) -> None:
         self.factory = factory
         self.x0_given = x0
-        self.n = n_steps
-        self.segments = segments
-        self.seeds = seeds
-        self.scale = input_scale
+        self.settings = settings
+        self.n = settings.n_steps
+        self.segments = settings.segments
+        self.seeds = (int(settings.seeds[0]), int(settings.seeds[1]))
+        self.scale = settings.input_scale
         self.problems: list[str] = []
 
     def fail(self, message: str) -> None:
         self.problems.append(message)
+
+    def compare(
+        self, want: list[PlantSegment], got: list[PlantSegment] | None, message: str
+    ) -> None:
+        """``message`` and the first difference unless two runs are bit-identical (nothing
+        when ``got`` did not complete: its problems are reported already)."""
+        if got is None:
+            return
+        for j, (a, b) in enumerate(zip(want, got, strict=True)):
+            diff = _same(a, b)
+            if diff is not None:
+                self.fail(f"{message}: segment {j} differs in {diff}")
+                return
 
     def fresh(self, seed: int) -> Plant:
         plant = self.factory()
@@ -263,32 +271,19 @@ class _Checker:
                 self.fail(f"{label}: u[{i}] must be schedule({i} dt) = {want}, found {seg.u[i]}")
                 break
 
-    def determinism(self, first: list[PlantSegment], random: bool | None) -> None:
+    def determinism(self, first: list[PlantSegment]) -> None:
         s0, s1 = self.seeds
+        random = self.settings.random
         again = self.run(self.fresh(s0), sampled=False, label=f"second fresh plant, seed {s0}")
-        if again is not None:
-            for j, (a, b) in enumerate(zip(first, again, strict=True)):
-                diff = _same(a, b)
-                if diff is not None:
-                    self.fail(
-                        f"determinism: two fresh plants with seed {s0} differ in "
-                        f"segment {j}, {diff}"
-                    )
-                    break
+        self.compare(first, again, f"determinism: two fresh plants with seed {s0} differ")
         plant = self.fresh(s0)
         self.run(plant, sampled=False, label="before a second reset")
         plant.reset(self.x0(plant), np.random.default_rng(s0))
         self.after_reset(plant)
         rerun = self.run(plant, sampled=False, label=f"after a second reset, seed {s0}")
-        if rerun is not None:
-            for j, (a, b) in enumerate(zip(first, rerun, strict=True)):
-                diff = _same(a, b)
-                if diff is not None:
-                    self.fail(
-                        f"determinism: a reset plant differs from a fresh one (seed "
-                        f"{s0}) in segment {j}, {diff}"
-                    )
-                    break
+        self.compare(
+            first, rerun, f"determinism: a reset plant differs from a fresh one (seed {s0})"
+        )
         if random is None:
             return
         other = self.run(self.fresh(s1), sampled=False, label=f"seed {s1}")
@@ -306,13 +301,13 @@ class _Checker:
                 "identical ones (random=False: randomness not from the reset's rng)"
             )
 
-    def failure(self, failing_input: np.ndarray | None, reference: list[PlantSegment]) -> None:
-        s0 = self.seeds[0]
+    def failure(self, reference: list[PlantSegment]) -> None:
+        s0, given = self.seeds[0], self.settings.failing_input
         plant = self.fresh(s0)
-        bad = np.full(int(plant.nu), np.nan) if failing_input is None else failing_input
+        bad = np.full(int(plant.nu), np.nan) if given is None else np.array(given, dtype=float)
         t_before, x_before = plant.time, plant.measure()
         try:
-            raw = plant.advance(_constant(np.asarray(bad, dtype=float)), self.n)
+            raw = plant.advance(_constant(bad), self.n)
         except Exception as exc:  # the contract: a failure is reported, never raised
             self.fail(
                 f"failure: advance with input {bad} raised {type(exc).__name__}: {exc}; "
@@ -358,15 +353,7 @@ class _Checker:
         plant.reset(self.x0(plant), np.random.default_rng(s0))
         self.after_reset(plant)
         after = self.run(plant, sampled=False, label="after a reset that follows a failure")
-        if after is not None:
-            for j, (a, b) in enumerate(zip(reference, after, strict=True)):
-                diff = _same(a, b)
-                if diff is not None:
-                    self.fail(
-                        f"failure: after reset the plant must run as a fresh one, "
-                        f"segment {j} differs in {diff}"
-                    )
-                    break
+        self.compare(reference, after, "failure: after reset the plant must run as a fresh one")
 
     def step_counts(self) -> None:
         plant = self.fresh(self.seeds[0])
@@ -384,22 +371,11 @@ class _Checker:
             self.fail(f"advance(schedule, {bad!r}) must raise ValueError, it returned")
 
 
-def plant_problems(
-    factory: PlantFactory,
-    x0: np.ndarray | None = None,
-    *,
-    random: bool | None = None,
-    n_steps: int = 10,
-    segments: int = 3,
-    seeds: tuple[int, int] = (0, 1),
-    input_scale: float = 0.1,
-    failing_input: np.ndarray | None = None,
-) -> list[str]:
-    """The violations of the plant contract by the plants ``factory`` builds (empty: none).
+@dataclass(frozen=True)
+class CheckSettings:
+    """How :func:`check_plant` exercises a plant.
 
-    Args:
-        factory: Builds a fresh plant (and fresh disturbance objects) per call.
-        x0: Initial state ``(nx,)`` for every reset (default zeros).
+    Attributes:
         random: Whether the plant draws randomness from the reset's generator (different
             seeds must then give different segments); False: seeds must not matter; None:
             not checked.
@@ -409,18 +385,44 @@ def plant_problems(
         input_scale: Amplitude of the benign test input ``scale * sin(3 k tau + k)`` in the
             plant's input units (small enough that the plant must not fail on it).
         failing_input: A constant input ``(nu,)`` that makes the plant fail within
-            ``n_steps`` (default NaN).
-
-    Raises:
-        ValueError: Bad arguments (``n_steps``, ``segments``, equal ``seeds``).
+            ``n_steps`` (None: NaN).
     """
-    if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
-        raise ValueError(f"check_plant: n_steps must be an integer >= 1, got {n_steps!r}")
-    if isinstance(segments, bool) or not isinstance(segments, int) or segments < 1:
-        raise ValueError(f"check_plant: segments must be an integer >= 1, got {segments!r}")
-    if len(seeds) != 2 or seeds[0] == seeds[1]:
-        raise ValueError(f"check_plant: seeds must be two different integers, got {seeds!r}")
-    c = _Checker(factory, x0, n_steps, segments, (int(seeds[0]), int(seeds[1])), input_scale)
+
+    random: bool | None = None
+    n_steps: int = 10
+    segments: int = 3
+    seeds: tuple[int, int] = (0, 1)
+    input_scale: float = 0.1
+    failing_input: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("n_steps", "segments"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"CheckSettings.{name} must be an integer >= 1, got {v!r}")
+        if len(self.seeds) != 2 or self.seeds[0] == self.seeds[1]:
+            raise ValueError(
+                f"CheckSettings.seeds must be two different integers, got {self.seeds!r}"
+            )
+        if not (math.isfinite(self.input_scale) and self.input_scale >= 0):
+            raise ValueError(
+                f"CheckSettings.input_scale must be a finite number >= 0, got {self.input_scale!r}"
+            )
+
+
+def plant_problems(
+    factory: PlantFactory,
+    x0: np.ndarray | None = None,
+    settings: CheckSettings | None = None,
+) -> list[str]:
+    """The violations of the plant contract by the plants ``factory`` builds (empty: none).
+
+    Args:
+        factory: Builds a fresh plant (and fresh disturbance objects) per call.
+        x0: Initial state ``(nx,)`` for every reset (None: zeros).
+        settings: How to exercise the plant (None: the :class:`CheckSettings` defaults).
+    """
+    c = _Checker(factory, x0, CheckSettings() if settings is None else settings)
     plant = factory()
     if not c.attributes(plant):
         return c.problems
@@ -430,17 +432,9 @@ def plant_problems(
     if first is None:
         return c.problems
     sampled = c.run(c.fresh(c.seeds[0]), sampled=True, label="sampled schedule")
-    if sampled is not None:
-        for j, (a, b) in enumerate(zip(first, sampled, strict=True)):
-            diff = _same(a, b)
-            if diff is not None:
-                c.fail(
-                    f"a schedule with sample() must give the per-step segments, segment {j} "
-                    f"differs in {diff}"
-                )
-                break
-    c.determinism(first, random)
-    c.failure(failing_input, first)
+    c.compare(first, sampled, "a schedule with sample() must give the per-step segments")
+    c.determinism(first)
+    c.failure(first)
     c.step_counts()
     return c.problems
 
@@ -448,15 +442,9 @@ def plant_problems(
 def check_plant(
     factory: PlantFactory,
     x0: np.ndarray | None = None,
-    *,
-    random: bool | None = None,
-    n_steps: int = 10,
-    segments: int = 3,
-    seeds: tuple[int, int] = (0, 1),
-    input_scale: float = 0.1,
-    failing_input: np.ndarray | None = None,
+    settings: CheckSettings | None = None,
 ) -> None:
-    """Run :func:`plant_problems` (same arguments) and raise if the plant breaks the contract.
+    """Run :func:`plant_problems` and raise if the plant breaks the contract.
 
     Raises:
         PlantConformanceError: One line per violation.
@@ -468,15 +456,6 @@ def check_plant(
         names.append(type(plant).__name__)
         return plant
 
-    problems = plant_problems(
-        build,
-        x0,
-        random=random,
-        n_steps=n_steps,
-        segments=segments,
-        seeds=seeds,
-        input_scale=input_scale,
-        failing_input=failing_input,
-    )
+    problems = plant_problems(build, x0, settings)
     if problems:
         raise PlantConformanceError(names[0], problems)
