@@ -82,10 +82,12 @@ def test_the_pair_differs_only_in_the_engine():
 
 def test_similar_physics_only_g(outcomes):
     # The two engines' perturbation g differ in contact and loss models; their mean |g| along
-    # the same closed loop agrees within 20 % (measured: within 3 %).
+    # the same closed loop agrees within 2 % (measured 2026-12-15: pymunk below MuJoCo by
+    # 0.61 % ideal, 0.48 % unmodified, 0.45 % corrected, on |g| ~ 0.1 m/s^2; both runs are
+    # deterministic, so the margin is for model changes, not noise).
     for mode in MODES:
         g_mj, g_pm = outcomes["mujoco"][mode][2], outcomes["pymunk"][mode][2]
-        assert g_pm == pytest.approx(g_mj, rel=0.2), mode
+        assert g_pm == pytest.approx(g_mj, rel=0.02), mode
 
 
 @pytest.mark.parametrize("metric", [0, 1], ids=["final_error", "integrated_cost"])
@@ -102,10 +104,11 @@ def test_engines_rank_the_modes_alike(outcomes, metric):
 
 def test_engines_agree_on_how_much_the_correction_recovers(outcomes):
     # Share of the delay's final-error penalty (unmodified - ideal) the correction removes.
-    # Measured: 0.79 (MuJoCo) and 0.78 (pymunk); the engines must agree within 0.15.
+    # Measured 2026-12-15: 0.7872 (MuJoCo) and 0.7868 (pymunk); the engines must agree
+    # within 0.05.
     share = {}
     for engine, m in outcomes.items():
         ideal, unmod, corr = (m[k][0] for k in ("ideal", "unmodified", "corrected"))
         share[engine] = (unmod - corr) / (unmod - ideal)
     assert share["mujoco"] > 0.5 and share["pymunk"] > 0.5
-    assert abs(share["mujoco"] - share["pymunk"]) < 0.15
+    assert abs(share["mujoco"] - share["pymunk"]) < 0.05
