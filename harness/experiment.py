@@ -164,7 +164,10 @@ def build_controller(setup: Setup, mode: str) -> Controller:
 
     spec = setup.scenario.controller
     if controllers.is_external(mode):
-        return controllers.make_external(mode, setup, spec.period, spec.params(mode))
+        try:
+            return controllers.make_external(mode, setup, spec.period, spec.params(mode))
+        except (ValueError, TypeError) as err:  # the controller refuses this scenario
+            raise ScenarioError(f"{setup.scenario.source}: controller.{mode}: {err}") from None
     return make_controller(spec.settings(mode), setup.solver)
 
 
@@ -173,8 +176,13 @@ def run_mode(
     mode: str,
     seed: int,
     progress: ProgressCallback | None = None,
+    *,
+    controller: Controller | None = None,
 ):
     """One closed-loop run of ``mode`` with a fresh plant, controller and Generator(seed).
+
+    ``controller``: a controller of ``mode`` built by :func:`build_controller` for this run
+    (it is reset at the start), else one is built here.
 
     The run is marked failed by ``harness.runner.FailurePolicy`` with the OCP's horizon as
     the plan horizon (the failure policy of ``docs/architecture.md``).
@@ -189,7 +197,7 @@ def run_mode(
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     plant = build_plant_for(scenario, setup.model)
-    controller = build_controller(setup, mode)
+    controller = build_controller(setup, mode) if controller is None else controller
     rng = np.random.default_rng(int(seed))
     return run_closed_loop(
         plant,
@@ -237,6 +245,8 @@ def compare_scenario(
     Returns:
         ``{mode: RunLog}`` in the order of ``modes``.
     """
+    from harness.controllers import is_external
+
     modes = tuple(scenario.modes if modes is None else modes)
     if not modes:
         raise ValueError("compare_scenario needs at least one mode")
@@ -246,8 +256,16 @@ def compare_scenario(
         _check_mode(mode, scenario)
     seed = scenario.seed if seed is None else seed
     setup = build_setup(scenario)
+    # external controllers are built first: one refusing the scenario stops before any run
+    built = {mode: build_controller(setup, mode) for mode in modes if is_external(mode)}
     return {
-        mode: run_mode(setup, mode, seed, None if progress is None else progress(mode))
+        mode: run_mode(
+            setup,
+            mode,
+            seed,
+            None if progress is None else progress(mode),
+            controller=built.get(mode),
+        )
         for mode in modes
     }
 

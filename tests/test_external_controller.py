@@ -377,3 +377,13 @@ def test_cli_compare_runs_an_external_mode_and_refuses_a_missing_package(
     assert code == EXIT_USAGE
     assert "mode 'needs_pkg' needs the package(s) no_such_module_for_rhc" in err
     assert "Traceback" not in err and not (tmp_path / "refused").exists()
+
+
+def test_a_refusing_external_controller_stops_compare_before_any_run(do_mpc_available):
+    data = load_scenario("thesis_ch2_double_integrator_v1").resolved()
+    data["ocp"]["terminal_set"] = True  # x(T)'P x(T) <= alpha: do-mpc's MPC cannot impose it
+    data["controller"]["modes"] = ["ideal", "dompc"]
+    started: list[str] = []
+    with pytest.raises(ScenarioError, match=r"controller\.dompc: do-mpc's MPC has no terminal set"):
+        compare_scenario(parse_scenario(data), progress=lambda mode: started.append(mode))
+    assert started == []  # not even ideal ran
