@@ -387,3 +387,15 @@ def test_a_refusing_external_controller_stops_compare_before_any_run(do_mpc_avai
     with pytest.raises(ScenarioError, match=r"controller\.dompc: do-mpc's MPC has no terminal set"):
         compare_scenario(parse_scenario(data), progress=lambda mode: started.append(mode))
     assert started == []  # not even ideal ran
+
+
+def test_dompc_keeps_the_input_box(do_mpc_available, thesis_setup):
+    from harness.controllers.dompc import DompcSolver
+
+    x0 = np.array(thesis_setup.scenario.run.x0)
+    box = dataclasses.replace(thesis_setup.ocp, u_lb=-np.ones(2), u_ub=np.ones(2))
+    plan = DompcSolver(box).solve(x0)
+    free = DompcSolver(thesis_setup.ocp).solve(x0)
+    assert plan.success, plan.message
+    assert np.abs(plan.u).max() == pytest.approx(1.0, abs=1e-7)  # active, IPOPT's 1e-8 relax
+    assert plan.cost > free.cost  # the unconstrained u(0) = (-8.8, 2.0) is outside the box
