@@ -266,6 +266,8 @@ def _finish(
 def _cmd_list(args: argparse.Namespace) -> int:
     from harness.regress import scenarios_with_goldens
 
+    if args.plugins:
+        return _list_plugins()
     goldens = set(scenarios_with_goldens())
     names = list_scenarios()
     width = max((len(n) for n in names), default=0)
@@ -281,9 +283,27 @@ def _cmd_list(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _list_plugins() -> int:
+    """``list --plugins``: every plugin (Python registrations and installed entry points)."""
+    from harness import plugins
+
+    rows = plugins.describe_plugins()
+    if not rows:
+        groups = ", ".join(plugins.GROUPS.values())
+        print(f"no plugins: none registered, no installed entry points in {groups}")
+        return EXIT_OK
+    width = max(len(name) for _, name, _ in rows)
+    for kind, name, source in rows:
+        print(f"{kind:<12} {name:<{width}}  {source}")
+    return EXIT_OK
+
+
 def _cmd_show(args: argparse.Namespace) -> int:
+    from harness.experiment import describe_setup
+
     scenario = _load(args.scenario)
     sys.stdout.write(scenario.to_toml())
+    sys.stdout.write("\n" + "".join(f"# {line}\n" for line in describe_setup(scenario)))
     return EXIT_OK
 
 
@@ -437,8 +457,26 @@ def _cmd_regress(args: argparse.Namespace) -> int:
 
 
 def _register_list(subparsers: Any) -> None:
-    p = subparsers.add_parser("list", help="list the scenario library")
+    p = subparsers.add_parser("list", help="list the scenario library (or --plugins)")
+    p.add_argument(
+        "--plugins", action="store_true", help="list the installed and registered plugins instead"
+    )
     p.set_defaults(handler=_cmd_list)
+
+
+PLUGIN_COMMANDS = ("list", "show", "run", "compare", "overlay", "regress", "sweep")
+"""Commands that take ``--plugin MODULE`` (repeatable): the modules scenario files may use."""
+
+
+def _add_plugin_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE (a module name or a .py file) and let scenario files use its "
+        "functions (repeatable); scenario files never import code themselves",
+    )
 
 
 def _register_show(subparsers: Any) -> None:
@@ -505,7 +543,21 @@ def build_parser() -> argparse.ArgumentParser:
         module = importlib.import_module(module_name)
         for run_parser in run_parsers:
             module.add_options(run_parser)
+    for command in PLUGIN_COMMANDS:
+        _add_plugin_option(subparsers.choices[command])
     return parser
+
+
+def _load_plugins(specs: Sequence[str]) -> None:
+    """Import the ``--plugin`` modules (a failure is one UsageError line)."""
+    if not specs:
+        return
+    from harness import plugins
+
+    try:
+        plugins.load_plugins(list(specs))
+    except plugins.PluginError as err:
+        raise UsageError(str(err)) from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -513,6 +565,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        _load_plugins(getattr(args, "plugin", None) or [])
         return int(args.handler(args))
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted; no partial run folder was written", file=sys.stderr)

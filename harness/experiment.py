@@ -19,7 +19,7 @@ from harness.plants import build_plant
 from harness.plants.base import Disturbance, Plant
 from harness.scenario import Scenario, ScenarioError
 from rhc.controller import Controller
-from rhc.models import NominalModel, make_model
+from rhc.models import MODELS, NominalModel, make_model
 from rhc.ocp import OCP
 from rhc.solvers.base import OCPSolver
 
@@ -48,8 +48,20 @@ class Setup:
 
 
 def build_model(scenario: Scenario) -> NominalModel:
-    """The scenario's nominal model."""
-    return make_model(scenario.model.name, **dict(scenario.model.params))
+    """The scenario's nominal model: a built-in or registered model by name, a model plugin
+    (:mod:`harness.plugins`), or ``[model] factory`` (an allowed plugin module's function)."""
+    from harness import plugins
+
+    spec = scenario.model
+    params = dict(spec.params)
+    if spec.factory is not None:
+        what = "model factory"
+        return plugins.resolve_target(spec.factory, what, plugins.GROUPS["models"])(**params)
+    if spec.name not in MODELS:
+        factory = plugins.lookup("models", spec.name)
+        if factory is not None:
+            return factory(**params)
+    return make_model(spec.name, **params)
 
 
 def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | None]:
@@ -91,6 +103,52 @@ def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | No
         terminal_alpha=alpha,
     )
     return ocp, ingredients
+
+
+def describe_setup(scenario: Scenario) -> list[str]:
+    """Plain-text lines on the resolved nominal model and the terminal ingredients it gives.
+
+    The model line names where it comes from, its states, inputs and whether it is linear;
+    with ``ocp.terminal = "lyapunov"`` the lines give ``K`` ``(nu, nx)``, ``kappa`` (1/s, with
+    ``kappa_max``), ``P`` ``(nx, nx)`` and ``alpha`` (with the input box's level and the
+    method) as :func:`build_ocp` computes them (what ``rhc-harness show`` prints).
+    """
+    from rhc.models import BUILTIN_MODELS
+
+    spec = scenario.model
+    model = build_model(scenario)
+    if spec.factory is not None:
+        source = f"factory {spec.factory!r}"
+    else:
+        source = "built in" if spec.name in BUILTIN_MODELS else "plugin"
+    lines = [
+        f"model {model.name} ({source}): {model.nx} states ({', '.join(model.state_names)}), "
+        f"{model.nu} inputs ({', '.join(model.input_names)}), "
+        f"{'linear' if model.is_linear else 'nonlinear'}"
+    ]
+    if scenario.ocp.terminal != "lyapunov":
+        kind = scenario.ocp.terminal
+        lines.append(f"terminal ingredients: not computed (ocp.terminal = {kind!r})")
+        return lines
+    try:
+        _, ingredients = build_ocp(scenario, model)
+    except ValueError as err:
+        lines.append(f"terminal ingredients: not computed: {err}")
+        return lines
+    ing = ingredients
+    lines.append("terminal ingredients (rhc.terminal, quasi-infinite horizon):")
+    lines += _matrix_lines(f"K ({model.nu} x {model.nx})", np.asarray(ing.K))
+    lines.append(f"  kappa = {ing.kappa:.6g} 1/s (kappa_max = {ing.kappa_max:.6g} 1/s)")
+    lines += _matrix_lines(f"P ({model.nx} x {model.nx})", np.asarray(ing.P))
+    lines.append(
+        f"  alpha = {ing.alpha:.6g} (input box alone: {ing.alpha_input:.6g}; {ing.alpha_method})"
+    )
+    return lines
+
+
+def _matrix_lines(label: str, a: np.ndarray) -> list[str]:
+    rows = [" ".join(f"{v:12.6g}" for v in row) for row in np.atleast_2d(a)]
+    return [f"  {label} =", *(f"    [{row} ]" for row in rows)]
 
 
 def build_setup(scenario: Scenario) -> Setup:

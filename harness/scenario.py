@@ -106,21 +106,36 @@ class PlantSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """The nominal model: a name from :data:`rhc.models.MODELS` and constructor arguments."""
+    """The nominal model: a name (:data:`rhc.models.MODELS` or a model plugin) or a factory
+    import path ``"package.module:function"`` (``[model] factory``, allowed plugins only), and
+    the constructor arguments."""
 
     name: str
     params: Mapping[str, Any] = field(default_factory=dict)
+    factory: str | None = None
+    """``[model] factory``; then ``name`` is the built model's own name."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "params", types.MappingProxyType(dict(self.params)))
 
     def __hash__(self) -> int:
-        return hash((self.name, tuple(sorted(self.params.items()))))
+        return hash((self.name, self.factory, json.dumps(plain(self.params), sort_keys=True)))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ModelSpec):
             return NotImplemented
-        return self.name == other.name and dict(self.params) == dict(other.params)
+        return (self.name, self.factory, dict(self.params)) == (
+            other.name,
+            other.factory,
+            dict(other.params),
+        )
+
+    def table(self) -> dict[str, Any]:
+        """The ``[model]`` table as written back (``resolved()``)."""
+        params = drop_none(plain(dict(self.params)))
+        if self.factory is not None:
+            return {"factory": self.factory, "params": params}
+        return {"name": self.name, **params}
 
 
 @dataclass(frozen=True)
@@ -329,7 +344,7 @@ class Scenario:
             "name": self.name,
             "description": self.description,
             "plant": {"kind": self.plant.kind, **drop_none(plain(self.plant.params))},
-            "model": {"name": self.model.name, **drop_none(plain(dict(self.model.params)))},
+            "model": self.model.table(),
             "ocp": ocp,
             "solver": {"name": self.solver.name, **drop_none(plain(self.solver.settings))},
             "controller": {
@@ -382,10 +397,50 @@ def _choice(kind: str, path: str, known: Sequence[str], what: str) -> None:
         raise FieldError(path, f"unknown {what} {kind!r}{hint} (known: {', '.join(sorted(known))})")
 
 
-def _plant_params_type(kind: str, path: str) -> type:
+def _plugin_call(path: str, fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` with a :class:`harness.plugins.PluginError` reported at ``path``."""
+    from harness.plugins import PluginError
+
+    try:
+        return fn(*args)
+    except PluginError as err:
+        raise FieldError(path, str(err)) from None
+
+
+def _plugin_factory(kind: str, name: str, path: str) -> Any:
+    """The factory of plugin ``name`` of ``kind`` (:mod:`harness.plugins`), or None."""
+    from harness import plugins
+
+    return _plugin_call(path, plugins.lookup, kind, name)
+
+
+def _plugin_names(kind: str) -> list[str]:
+    from harness import plugins
+
+    return list(plugins.names(kind))
+
+
+def _plugin_params(kind: str, factory: Any, table: Mapping[str, Any], path: str, supplied=()):
+    """A plugin's parameter table, checked against its factory's signature."""
+    from harness import plugins
+
+    params = plugins.PluginParams(table)
+    what = f"{kind} plugin {_qualname(factory)}"
+    _plugin_call(path, plugins.bind_params, factory, params, what, tuple(supplied))
+    return params
+
+
+def _qualname(fn: Any) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', repr(fn))}"
+
+
+def _plant_params_type(kind: str, path: str) -> type | None:
+    """The built-in plant's ``Params`` class, or None for a plant plugin."""
     from harness import plants
 
-    _choice(kind, path, list(plants.PLANTS), "plant kind")
+    if kind not in plants.PLANTS and _plugin_factory("plants", kind, path) is not None:
+        return None
+    _choice(kind, path, sorted({*plants.PLANTS, *_plugin_names("plants")}), "plant kind")
     return plants.params_type(kind)
 
 
@@ -395,10 +450,14 @@ def _solver_settings_type(name: str, path: str) -> type:
     return solvers.SOLVERS[name][0]
 
 
-def _disturbance_params_type(kind: str, path: str) -> type:
+def _disturbance_params_type(kind: str, path: str) -> type | None:
+    """The built-in disturbance's params class, or None for a disturbance plugin."""
     disturbances = importlib.import_module("harness.plants.disturbances")
-    _choice(kind, path, list(disturbances.DISTURBANCES), "disturbance kind")
-    return disturbances.DISTURBANCES[kind][0]
+    known = disturbances.DISTURBANCES
+    if kind not in known and _plugin_factory("disturbances", kind, path) is not None:
+        return None
+    _choice(kind, path, sorted({*known, *_plugin_names("disturbances")}), "disturbance kind")
+    return known[kind][0]
 
 
 # --------------------------------------------------------------------------------------
@@ -445,7 +504,12 @@ def _parse_plant(data: Mapping[str, Any]) -> PlantSpec:
     table = _required_table(data, "plant")
     kind = _string(table, "kind", "plant", "a plant kind string, e.g. 'ode'")
     params_cls = _plant_params_type(kind, "plant.kind")
-    params = build_dataclass(params_cls, {k: v for k, v in table.items() if k != "kind"}, "plant")
+    rest = {k: v for k, v in table.items() if k != "kind"}
+    if params_cls is None:
+        factory = _plugin_factory("plants", kind, "plant.kind")
+        params = _plugin_params("plant", factory, rest, "plant", ("nominal", "disturbance"))
+    else:
+        params = build_dataclass(params_cls, rest, "plant")
     dt = getattr(params, "dt", None)
     if not isinstance(dt, float | int) or not dt > 0:
         raise FieldError("plant.dt", f"found {dt!r}; expected a physics step > 0 s")
@@ -456,20 +520,70 @@ def _parse_model(data: Mapping[str, Any]) -> tuple[ModelSpec, Any]:
     from rhc.models import MODELS
 
     table = _required_table(data, "model")
-    name = _string(table, "name", "model", "a nominal model name")
-    _choice(name, "model.name", list(MODELS), "nominal model")
-    ctor = MODELS[name]
-    signature = inspect.signature(ctor)
-    hints = typing.get_type_hints(ctor)
-    known = list(signature.parameters)
+    if "factory" in table:
+        return _parse_model_factory(table)
+    name = _string(table, "name", "model", "a nominal model name (or factory = 'module:function')")
+    ctor = MODELS.get(name) or _plugin_factory("models", name, "model.name")
+    if ctor is None:
+        _choice(name, "model.name", sorted({*MODELS, *_plugin_names("models")}), "nominal model")
     raw = {k: v for k, v in table.items() if k != "name"}
-    check_keys(raw, "model", known)
-    params = {k: coerce(v, hints.get(k, Any), join_path("model", k)) for k, v in raw.items()}
+    params = _model_params(ctor, raw, "model")
+    return ModelSpec(name=name, params=params), _build_model(ctor, params, name)
+
+
+def _model_params(ctor: Any, raw: Mapping[str, Any], path: str) -> dict[str, Any]:
+    """The constructor's keyword arguments, validated against its signature and hints."""
+    signature = inspect.signature(ctor)
+    try:
+        hints = typing.get_type_hints(ctor)
+    except Exception:  # a user factory's unresolvable annotations: take values as written
+        hints = {}
+    accepts_any = any(p.kind is p.VAR_KEYWORD for p in signature.parameters.values())
+    if not accepts_any:
+        check_keys(raw, path, list(signature.parameters))
+    return {k: coerce(v, hints.get(k, Any), join_path(path, k)) for k, v in raw.items()}
+
+
+def _build_model(ctor: Any, params: Mapping[str, Any], label: str) -> Any:
+    """``ctor(**params)``, which must be a NominalModel; any failure is one FieldError."""
+    from rhc.models import BUILTIN_MODELS, NominalModel
+
     try:
         model = ctor(**params)
     except (ValueError, TypeError) as err:
-        raise FieldError("model", f"rejected by {name}: {err}") from None
-    return ModelSpec(name=name, params=params), model
+        raise FieldError("model", f"rejected by {label}: {err}") from None
+    except Exception as err:  # user code: any failure becomes one line
+        if label in BUILTIN_MODELS:
+            raise
+        raise FieldError("model", f"{label} raised {type(err).__name__}: {err}") from None
+    if not isinstance(model, NominalModel):
+        raise FieldError(
+            "model",
+            f"{label} returned {type(model).__name__}; expected a rhc.models.NominalModel "
+            "(a casadi.Function f(x, u) with state and input names)",
+        )
+    return model
+
+
+def _parse_model_factory(table: Mapping[str, Any]) -> tuple[ModelSpec, Any]:
+    """``[model] factory = "package.module:function"`` with ``[model.params]``."""
+    from harness import plugins
+
+    check_keys(table, "model", ("factory", "params"))
+    target = _string(table, "factory", "model", "'package.module:function'")
+    raw = table.get("params", {})
+    if not isinstance(raw, dict):
+        raise FieldError("model.params", f"found {describe(raw)}; expected a table")
+    ctor = _plugin_call(
+        "model.factory",
+        plugins.resolve_target,
+        target,
+        "model factory",
+        plugins.GROUPS["models"],
+    )
+    params = _model_params(ctor, raw, "model.params")
+    model = _build_model(ctor, params, repr(target))
+    return ModelSpec(name=model.name, params=params, factory=target), model
 
 
 def _weight(value: Any, n: int, path: str, *, definite: bool) -> np.ndarray:
@@ -619,6 +733,8 @@ def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
             f"found {describe(modes_raw)}; expected a non-empty array of mode names",
         )
     for i, mode in enumerate(modes_raw):
+        if mode not in ctl.MODES:  # an installed controller plugin joins harness.controllers
+            _plugin_factory("controllers", mode, f"controller.modes[{i}]")
         _choice(mode, f"controller.modes[{i}]", list(known_modes()), "controller mode")
     if len(set(modes_raw)) != len(modes_raw):
         raise FieldError("controller.modes", f"found duplicates in {modes_raw}; expected each once")
@@ -673,7 +789,7 @@ def _external_params(table: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _parse_disturbances(data: Mapping[str, Any], nx: int) -> tuple[DisturbanceSpec, ...]:
+def _parse_disturbances(data: Mapping[str, Any], nx: int, nu: int) -> tuple[DisturbanceSpec, ...]:
     raw = data.get("disturbance", [])
     if isinstance(raw, dict):
         raw = [raw]
@@ -686,22 +802,47 @@ def _parse_disturbances(data: Mapping[str, Any], nx: int) -> tuple[DisturbanceSp
             raise FieldError(path, f"found {describe(table)}; expected a table")
         kind = _string(table, "kind", path, "a disturbance kind string")
         params_cls = _disturbance_params_type(kind, f"{path}.kind")
-        params = build_dataclass(params_cls, {k: v for k, v in table.items() if k != "kind"}, path)
-        _check_disturbance_dimension(kind, params, nx, path)
+        rest = {k: v for k, v in table.items() if k != "kind"}
+        if params_cls is None:
+            factory = _plugin_factory("disturbances", kind, f"{path}.kind")
+            params = _plugin_params("disturbance", factory, rest, path)
+        else:
+            params = build_dataclass(params_cls, rest, path)
+        _check_disturbance_dimension(kind, params, nx, nu, path, plugin=params_cls is None)
         out.append(DisturbanceSpec(kind=kind, params=params))
     return tuple(out)
 
 
-def _check_disturbance_dimension(kind: str, params: Any, nx: int, path: str) -> None:
-    """Build the disturbance once to let it reject a state dimension it cannot act on."""
+def _check_disturbance_dimension(
+    kind: str, params: Any, nx: int, nu: int, path: str, *, plugin: bool = False
+) -> None:
+    """Build the disturbance once to let it reject a state dimension it cannot act on; a user
+    function (``callable``, a plugin) is also evaluated once to check what it returns."""
+    from harness.plugins import PluginError
+
     disturbances = importlib.import_module("harness.plants.disturbances")
+    where = join_path(path, "target") if kind == "callable" else path
     try:
         instance = disturbances.make_disturbance(kind, params)
+    except PluginError as err:
+        raise FieldError(where, str(err)) from None
+    except (ValueError, TypeError) as err:
+        raise FieldError(path, f"rejected: {err}") from None
+    except Exception as err:  # a plugin factory's own failure, in one line
+        if not plugin:
+            raise
+        raise FieldError(path, f"{kind} plugin raised {type(err).__name__}: {err}") from None
+    try:
         check = getattr(instance, "check_dimension", None)
         if check is not None:
             check(nx)
+        call_check = getattr(instance, "check_call", None)
+        if call_check is not None:
+            call_check(nx, nu)
+        elif plugin:
+            disturbances.check_call(instance, nx, nu, f"disturbance plugin {kind!r}")
     except (ValueError, TypeError) as err:
-        raise FieldError(path, f"rejected for the model's nx = {nx}: {err}") from None
+        raise FieldError(where, f"rejected for the model's nx = {nx}, nu = {nu}: {err}") from None
 
 
 def _parse_run(data: Mapping[str, Any], nx: int) -> RunSpec:
@@ -801,7 +942,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     ocp = _parse_ocp(data, model.nx, model.nu)
     solver = _parse_solver(data)
     controller = _parse_controller(data)
-    disturbances = _parse_disturbances(data, model.nx)
+    disturbances = _parse_disturbances(data, model.nx, model.nu)
     run = _parse_run(data, model.nx)
     robustness = _parse_robustness(data)
     goldens = _parse_goldens(data)

@@ -10,7 +10,7 @@ Shapes: ``x`` is ``(nx,)``, ``u`` is ``(nu,)``; times are in seconds.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -235,12 +235,47 @@ def van_der_pol() -> NominalModel:
     return NominalModel(name="van_der_pol", f=f, state_names=("x1", "x2"), input_names=("u",))
 
 
-MODELS = {
+MODELS: dict[str, Callable[..., NominalModel]] = {
     "double_integrator_2d": double_integrator_2d,
     "dynamic_unicycle": dynamic_unicycle,
     "van_der_pol": van_der_pol,
 }
-"""Registry of model constructors by name (used by scenario files)."""
+"""Registry of model constructors by name (used by scenario files); extend it with
+:func:`register_model`."""
+
+BUILTIN_MODELS = frozenset(MODELS)
+"""The names defined here (they cannot be replaced)."""
+
+
+def register_model(
+    name: str, factory: Callable[..., NominalModel], *, replace: bool = False
+) -> None:
+    """Register a model constructor under ``name``.
+
+    Args:
+        name: How scenario files name it (``[model] name = "..."``).
+        factory: Called with the scenario's ``[model]`` parameters as keyword arguments;
+            returns a :class:`NominalModel`.
+        replace: Allow replacing an earlier registration (never a built-in model).
+
+    Raises:
+        ValueError: a built-in or already registered name, or a non-callable factory.
+    """
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"model name must be an identifier, got {name!r}")
+    if name in BUILTIN_MODELS:
+        raise ValueError(f"model name {name!r} is built in; choose another name")
+    if not callable(factory):
+        raise ValueError(f"model {name!r}: factory must be callable, got {factory!r}")
+    if name in MODELS and MODELS[name] is not factory and not replace:
+        raise ValueError(f"model {name!r} is already registered; pass replace=True")
+    MODELS[name] = factory
+
+
+def unregister_model(name: str) -> None:
+    """Forget a registered model (built-in models stay; no error when absent)."""
+    if name not in BUILTIN_MODELS:
+        MODELS.pop(name, None)
 
 
 def make_model(name: str, **params: float) -> NominalModel:

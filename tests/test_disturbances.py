@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from harness import plugins
 from harness.plants.base import Disturbance
 from harness.plants.disturbances import (
     DISTURBANCES,
@@ -27,6 +28,12 @@ def user_g(t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def user_g_bad_shape(t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.zeros(3)
+
+
+@pytest.fixture(autouse=True)
+def _allow_this_module(monkeypatch: pytest.MonkeyPatch) -> None:
+    """This module's functions are allowed as targets (as ``--plugin`` would), for each test."""
+    monkeypatch.setattr(plugins, "_ALLOWED", {"tests.test_disturbances"})
 
 
 def test_every_kind_builds_with_defaults_and_satisfies_protocol() -> None:
@@ -126,14 +133,14 @@ def test_callable_imports_and_checks_shape() -> None:
     assert np.allclose(d(0.5, x, U0), [0.0, math.cos(0.5), 0.0, -2.0], atol=1e-15)
     assert d.bound is None
     bad = make_disturbance("callable", {"target": "tests.test_disturbances:user_g_bad_shape"})
-    with pytest.raises(ValueError, match=r"returned shape \(3,\), expected \(4,\)"):
+    with pytest.raises(ValueError, match=r"returned shape \(3,\) at t = 0 s, expected \(4,\)"):
         bad(0.0, X0, U0)
 
 
 @pytest.mark.parametrize(
     ("target", "message"),
     [
-        ("no_such_package_xyz.mod:f", "cannot import module 'no_such_package_xyz.mod'"),
+        ("no_such_package_xyz.mod:f", "module 'no_such_package_xyz.mod', which is not allowed"),
         ("tests.test_disturbances:missing_fn", "has no attribute 'missing_fn'"),
         ("tests.test_disturbances", "must be 'package.module:function'"),
     ],

@@ -197,7 +197,10 @@ def test_resume_after_interruption_recomputes_nothing(tmp_path: Path):
     assert nothing.finished == 0 and nothing.skipped == 12
 
 
-def test_a_crashing_run_is_recorded_and_the_sweep_goes_on(tmp_path: Path):
+def test_a_crashing_run_is_recorded_and_the_sweep_goes_on(tmp_path: Path, monkeypatch):
+    from harness import plugins
+
+    monkeypatch.setattr(plugins, "_ALLOWED", {"tests.test_sweep"})  # as --plugin would
     extra = """
 [[disturbance]]
 kind = "callable"

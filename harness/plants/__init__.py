@@ -29,8 +29,35 @@ __all__ = [
     "PlantSegment",
     "build_plant",
     "params_type",
+    "plant_factory",
     "plant_module",
 ]
+
+
+def plant_factory(kind: str) -> Any:
+    """The factory of plant plugin ``kind`` (:mod:`harness.plugins`), or None."""
+    from harness import plugins
+
+    return None if kind in PLANTS else plugins.lookup("plants", kind)
+
+
+def _build_plugin_plant(
+    kind: str, params: Any, nominal: Any, disturbance: Disturbance | None
+) -> Plant:
+    factory = plant_factory(kind)
+    if factory is None:
+        from harness import plugins
+
+        known = ", ".join(sorted([*PLANTS, *plugins.names("plants")]))
+        raise ValueError(f"unknown plant kind {kind!r}; known kinds: {known}")
+    plant = factory(nominal=nominal, disturbance=disturbance, **dict(params))
+    missing = [a for a in ("reset", "measure", "advance") if not callable(getattr(plant, a, None))]
+    if missing or not hasattr(plant, "time"):
+        raise TypeError(
+            f"plant plugin {kind!r} returned {type(plant).__name__}, which lacks "
+            f"{', '.join(missing) or 'time'}; expected a harness.plants.base.Plant"
+        )
+    return plant
 
 
 def plant_module(kind: str) -> ModuleType:
@@ -63,9 +90,17 @@ def build_plant(
 ) -> Plant:
     """Build plant ``kind`` from its ``Params`` instance, the nominal model and a disturbance.
 
+    A ``kind`` outside :data:`PLANTS` is a plant plugin (:mod:`harness.plugins`): its factory
+    is called as ``factory(nominal=..., disturbance=..., **params)``, ``params`` the mapping
+    of the scenario's ``[plant]`` table (``dt`` included).
+
     Raises:
-        TypeError: ``params`` is not an instance of the plant's ``Params``.
+        TypeError: ``params`` is not an instance of the plant's ``Params``, or a plugin
+            returned something that is not a Plant.
+        ValueError: ``kind`` is neither built in nor a plugin.
     """
+    if kind not in PLANTS:
+        return _build_plugin_plant(kind, params, nominal, disturbance)
     module = plant_module(kind)
     if not isinstance(params, module.Params):
         raise TypeError(

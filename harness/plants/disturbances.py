@@ -27,9 +27,8 @@ Several disturbances add up to one with :class:`DisturbanceSum`.
 
 from __future__ import annotations
 
-import importlib
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -423,6 +422,9 @@ class CallableParams:
         target: ``"package.module:function"``; the function has signature
             ``g(t: float, x: ndarray (nx,), u: ndarray (nu,)) -> array-like (nx,)`` and must be
             deterministic (or draw only from state it builds itself, which breaks seeding).
+            Its module is imported only when it is allowed (see :mod:`harness.plugins`:
+            ``--plugin MODULE``, :func:`harness.plugins.allow`, or an installed plugin package);
+            parsing the params imports nothing.
         bound: A known ``sup |g|_2`` the user vouches for, or None.
         smooth_in_time: Documentation only: True when ``g`` is continuous in ``t`` (a user
             function cannot announce its jumps, so the plant integrates straight across them).
@@ -441,39 +443,45 @@ class CallableParams:
             raise ValueError(f"callable.bound must be None or a number >= 0, got {self.bound}")
 
 
-def _import_target(target: str) -> Callable[..., Any]:
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ValueError(
-            f"callable disturbance {target!r}: cannot import module {module_name!r} ({exc})"
-        ) from exc
-    obj: Any = module
-    for part in attr.split("."):
-        try:
-            obj = getattr(obj, part)
-        except AttributeError:
-            raise ValueError(
-                f"callable disturbance {target!r}: module {module_name!r} has no attribute {attr!r}"
-            ) from None
-    if not callable(obj):
-        raise TypeError(f"callable disturbance {target!r} is a {type(obj).__name__}, not callable")
-    return obj
+_CALL = "g(t, x, u) -> (nx,)"
 
 
 class CallableDisturbance:
-    """Wraps a user function ``g(t, x, u)`` and checks its result's shape and finiteness."""
+    """Wraps a user function ``g(t, x, u)`` and checks its result's shape and finiteness.
+
+    Building it resolves the target under the trust rule of :mod:`harness.plugins` and checks
+    that the function takes ``(t, x, u)``; :meth:`check_call` evaluates it once to check what
+    it returns.
+
+    Raises:
+        harness.plugins.PluginError: the target is not allowed, missing, or has another
+            signature (a ``ValueError``).
+    """
 
     def __init__(self, params: CallableParams) -> None:
+        from harness import plugins
+
         self.params = params
-        self._fn = _import_target(params.target)
+        what = "callable disturbance"
+        self._fn = plugins.resolve_target(params.target, what, plugins.GROUPS["disturbances"])
+        plugins.check_positional(self._fn, 3, f"{what} {params.target!r}", _CALL)
 
     def reset(self, rng: np.random.Generator) -> None:
         """The user function is taken as deterministic; nothing to draw."""
 
     def check_dimension(self, nx: int) -> None:
-        """Nothing to check before the first call (the shape is checked at every call)."""
+        """Nothing to check without the input dimension (see :meth:`check_call`)."""
+
+    def check_call(self, nx: int, nu: int) -> None:
+        """Evaluate ``g(0, 0, 0)`` once; raise ``ValueError`` unless it is finite ``(nx,)``."""
+        what = f"callable disturbance {self.params.target!r}"
+        try:
+            out = self._fn(0.0, np.zeros(nx), np.zeros(nu))
+        except Exception as exc:  # user code: any failure becomes one line
+            raise ValueError(
+                f"{what} raised at t = 0, x = 0, u = 0: {type(exc).__name__}: {exc}"
+            ) from None
+        checked_output(out, (nx,), what, 0.0)
 
     @property
     def bound(self) -> float | None:
@@ -486,13 +494,58 @@ class CallableDisturbance:
 
     def __call__(self, t: float, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=float)
-        out = np.asarray(self._fn(t, x.copy(), np.array(u, dtype=float)), dtype=float)
-        if out.shape != x.shape:
-            raise ValueError(
-                f"callable disturbance {self.params.target!r} returned shape {out.shape}, "
-                f"expected {x.shape} (one entry per state)"
-            )
-        return out
+        out = self._fn(t, x.copy(), np.array(u, dtype=float))
+        return checked_output(out, x.shape, f"callable disturbance {self.params.target!r}", t)
+
+
+def checked_output(out: Any, shape: tuple[int, ...], what: str, t: float) -> np.ndarray:
+    """``out`` as a float array of ``shape``, finite; else ``ValueError`` naming ``what``."""
+    try:
+        arr = np.asarray(out, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{what} returned {type(out).__name__} at t = {t:.6g} s; expected an array of "
+            f"shape {shape} (one entry per state)"
+        ) from None
+    if arr.shape != shape:
+        raise ValueError(
+            f"{what} returned shape {arr.shape} at t = {t:.6g} s, expected {shape} "
+            "(one entry per state)"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} returned non-finite values {arr.tolist()} at t = {t:.6g} s")
+    return arr
+
+
+def check_call(disturbance: Any, nx: int, nu: int, what: str) -> None:
+    """Evaluate a user disturbance once at ``t = 0, x = 0, u = 0`` after ``reset`` with a
+    fixed generator, and check that it returns a finite ``(nx,)`` array.
+
+    Raises:
+        ValueError: it raised (the cause in one line) or returned something else.
+    """
+    try:
+        disturbance.reset(np.random.default_rng(0))
+        out = disturbance(0.0, np.zeros(nx), np.zeros(nu))
+    except Exception as exc:  # user code: any failure becomes one line
+        raise ValueError(
+            f"{what} raised at t = 0, x = 0, u = 0: {type(exc).__name__}: {exc}"
+        ) from None
+    checked_output(out, (nx,), what, 0.0)
+
+
+def check_plugin_disturbance(kind: str, obj: Any) -> Any:
+    """Check that a plugin factory's result keeps the Disturbance protocol; returns it.
+
+    Raises:
+        TypeError: ``obj`` has no ``reset(rng)`` or is not callable as ``g(t, x, u)``.
+    """
+    if not (callable(obj) and callable(getattr(obj, "reset", None))):
+        raise TypeError(
+            f"disturbance plugin {kind!r} returned {type(obj).__name__}; expected a "
+            "Disturbance: an object with reset(rng) and __call__(t, x, u) -> (nx,)"
+        )
+    return obj
 
 
 # --------------------------------------------------------------------------------------------
@@ -567,20 +620,19 @@ def make_disturbance(kind: str, params: Any = None) -> Any:
     """Build a disturbance of a registered kind.
 
     Args:
-        kind: One of :data:`DISTURBANCES`.
+        kind: One of :data:`DISTURBANCES`, or a disturbance plugin's name
+            (:mod:`harness.plugins`: registered in Python or an installed entry point).
         params: An instance of the kind's params dataclass, a mapping of its fields (the
-            others keep their defaults), or None for all defaults.
+            others keep their defaults), or None for all defaults; for a plugin, the mapping
+            of its factory's keyword arguments.
 
     Raises:
         ValueError: Unknown kind, unknown field name, or a bad field value.
         TypeError: ``params`` of the wrong type.
     """
-    try:
-        params_cls, cls = DISTURBANCES[kind]
-    except KeyError:
-        raise ValueError(
-            f"unknown disturbance kind {kind!r}; known kinds: {', '.join(sorted(DISTURBANCES))}"
-        ) from None
+    if kind not in DISTURBANCES:
+        return _make_plugin_disturbance(kind, params)
+    params_cls, cls = DISTURBANCES[kind]
     if params is None:
         params = params_cls()
     elif isinstance(params, Mapping):
@@ -598,3 +650,22 @@ def make_disturbance(kind: str, params: Any = None) -> Any:
             f"got {type(params).__name__}"
         )
     return cls(params)
+
+
+def _make_plugin_disturbance(kind: str, params: Any) -> Any:
+    from harness import plugins
+
+    factory = plugins.lookup("disturbances", kind) if isinstance(kind, str) else None
+    if factory is None:
+        extra = plugins.names("disturbances")
+        known = ", ".join(sorted([*DISTURBANCES, *extra]))
+        raise ValueError(f"unknown disturbance kind {kind!r}; known kinds: {known}")
+    if params is None:
+        params = {}
+    if not isinstance(params, Mapping):
+        raise TypeError(
+            f"disturbance plugin {kind!r} needs a mapping of parameters, "
+            f"got {type(params).__name__}"
+        )
+    plugins.bind_params(factory, params, f"disturbance plugin {kind!r}")
+    return check_plugin_disturbance(kind, factory(**dict(params)))

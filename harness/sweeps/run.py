@@ -39,9 +39,11 @@ from typing import Any
 
 import numpy as np
 
+from harness import plugins
 from harness.artifacts import OutputError, OutputRefused, error_cause, tool_folder_kind
 from harness.experiment import build_setup, robustness_certificate, run_mode
 from harness.metrics import summarize
+from harness.plugins import PluginState
 from harness.scenario import parse_scenario
 from harness.sweeps.records import (
     RECORD_FORMAT,
@@ -165,7 +167,9 @@ def clear_setup_cache() -> None:
     _SETUPS.cache = OrderedDict()
 
 
-def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
+def execute_run(
+    task: RunTask, out_dir: str | None = None, plugin_state: PluginState | None = None
+) -> dict[str, Any]:
     """Run one task and return its record; never raises for a failing run.
 
     ``status`` is ``"ok"``, ``"failed"`` (the plant failed, or the controller by the failure
@@ -187,6 +191,7 @@ def execute_run(task: RunTask, out_dir: str | None = None) -> dict[str, Any]:
         "worker_pid": os.getpid(),
     }
     try:
+        plugins.restore(plugin_state)  # a worker allows and registers what the parent did
         scenario = parse_scenario(task.scenario, source=f"sweep run {task.run_id}")
         log = run_mode(cached_setup(scenario), task.mode, task.seed)
         metrics = core_metrics(log, scenario.controller.period)
@@ -388,7 +393,19 @@ def single_threaded_children() -> Iterator[None]:
                 os.environ[name] = value
 
 
-def _iter_local(tasks: Sequence[RunTask], workers: int, out_dir: str) -> Any:
+def _worker_plugins(spec: SweepSpec) -> PluginState | None:
+    """What this process allowed and registered (:func:`harness.plugins.snapshot`), for the
+    workers, or None when there is nothing; refused when it cannot travel to them."""
+    try:
+        state = plugins.snapshot()
+    except plugins.PluginError as err:
+        raise SweepError(f"{spec.source}: {err}; or run with --workers 0") from None
+    return None if state.empty else state
+
+
+def _iter_local(
+    tasks: Sequence[RunTask], workers: int, out_dir: str, state: PluginState | None
+) -> Any:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
@@ -397,21 +414,25 @@ def _iter_local(tasks: Sequence[RunTask], workers: int, out_dir: str) -> Any:
     )
     try:
         with single_threaded_children():  # spawn-context workers start during submit
-            futures = {pool.submit(execute_run, task, out_dir): task for task in tasks}
+            futures = {pool.submit(execute_run, task, out_dir, state): task for task in tasks}
         for fut in cf.as_completed(futures):
             yield fut.result()
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _iter_dask(tasks: Sequence[RunTask], scheduler: Any, out_dir: str) -> Any:
+def _iter_dask(
+    tasks: Sequence[RunTask], scheduler: Any, out_dir: str, state: PluginState | None
+) -> Any:
     from distributed import Client, as_completed
 
     own = not isinstance(scheduler, Client)
     client = Client(scheduler) if own else scheduler
     try:
         futures = [
-            client.submit(execute_run, task, out_dir, key=f"rhc-run-{task.run_id}", pure=False)
+            client.submit(
+                execute_run, task, out_dir, state, key=f"rhc-run-{task.run_id}", pure=False
+            )
             for task in tasks
         ]
         try:
@@ -475,11 +496,11 @@ def run_sweep(
     if not todo:
         stream: Any = iter(())
     elif scheduler is not None:
-        stream = _iter_dask(todo, scheduler, str(out))
+        stream = _iter_dask(todo, scheduler, str(out), _worker_plugins(spec))
     elif workers == 0:
         stream = (execute_run(t, str(out)) for t in todo)
     else:
-        stream = _iter_local(todo, min(workers, len(todo)), str(out))
+        stream = _iter_local(todo, min(workers, len(todo)), str(out), _worker_plugins(spec))
     try:
         for record in stream:
             write_json_atomic(out / "runs" / f"{record['run_id']}.json", record)
