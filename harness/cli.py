@@ -1,8 +1,9 @@
 """The ``rhc-harness`` command line (also ``python -m harness``).
 
 Subcommands: ``list``, ``show``, ``run``, ``compare``, ``regress``, ``overlay`` (here), and the
-leaf packages' commands named in :data:`LEAF_COMMANDS` (``sweep``, ``bench``) and run/compare
-options in :data:`RUN_OPTIONS` (``--video``, ``--snapshot``).
+leaf packages' commands named in :data:`LEAF_COMMANDS` (``sweep``, ``bench``, ``report``),
+run/compare options in :data:`RUN_OPTIONS` (``--video``, ``--snapshot``, ``--report``) and
+overlay options in :data:`OVERLAY_OPTIONS` (``--report``).
 
 Exit codes: :data:`EXIT_OK` 0 success; :data:`EXIT_FAILED` 1 a run failed or a
 regression mismatched; :data:`EXIT_USAGE` 2 bad usage or a bad scenario (one message on
@@ -11,7 +12,7 @@ atomically, so nothing is left half-written).
 
 Layers: this module is the only core module that imports the leaf packages
 (``harness.sweeps``, ``harness.video``, ``harness.bench``; ruff's TID251 enforces it), and it
-imports them through the two tables below, each module when the parser is built. A leaf
+imports them through the tables below, each module when the parser is built. A leaf
 command module defines ``add_command(subparsers) -> parser``; a run-option module defines
 ``add_options(parser)`` (called for ``run`` and ``compare``) and
 ``after_run(args, scenario, logs, out_dir) -> exit code``, called after the run folder is
@@ -42,12 +43,18 @@ EXIT_INTERRUPTED = 130
 
 PROG = "rhc-harness"
 
-LEAF_COMMANDS: tuple[str, ...] = ("harness.sweeps.cli", "harness.bench.cli")
-"""Modules whose ``add_command(subparsers)`` adds a subcommand (``sweep``, ``bench``)."""
+LEAF_COMMANDS: tuple[str, ...] = ("harness.sweeps.cli", "harness.bench.cli", "harness.report.cli")
+"""Modules whose ``add_command(subparsers)`` adds a subcommand (``sweep``, ``bench``,
+``report``)."""
 
-RUN_OPTIONS: tuple[str, ...] = ("harness.video.cli",)
+RUN_OPTIONS: tuple[str, ...] = ("harness.video.cli", "harness.report.cli")
 """Modules whose ``add_options(parser)`` extends ``run`` / ``compare`` and whose
-``after_run(args, scenario, logs, out_dir)`` acts on the finished run folder."""
+``after_run(args, scenario, logs, out_dir)`` acts on the finished run folder, in this order
+(the report links the video written before it)."""
+
+OVERLAY_OPTIONS: tuple[str, ...] = ("harness.report.cli",)
+"""Modules whose ``add_overlay_options(parser)`` extends ``overlay`` and whose
+``after_overlay(args, out_dir)`` acts on the finished overlay folder (``--report``)."""
 
 DEFAULT_RUNS_DIR = Path("runs")
 """Default root of run folders: ``runs/<scenario>/<mode>_seed<S>`` or ``compare_seed<S>``."""
@@ -399,7 +406,10 @@ def _cmd_overlay(args: argparse.Namespace) -> int:
     for label in failed:
         failure = logs[label].failure
         _err(f"run {label!r} failed at t = {failure.time:.3f} s: {failure.cause}")
-    return EXIT_FAILED if failed else EXIT_OK
+    code = EXIT_FAILED if failed else EXIT_OK
+    for module_name in OVERLAY_OPTIONS:
+        code = max(code, int(importlib.import_module(module_name).after_overlay(args, out) or 0))
+    return code
 
 
 def _register_overlay(subparsers: Any) -> None:
@@ -416,6 +426,8 @@ def _register_overlay(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed (default: each scenario's first)")
     p.add_argument("--force", action="store_true", help="replace an existing run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    for module_name in OVERLAY_OPTIONS:
+        importlib.import_module(module_name).add_overlay_options(p)
     p.set_defaults(handler=_cmd_overlay)
 
 

@@ -30,6 +30,12 @@ def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--markdown", default=None, metavar="PATH", help="save the results as a Markdown table"
     )
     parser.add_argument(
+        "--html",
+        default=None,
+        metavar="PATH",
+        help="save the results as an HTML page (targets, ratio bar charts; works offline)",
+    )
+    parser.add_argument(
         "--only", nargs="+", choices=SECTIONS, default=None, help="run only these sections"
     )
     parser.add_argument(
@@ -72,6 +78,11 @@ def bench_main(args: argparse.Namespace) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(markdown_table(res.to_json()), encoding="utf-8")
         print(f"table written to {path}")
+    if args.html:
+        from harness.report.bench_page import write_bench_page
+
+        path = write_bench_page(res.to_json(), Path(args.html))
+        print(f"page written to {path}")
     return 0
 
 

@@ -58,6 +58,9 @@ def add_command(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     parser.add_argument("--out", default=None, help="sweep folder (default runs/sweeps/NAME)")
     parser.add_argument("--no-plots", action="store_true", help="skip the summary plots")
+    parser.add_argument(
+        "--report", action="store_true", help="write report.html into the sweep folder"
+    )
     parser.set_defaults(func=sweep_main, handler=sweep_main)
     return parser
 
@@ -129,7 +132,11 @@ def sweep_main(args: argparse.Namespace) -> int:
         f"{result.finished} runs done, {result.skipped} already there, {result.failed} not ok, "
         f"{result.pending} pending; {result.throughput:.3g} runs/s; summary {result.summary}"
     )
+    if args.report:
+        from harness.report.cli import after_sweep
 
+        if after_sweep(out):
+            return 1
     if result.pending:
         print(f"sweep incomplete ({result.interruption}); continue with --resume")
         return 1
