@@ -63,6 +63,12 @@ def test_documented_command_parses_and_names_a_real_library_entry(page: str, arg
     parser = build_parser()
     tokens = [a.strip("[]") for a in argv]
     concrete = [PLACEHOLDERS.get(a, a) for a in tokens if a]
+    if len(concrete) == 1:  # a mention of the command's name in prose: it must exist
+        concrete.append("--help")
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args(concrete)
+        assert exc.value.code == 0, f"{page}: `rhc-harness {argv[0]}` is not a command"
+        return
     try:
         parser.parse_args(concrete)
     except SystemExit as exc:  # argparse's usage error
