@@ -516,6 +516,22 @@ def _parse_plant(data: Mapping[str, Any]) -> PlantSpec:
     return PlantSpec(kind=kind, params=params)
 
 
+def _check_plugin_plant(plant: PlantSpec, model: Any) -> None:
+    """Build a plant plugin once on the nominal model, so that a factory that fails, or returns
+    something that is not a Plant, is reported when the file is read (not in the middle of a
+    comparison, after other modes ran)."""
+    from harness import plants
+
+    if plant.kind in plants.PLANTS:
+        return
+    try:
+        plants.build_plant(plant.kind, plant.params, model, None)
+    except Exception as err:  # user code: any failure becomes one line
+        raise FieldError(
+            "plant", f"plant plugin {plant.kind!r} failed to build: {type(err).__name__}: {err}"
+        ) from None
+
+
 def _parse_model(data: Mapping[str, Any]) -> tuple[ModelSpec, Any]:
     from rhc.models import MODELS
 
@@ -939,6 +955,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
         raise FieldError("description", f"found {describe(description)}; expected a string")
     plant = _parse_plant(data)
     model_spec, model = _parse_model(data)
+    _check_plugin_plant(plant, model)
     ocp = _parse_ocp(data, model.nx, model.nu)
     solver = _parse_solver(data)
     controller = _parse_controller(data)

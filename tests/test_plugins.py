@@ -386,12 +386,18 @@ def test_registration_errors(clean: None) -> None:
         plugins.OdePlantFactory(lambda x: x)
 
 
+def _exploding_plant(*, nominal, disturbance, dt):
+    raise RuntimeError("no plant today")
+
+
 def test_bad_plugin_parameters_and_results_are_one_line(clean: None) -> None:
     plugins.register("models", "damped_mass", damped_mass)
     plugins.register_disturbance("push", make_push)
     plugins.register_plant("damped_ode", PLANT)
     plugins.register("models", "not_a_model", lambda: "a string")
     plugins.register_disturbance("not_a_disturbance", lambda: 3.0)
+    plugins.register_plant("not_a_plant", lambda *, nominal, disturbance, dt: "a string")
+    plugins.register_plant("exploding_plant", _exploding_plant)
     good = _text("damped_ode", "damped_mass", "push")
     for text, field, message in (
         (good.replace("amp = 0.2", "ampl = 0.2"), "disturbance[0]", "ampl"),
@@ -403,6 +409,16 @@ def test_bad_plugin_parameters_and_results_are_one_line(clean: None) -> None:
             "expected a Disturbance",
         ),
         (good.replace('"push"', '"puhs"'), "disturbance[0].kind", "did you mean 'push'"),
+        (
+            good.replace('"damped_ode"', '"not_a_plant"').replace("substeps = 2", ""),
+            "plant",
+            "returned str, which lacks reset, measure, advance",
+        ),
+        (
+            good.replace('"damped_ode"', '"exploding_plant"').replace("substeps = 2", ""),
+            "plant",
+            "failed to build: RuntimeError: no plant today",
+        ),
     ):
         with pytest.raises(ScenarioError, match=message) as info:
             parse_scenario(text)
