@@ -251,12 +251,18 @@ def test_sweep_workers_get_the_allowed_plugins(clean_plugins: None, tmp_path: Pa
         sweep_spec.parse_sweep(tomllib.loads(text), source="trust_sweep")
     plugins.load_plugin("tests.test_trust")
     spec = sweep_spec.parse_sweep(tomllib.loads(text), source="trust_sweep")
+    from distributed import Client, LocalCluster
+
     spawned = sw.run_sweep(spec, tmp_path / "spawn", workers=1)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True) as cluster:
+        with Client(cluster) as client:
+            dask = sw.run_sweep(spec, tmp_path / "dask", scheduler=client)
     here = sw.run_sweep(spec, tmp_path / "here", workers=0)
-    assert spawned.complete and spawned.failed == 0, [r["cause"] for r in spawned.records.values()]
-    assert {r["worker_pid"] for r in spawned.records.values()} != {os.getpid()}
-    for run_id, record in here.records.items():
-        got = spawned.records[run_id]["metrics"]
-        assert got["g_max"] == pytest.approx(0.05, rel=1e-12)  # the plugin's push, applied
-        for key in ("final_error", "ultimate_bound", "g_max"):
-            assert got[key] == record["metrics"][key], key  # same arithmetic in the worker
+    for result in (spawned, dask):
+        assert result.complete and result.failed == 0, [r["cause"] for r in result.records.values()]
+        assert os.getpid() not in {r["worker_pid"] for r in result.records.values()}
+        for run_id, record in here.records.items():
+            got = result.records[run_id]["metrics"]
+            assert got["g_max"] == pytest.approx(0.05, rel=1e-12)  # the plugin's push, applied
+            for key in ("final_error", "ultimate_bound", "g_max"):
+                assert got[key] == record["metrics"][key], key  # same arithmetic in the worker
