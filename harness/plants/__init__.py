@@ -4,6 +4,10 @@ Each plant module (``harness/plants/<kind>.py``) exposes a frozen dataclass ``Pa
 (every field defaulted and documented with its unit, the physics step as ``dt`` in s)
 and ``build(params, nominal, disturbance) -> Plant``. Importing this package does not
 import MuJoCo or pymunk; :func:`plant_module` imports the one module asked for.
+
+A kind outside :data:`PLANTS` is a plant plugin (:mod:`harness.plugins`: registered from
+Python or an installed ``rhc_testbed.plants`` entry point); :func:`build_plant` calls its
+factory with the scenario's ``[plant]`` table as keyword arguments.
 """
 
 from __future__ import annotations

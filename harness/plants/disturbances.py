@@ -22,6 +22,10 @@ impulse        a rectangular pulse of given ``area`` (per component) and ``width
 callable       a user function ``"package.module:function"``, ``g(t, x, u) -> (nx,)``
 ============== ====================================================================
 
+A ``callable`` target is imported only from a module the user allowed (``--plugin``, an
+installed plugin package; see :mod:`harness.plugins`), and a kind outside
+:data:`DISTURBANCES` is a disturbance plugin built by its factory.
+
 Several disturbances add up to one with :class:`DisturbanceSum`.
 """
 
