@@ -317,7 +317,7 @@ def describe_plugins() -> list[tuple[str, str, str]]:
         registered = _registered(kind)
         for name in sorted(registered):
             fn = registered[name]
-            where = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}"
+            where = _qualname(fn) if hasattr(fn, "__qualname__") else repr(fn)
             rows.append((kind, name, f"python: {where}"))
         for name, ep in sorted(_entry_points(kind).items()):
             if name in registered:

@@ -293,6 +293,10 @@ def test_plugins_are_listed_without_importing_them(route: dict[str, str]) -> Non
     sources = {name: source for _, name, source in rows}
     if "ep_push" in sources:
         assert sources["ep_push"] == "package rhc-fake-plugin 0.1: tests.test_plugins:make_push"
+    else:
+        assert sources["damped_mass"] == "python: tests.test_plugins.damped_mass"
+        rhs = "tests.test_plugins.damped_mass_rhs"
+        assert sources["damped_ode"] == f"python: OdePlantFactory({rhs})"
 
 
 def test_list_plugins_on_the_command_line(tmp_path: Path) -> None:
