@@ -2,8 +2,9 @@
 
 ``rhc/`` (the control library) imports neither ``harness`` nor a physics engine; the core
 modules of ``harness`` import none of the leaf packages ``harness.sweeps``, ``harness.video``,
-``harness.bench`` (only ``harness/cli.py`` and the leaves do). Probe sources are linted as if
-they stood at a path in the tree (``--stdin-filename``), so nothing is written into it.
+``harness.bench``, ``harness.report`` (only ``harness/cli.py`` and the leaves do). Probe sources
+are linted as if they stood at a path in the tree (``--stdin-filename``), so nothing is written
+into it.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def test_the_tree_is_ruff_clean() -> None:
         ("harness/experiment.py", "from harness.sweeps.run import run_sweep\n", "harness.sweeps"),
         ("harness/plants/_probe.py", "import harness.video.compose\n", "harness.video"),
         ("harness/runner.py", "def f():\n    from harness.bench import suite\n", "harness.bench"),
+        ("harness/artifacts.py", "from harness.report import run_page\n", "harness.report"),
     ],
 )
 def test_an_import_across_a_layer_is_refused(as_path: str, source: str, banned: str) -> None:
@@ -69,6 +71,8 @@ def test_an_import_across_a_layer_is_refused(as_path: str, source: str, banned: 
         ("harness/cli.py", "from harness.sweeps import cli\n"),
         ("harness/bench/_probe.py", "from harness.video import compose\n"),
         ("harness/sweeps/_probe.py", "from harness.experiment import run_mode\n"),
+        ("harness/report/_probe.py", "from harness.sweeps.records import load_records\n"),
+        ("harness/sweeps/cli.py", "from harness.report.cli import after_sweep\n"),
         ("tests/_probe.py", "from harness.sweeps import run\n"),
     ],
 )
