@@ -22,7 +22,7 @@ from rhc.solvers.tpbvp import (
     ShootingTPBVPSolver,
     van_der_pol_problem,
 )
-from rhc.solvers.transcription import DirectTranscriptionSolver
+from rhc.solvers.transcription import DirectTranscriptionSolver, TranscriptionSettings
 
 X0 = np.array([1.0, 0.0])
 DEFAULT_OUT = Path(__file__).resolve().parent.parent / "docs" / "figures" / "van_der_pol.png"
@@ -35,7 +35,7 @@ def solve_all() -> dict[str, Plan]:
         "multiple shooting (5 segments)": ShootingTPBVPSolver(ocp).solve(X0),
         "collocation (solve_bvp)": CollocationTPBVPSolver(ocp).solve(X0),
         "direct transcription (Radau, N = 200)": DirectTranscriptionSolver(
-            ocp, n_intervals=200, method="collocation"
+            ocp, TranscriptionSettings(n_intervals=200, method="collocation")
         ).solve(X0),
     }
 

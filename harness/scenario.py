@@ -29,13 +29,10 @@ being edited when they gain a field.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import importlib
 import inspect
 import json
-import math
 import re
-import tomllib
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -46,17 +43,24 @@ from typing import Any
 
 import numpy as np
 
+from harness.runner import whole_multiple
 from harness.typed_toml import (
     FieldError,
+    InvalidField,
     build_dataclass,
+    check_choice,
     check_keys,
     coerce,
     coerce_array,
     describe,
     drop_none,
+    finite_float,
     join_path,
+    library_names,
     library_path,
+    parse_toml,
     plain,
+    read_config,
     require,
 )
 from harness.typed_toml import to_toml as _to_toml
@@ -71,8 +75,12 @@ TERMINAL_KINDS = ("lyapunov", "explicit", "none")
 """``lyapunov``: quasi-infinite ``P`` (and ``alpha``) from ``rhc.terminal``;
 ``explicit``: ``P`` (and ``alpha``) given in the file; ``none``: ``P = 0``."""
 
-_REL_TIME_TOL = 1e-9
-"""Relative tolerance for "whole multiple" timing checks (floating-point input)."""
+MAX_CERTIFICATE_SAMPLES = 100_000
+"""Most sampled states of a certificate's ``K_J`` estimate (``robustness.n_samples``)."""
+
+MAX_STEPS = 10_000_000
+"""Most physics steps a run may take, ``duration / plant.dt`` (20000 s at dt = 2 ms): a longer
+run, or a typo such as ``dt = 1e-300``, is refused before anything is built."""
 
 
 class ScenarioError(ValueError):
@@ -268,19 +276,33 @@ class RobustnessSpec:
     """Chapter-3 certificate settings.
 
     Attributes:
-        b: Perturbation bound ``|g| <= b`` (units of the state derivative).
+        b: Perturbation bound ``|g| <= b`` (units of the state derivative), > 0.
         region_radius: Radius of the ball on which the Lipschitz constant ``K_J`` of
-            ``J*`` is estimated (state units).
-        n_samples: Number of sampled states for the ``K_J`` estimate.
-        region_radii: Further region radii (state units) for which the certificate is
-            also reported (``region_radius`` is always included and stays the one whose
-            ``r`` feeds the ball metrics).
+            ``J*`` is estimated (state units), > 0.
+        n_samples: Number of sampled states for the ``K_J`` estimate (one OCP solve each),
+            1..MAX_CERTIFICATE_SAMPLES.
+        region_radii: Further region radii (state units, each > 0) for which the
+            certificate is also reported (``region_radius`` is always included and stays
+            the one whose ``r`` feeds the ball metrics).
     """
 
     b: float
     region_radius: float
     n_samples: int = 200
     region_radii: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.b > 0:
+            raise InvalidField("b", repr(self.b), "a bound > 0")
+        if not self.region_radius > 0:
+            raise InvalidField("region_radius", repr(self.region_radius), "a radius > 0")
+        if not 1 <= self.n_samples <= MAX_CERTIFICATE_SAMPLES:
+            raise InvalidField(
+                "n_samples", repr(self.n_samples), f"an int in [1, {MAX_CERTIFICATE_SAMPLES}]"
+            )
+        bad = [v for v in self.region_radii if not v > 0]
+        if bad:
+            raise InvalidField("region_radii", repr(bad), "every radius > 0")
 
     @property
     def all_radii(self) -> tuple[float, ...]:
@@ -391,10 +413,7 @@ class Scenario:
 
 
 def _choice(kind: str, path: str, known: Sequence[str], what: str) -> None:
-    if kind not in known:
-        close = difflib.get_close_matches(kind, list(known), n=1, cutoff=0.6)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise FieldError(path, f"unknown {what} {kind!r}{hint} (known: {', '.join(sorted(known))})")
+    check_choice(kind, path, known, what)
 
 
 def _plugin_call(path: str, fn: Any, *args: Any) -> Any:
@@ -492,9 +511,7 @@ def _string(table: Mapping[str, Any], key: str, path: str, expected: str) -> str
 def _number(value: Any, path: str, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise FieldError(path, f"found {describe(value)}; expected a number")
-    out = float(value)
-    if not math.isfinite(out):
-        raise FieldError(path, f"found {out}; expected a finite number")
+    out = finite_float(value, path)
     if positive and out <= 0:
         raise FieldError(path, f"found {out}; expected a number > 0")
     return out
@@ -607,7 +624,7 @@ def _weight(value: Any, n: int, path: str, *, definite: bool) -> np.ndarray:
     if isinstance(value, bool):
         raise FieldError(path, f"found {describe(value)}; expected a number or array")
     if isinstance(value, int | float):
-        mat = float(value) * np.eye(n)
+        mat = finite_float(value, path) * np.eye(n)
     else:
         arr = coerce_array(value, path, None)
         if arr.shape == (n,):
@@ -637,7 +654,7 @@ def _weight(value: Any, n: int, path: str, *, definite: bool) -> np.ndarray:
 
 def _bound(value: Any, nu: int, path: str) -> tuple[float, ...]:
     if isinstance(value, int | float) and not isinstance(value, bool):
-        return (float(value),) * nu
+        return (finite_float(value, path),) * nu
     arr = coerce_array(value, path, None)
     if arr.shape != (nu,):
         raise FieldError(path, f"found shape {arr.shape}; expected a number or {nu} entries")
@@ -733,27 +750,38 @@ def _parse_solver(data: Mapping[str, Any]) -> SolverSpec:
     return SolverSpec(name=name, settings=settings)
 
 
+def check_modes(value: Any, path: str) -> tuple[str, ...]:
+    """A non-empty array of distinct known controller modes (thesis modes and registered
+    external controllers), as a tuple; the one check of ``controller.modes`` and
+    ``sweep.modes``.
+
+    Raises:
+        FieldError: at ``path`` (or ``path[i]`` for an unknown mode, with the closest name).
+    """
+    from harness.controllers import known_modes
+    from rhc import controller as ctl
+
+    if not isinstance(value, list) or not value or not all(isinstance(m, str) for m in value):
+        raise FieldError(path, f"found {describe(value)}; expected a non-empty array of mode names")
+    for i, mode in enumerate(value):
+        if mode not in ctl.MODES:  # an installed controller plugin joins harness.controllers
+            _plugin_factory("controllers", mode, f"{path}[{i}]")
+        _choice(mode, f"{path}[{i}]", list(known_modes()), "controller mode")
+    if len(set(value)) != len(value):
+        raise FieldError(path, f"found duplicates in {value}; expected each once")
+    return tuple(value)
+
+
 def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
-    from harness.controllers import CONTROLLERS, known_modes
+    from harness.controllers import CONTROLLERS
     from rhc import controller as ctl
 
     table = _required_table(data, "controller")
-    modes_raw = require(table, "modes", "controller", "an array of mode names")
-    if (
-        not isinstance(modes_raw, list)
-        or not modes_raw
-        or not all(isinstance(m, str) for m in modes_raw)
-    ):
-        raise FieldError(
-            "controller.modes",
-            f"found {describe(modes_raw)}; expected a non-empty array of mode names",
+    modes_raw = list(
+        check_modes(
+            require(table, "modes", "controller", "an array of mode names"), "controller.modes"
         )
-    for i, mode in enumerate(modes_raw):
-        if mode not in ctl.MODES:  # an installed controller plugin joins harness.controllers
-            _plugin_factory("controllers", mode, f"controller.modes[{i}]")
-        _choice(mode, f"controller.modes[{i}]", list(known_modes()), "controller mode")
-    if len(set(modes_raw)) != len(modes_raw):
-        raise FieldError("controller.modes", f"found duplicates in {modes_raw}; expected each once")
+    )
     period = _number(
         require(table, "period", "controller", "the period h in s"),
         "controller.period",
@@ -887,21 +915,7 @@ def _parse_robustness(data: Mapping[str, Any]) -> RobustnessSpec | None:
     table = _optional_table(data, "robustness")
     if table is None:
         return None
-    spec = build_dataclass(RobustnessSpec, table, "robustness")
-    if spec.b <= 0:
-        raise FieldError("robustness.b", f"found {spec.b}; expected a bound > 0")
-    if spec.region_radius <= 0:
-        raise FieldError(
-            "robustness.region_radius", f"found {spec.region_radius}; expected a radius > 0"
-        )
-    if spec.n_samples < 1:
-        raise FieldError("robustness.n_samples", f"found {spec.n_samples}; expected >= 1")
-    bad = [v for v in spec.region_radii if not (math.isfinite(v) and v > 0)]
-    if bad:
-        raise FieldError(
-            "robustness.region_radii", f"found {bad}; expected every radius finite and > 0"
-        )
-    return spec
+    return build_dataclass(RobustnessSpec, table, "robustness")
 
 
 GOLDEN_CAPS = {"rel": 0.1, "abs": 0.1}
@@ -921,9 +935,42 @@ def _parse_goldens(data: Mapping[str, Any]) -> GoldenSpec:
     return spec
 
 
-def _whole_multiple(value: float, step: float) -> bool:
-    n = round(value / step)
-    return n >= 1 and abs(n * step - value) <= _REL_TIME_TOL * max(abs(value), 1.0)
+def _check_timing(plant: PlantSpec, ocp: OCPSpec, controller: ControllerSpec, run: RunSpec) -> None:
+    """The cross-field timing rules, all before anything is built: the run's step count is
+    at most :data:`MAX_STEPS`, ``h`` is a whole multiple of ``dt``, the duration a whole
+    multiple of ``h``, and the horizon ``T`` exceeds what each controller mode needs."""
+    from rhc.controller import MODES
+
+    h, dt = controller.period, plant.dt
+    steps = run.duration / dt
+    if steps > MAX_STEPS:
+        raise FieldError(
+            "run.duration",
+            f"found duration = {run.duration} s with plant.dt = {dt} s, {steps:.3g} physics "
+            f"steps; expected at most {MAX_STEPS} steps (MAX_STEPS)",
+        )
+    if whole_multiple(h, dt) is None:
+        raise FieldError(
+            "controller.period",
+            f"found h = {h} s with plant.dt = {dt} s; expected a whole multiple of dt",
+        )
+    if whole_multiple(run.duration, h) is None:
+        raise FieldError(
+            "run.duration",
+            f"found {run.duration} s with controller.period = {h} s; expected a whole multiple "
+            "of the period",
+        )
+    for mode in controller.modes:
+        if mode not in MODES:  # an external controller checks its own horizon
+            continue
+        floor = controller.settings(mode).horizon_floor
+        if not ocp.horizon > floor:
+            need = "h" if floor == h else f"2h = {floor:g} s (time-aligned delayed)"
+            raise FieldError(
+                "ocp.horizon",
+                f"found T = {ocp.horizon} s with controller.period = {h} s; expected T > {need} "
+                f"for mode {mode!r}",
+            )
 
 
 _TOP_KEYS = (
@@ -959,24 +1006,11 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     ocp = _parse_ocp(data, model.nx, model.nu)
     solver = _parse_solver(data)
     controller = _parse_controller(data)
-    disturbances = _parse_disturbances(data, model.nx, model.nu)
     run = _parse_run(data, model.nx)
+    _check_timing(plant, ocp, controller, run)  # before a disturbance is built
+    disturbances = _parse_disturbances(data, model.nx, model.nu)
     robustness = _parse_robustness(data)
     goldens = _parse_goldens(data)
-    h = controller.period
-    if not _whole_multiple(h, plant.dt):
-        raise FieldError(
-            "controller.period",
-            f"found h = {h} s with plant.dt = {plant.dt} s; expected a whole multiple of dt",
-        )
-    if not _whole_multiple(run.duration, h):
-        raise FieldError(
-            "run.duration",
-            f"found {run.duration} s with controller.period = {h} s; expected a whole multiple "
-            "of the period",
-        )
-    if ocp.horizon < h - _REL_TIME_TOL:
-        raise FieldError("ocp.horizon", f"found T = {ocp.horizon} s < h = {h} s; expected T >= h")
     return Scenario(
         name=name,
         description=description,
@@ -1007,9 +1041,9 @@ def parse_scenario(data: Mapping[str, Any] | str, source: str = "<string>") -> S
     """
     if isinstance(data, str):
         try:
-            data = tomllib.loads(data)
-        except tomllib.TOMLDecodeError as err:
-            raise ScenarioError(f"{source}: malformed TOML: {err}") from None
+            data = parse_toml(data)
+        except FieldError as err:
+            raise ScenarioError(f"{source}: {err}") from None
     if not isinstance(data, Mapping):
         raise TypeError(f"parse_scenario needs TOML text or a mapping, got {type(data).__name__}")
     try:
@@ -1020,7 +1054,7 @@ def parse_scenario(data: Mapping[str, Any] | str, source: str = "<string>") -> S
 
 def list_scenarios() -> list[str]:
     """Names of the scenarios in the library, sorted."""
-    return sorted(p.stem for p in LIBRARY_DIR.glob("*.toml"))
+    return library_names(LIBRARY_DIR)
 
 
 def scenario_path(path_or_name: str | Path) -> Path:
@@ -1034,16 +1068,5 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     Raises:
         ScenarioError: the file is missing, malformed or fails validation.
     """
-    path = scenario_path(path_or_name)
-    if not path.is_file():
-        known = list_scenarios()
-        close = difflib.get_close_matches(str(path_or_name), known, n=1, cutoff=0.6)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ScenarioError(
-            f"{path}: no such scenario file{hint} (library: {', '.join(known) or 'empty'})"
-        )
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise ScenarioError(f"{path}: cannot read: {err}") from None
-    return parse_scenario(text, source=str(path))
+    path, data = read_config(path_or_name, LIBRARY_DIR, "scenario", ScenarioError)
+    return parse_scenario(data, source=str(path))

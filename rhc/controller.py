@@ -182,6 +182,13 @@ class ControllerSettings:
         # Validates sweep_max_step and active_tol with their own messages.
         self.sweep_settings()
 
+    @property
+    def horizon_floor(self) -> float:
+        """The OCP horizon ``T`` must exceed this, in s: ``h``, or ``2h`` for a time-aligned
+        ``delayed`` controller (it applies the plan one period late, up to ``2h``)."""
+        aligned = self.mode == "delayed" and self.delayed_alignment == "time_aligned"
+        return 2 * self.period if aligned else self.period
+
     def sweep_settings(self) -> extremal.SweepSettings:
         """The :class:`rhc.extremal.SweepSettings` these settings imply."""
         return extremal.SweepSettings(
@@ -590,9 +597,8 @@ def make_controller(settings: ControllerSettings, solver: OCPSolver) -> Controll
             f"solver must implement OCPSolver (attributes ocp, solve), got {type(solver).__name__}"
         )
     horizon = float(solver.ocp.horizon)
-    aligned = settings.mode == "delayed" and settings.delayed_alignment == "time_aligned"
-    need = 2 * settings.period if aligned else settings.period
-    if need >= horizon:
+    if settings.horizon_floor >= horizon:
+        aligned = settings.horizon_floor != settings.period
         raise ValueError(
             f"period h = {settings.period} s is too long for the OCP horizon T = {horizon} s "
             f"(mode {settings.mode!r} needs {'2h' if aligned else 'h'} < T)"

@@ -22,7 +22,7 @@ from rhc.controller import (
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
-from rhc.solvers.lq_exact import FiniteHorizonLQ
+from rhc.solvers.lq_exact import FiniteHorizonLQ, LQExactSettings
 
 H = 0.5  # execution period (thesis 4.5)
 DT = 0.05  # plant step; h / dt = 10
@@ -36,7 +36,7 @@ def lq_solver() -> FiniteHorizonLQ:
     a, b = model.linearize_origin()
     p = sla.solve_continuous_are(a, b, np.eye(4), np.eye(2))
     ocp = OCP(model, 5.0, np.eye(4), np.eye(2), p)
-    return FiniteHorizonLQ(ocp, n_grid=251)
+    return FiniteHorizonLQ(ocp, LQExactSettings(n_grid=251))
 
 
 def _simulate(controller, x0, periods, g=None):

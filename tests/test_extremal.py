@@ -11,8 +11,8 @@ from rhc import extremal as ex
 from rhc.models import double_integrator_2d, van_der_pol
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus
-from rhc.solvers.bspline_flat import BSplineFlatSolver
-from rhc.solvers.lq_exact import FiniteHorizonLQ
+from rhc.solvers.bspline_flat import BSplineFlatSettings, BSplineFlatSolver
+from rhc.solvers.lq_exact import FiniteHorizonLQ, LQExactSettings
 
 A_DI, B_DI = double_integrator_2d().linearize_origin()
 P_ARE = sla.solve_continuous_are(A_DI, B_DI, np.eye(4), np.eye(2))
@@ -27,7 +27,7 @@ def _on(t, plan, field="u"):
 @pytest.fixture(scope="module")
 def lq():
     ocp = OCP(double_integrator_2d(), 5.0, np.eye(4), np.eye(2), P_ARE)
-    return ocp, FiniteHorizonLQ(ocp, n_grid=501), ex.Hamiltonian(ocp)
+    return ocp, FiniteHorizonLQ(ocp, LQExactSettings(n_grid=501)), ex.Hamiltonian(ocp)
 
 
 def test_sweep_equals_twice_the_riccati_solution(lq):
@@ -148,7 +148,7 @@ def test_bound_aware_variants_against_the_constrained_resolve():
         double_integrator_2d(), 5.0, np.eye(4), np.eye(2), P_ARE,
         u_lb=-np.ones(2), u_ub=np.ones(2),
     )  # fmt: skip
-    solver = BSplineFlatSolver(ocp, n_intervals=40, samples_per_interval=4)
+    solver = BSplineFlatSolver(ocp, BSplineFlatSettings(n_intervals=40, samples_per_interval=4))
     plan = solver.solve(X0)
     assert plan.success and np.isclose(np.abs(plan.u[0]).max(), 1.0)  # active at t = 0
     dx0 = np.array([0.1, -0.1, 0.05, 0.1])

@@ -9,7 +9,7 @@ import scipy.linalg as sla
 from rhc import robustness as rb
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
-from rhc.solvers.lq_exact import FiniteHorizonLQ
+from rhc.solvers.lq_exact import FiniteHorizonLQ, LQExactSettings
 
 A_DI, B_DI = double_integrator_2d().linearize_origin()
 
@@ -94,7 +94,7 @@ def lq_setup():
     q, r = np.eye(4), np.eye(2)
     p = sla.solve_continuous_are(A_DI, B_DI, q, r) * 1.5
     ocp = OCP(double_integrator_2d(), 5.0, q, r, p)
-    return ocp, FiniteHorizonLQ(ocp, n_grid=101)
+    return ocp, FiniteHorizonLQ(ocp, LQExactSettings(n_grid=101))
 
 
 def test_lq_value_matrix_matches_the_riccati_integration(lq_setup):

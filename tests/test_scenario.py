@@ -229,7 +229,8 @@ BAD_CASES = [
     (
         "horizon_shorter_than_h",
         _replace("horizon = 5.0", "horizon = 0.25"),
-        r"ocp\.horizon: found T = 0\.25 s < h = 0\.5 s",
+        r"ocp\.horizon: found T = 0\.25 s with controller\.period = 0\.5 s; expected T > h for "
+        r"mode 'ideal'$",
     ),
     (
         "duplicate_mode",

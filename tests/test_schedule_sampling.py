@@ -18,8 +18,8 @@ from rhc.controller import CorrectedInput, PlanInput, ZeroInput
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.solvers.bspline_flat import BSplineFlatSolver
-from rhc.solvers.lq_exact import FiniteHorizonLQ
-from rhc.solvers.transcription import DirectTranscriptionSolver
+from rhc.solvers.lq_exact import FiniteHorizonLQ, LQExactSettings
+from rhc.solvers.transcription import DirectTranscriptionSolver, TranscriptionSettings
 
 MODEL = double_integrator_2d()
 A_DI, B_DI = MODEL.linearize_origin()
@@ -60,9 +60,11 @@ def plans():
     lq_ocp = OCP(MODEL, 5.0, np.eye(4), np.eye(2), P_ARE)
     box_ocp = OCP(MODEL, 5.0, np.eye(4), np.eye(2), P_ARE, u_lb=-BOX, u_ub=BOX)
     out = {
-        "lq": FiniteHorizonLQ(lq_ocp, n_grid=501).solve(X0),
+        "lq": FiniteHorizonLQ(lq_ocp, LQExactSettings(n_grid=501)).solve(X0),
         "flat_box": BSplineFlatSolver(box_ocp).solve(X0),
-        "zoh_box": DirectTranscriptionSolver(box_ocp, n_intervals=20).solve(X0),
+        "zoh_box": DirectTranscriptionSolver(box_ocp, TranscriptionSettings(n_intervals=20)).solve(
+            X0
+        ),
     }
     for name, plan in out.items():
         assert plan.success, name

@@ -11,7 +11,7 @@ from rhc.costates import costates_by_adjoint
 from rhc.models import double_integrator_2d, van_der_pol
 from rhc.ocp import OCP
 from rhc.solvers import make_solver
-from rhc.solvers.lq_exact import FiniteHorizonLQ
+from rhc.solvers.lq_exact import FiniteHorizonLQ, LQExactSettings
 
 X0 = np.array([5.0, -1.0, -6.0, 0.0])
 
@@ -51,7 +51,7 @@ def test_riccati_matches_the_hamiltonian_matrix_exponential():
 
 def test_plan_cost_equals_the_integrated_closed_loop_cost():
     ocp = _di_ocp()
-    plan = FiniteHorizonLQ(ocp, n_grid=2001).solve(X0)
+    plan = FiniteHorizonLQ(ocp, LQExactSettings(n_grid=2001)).solve(X0)
     stage = np.einsum("ki,ij,kj->k", plan.x, ocp.Q, plan.x) + np.einsum(
         "ki,ij,kj->k", plan.u, ocp.R, plan.u
     )

@@ -110,9 +110,11 @@ def test_registry_errors_name_the_bad_value():
         make_solver("ntg", _di())
     with pytest.raises(ValueError, match=r"unknown setting\(s\) \['intervals'\]"):
         make_solver("transcription", _di(), {"intervals": 10})
-    with pytest.raises(ValueError, match="method must be one of"):
+    with pytest.raises(
+        ValueError, match=r"TranscriptionSettings.method: found 'pseudospectral'; expected one of"
+    ):
         TranscriptionSettings(method="pseudospectral")
-    with pytest.raises(ValueError, match="n_intervals must be an int"):
+    with pytest.raises(ValueError, match=r"n_intervals: found 0; expected an int in \[1, 10000\]"):
         TranscriptionSettings(n_intervals=0)
     with pytest.raises(TypeError, match="must be TranscriptionSettings"):
         make_solver("transcription", _di(), 3)

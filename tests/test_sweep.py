@@ -121,9 +121,14 @@ def test_bad_sweep_files_are_rejected_with_the_field():
         _spec('[sweep]\n[sweep.grid]\n"controller.period" = [0.33]\n')
     with pytest.raises(sweep_spec.SweepError, match="sweep.seeds"):
         _spec("[sweep]\nseeds = 0\n")
-    with pytest.raises(sweep_spec.SweepError, match="dist = 'gamma'|expected a table with dist"):
+    with pytest.raises(
+        sweep_spec.SweepError,
+        match=r"^tiny.toml: sweep.random.\"run.duration\".dist: unknown distribution 'gamma' ",
+    ):
         _spec('[sweep]\nsamples = 2\n[sweep.random]\n"run.duration" = { dist = "gamma" }\n')
-    with pytest.raises(sweep_spec.SweepError, match="unknown keys"):
+    with pytest.raises(
+        sweep_spec.SweepError, match=r"^tiny.toml: sweep.seed: unknown key 'seed'; did you mean"
+    ):
         _spec("[sweep]\nseed = 3\n")
 
 

@@ -20,7 +20,7 @@ from rhc.solvers.tpbvp import (
     ShootingTPBVPSolver,
     van_der_pol_problem,
 )
-from rhc.solvers.transcription import DirectTranscriptionSolver
+from rhc.solvers.transcription import DirectTranscriptionSolver, TranscriptionSettings
 
 X0 = np.array([1.0, 0.0])
 OCP_VDP = van_der_pol_problem()
@@ -107,7 +107,9 @@ def test_direct_method_agrees(shooting: Plan, direct: dict[str, object]) -> None
 
 
 def test_project_direct_transcription_agrees(collocation: Plan) -> None:
-    plan = DirectTranscriptionSolver(OCP_VDP, n_intervals=200, method="collocation").solve(X0)
+    plan = DirectTranscriptionSolver(
+        OCP_VDP, TranscriptionSettings(n_intervals=200, method="collocation")
+    ).solve(X0)
     assert plan.status is SolveStatus.OPTIMAL, plan.message
     # Piecewise-constant inputs on h = 0.025 s: the gaps shrink as O(h^2) (halving h
     # quarters them; observed at N = 200: cost 4.5e-5 rel., nu 1.6e-5, x(5) 4e-6,
@@ -212,11 +214,13 @@ def test_constructor_rejects_what_the_method_cannot_handle() -> None:
             cls(boxed)
         with pytest.raises(ValueError, match="terminal inequality"):
             cls(replace(OCP_VDP, terminal_alpha=1.0))
-    with pytest.raises(ValueError, match="n_segments must be an int >= 1, got 0"):
+    with pytest.raises(ValueError, match=r"n_segments: found 0; expected an int in \[1, 100001\]"):
         ShootingSettings(n_segments=0)
-    with pytest.raises(ValueError, match="root_method must be 'hybr' or 'lm'"):
+    with pytest.raises(
+        ValueError, match="root_method: found 'newton'; expected one of 'hybr', 'lm'"
+    ):
         ShootingSettings(root_method="newton")
-    with pytest.raises(ValueError, match="tol must be a number > 0"):
+    with pytest.raises(ValueError, match="tol: found 0.0; expected a finite number > 0"):
         CollocationSettings(tol=0.0)
     with pytest.raises(TypeError, match="settings must be ShootingSettings"):
         ShootingTPBVPSolver(OCP_VDP, CollocationSettings())

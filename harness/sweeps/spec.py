@@ -23,6 +23,13 @@ Dotted field paths address the scenario as written in files: ``plant.params.X`` 
 ``plant.X``) is a plant parameter, ``solver.settings.X`` (or ``solver.X``) a solver setting,
 ``disturbance.N.X`` field ``X`` of the N-th ``[[disturbance]]`` table, ``run.x0`` etc.
 
+Parsing goes through the same typed-TOML machinery as scenario files
+(:mod:`harness.typed_toml`): the ``[sweep]`` table is the frozen :class:`SweepTable`, a
+``seeds`` table a :class:`SeedRange`, each ``[sweep.random]`` entry one distribution
+dataclass (:data:`DISTRIBUTIONS`); each checks its own fields, :func:`parse_sweep` the rules
+that need the base scenario (``x0_box`` length, override paths, the :data:`MAX_RUNS` cap, every
+expanded scenario in every sweep mode). Messages read ``FILE: FIELD: found ...; expected ...``.
+
 Every run (one parameter point, one seed, one mode) has a stable id derived from those three
 (:func:`run_id`). Executing a sweep is :mod:`harness.sweeps.run`.
 """
@@ -34,9 +41,8 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,30 +50,32 @@ import numpy as np
 
 from harness.scenario import (
     LIBRARY_DIR,
+    Scenario,
     ScenarioError,
+    check_modes,
     load_scenario,
     parse_scenario,
     scenario_path,
 )
-from harness.typed_toml import library_path
-
-SWEEP_KEYS = (
-    "name",
-    "scenario",
-    "seeds",
-    "modes",
-    "samples",
-    "random_seed",
-    "save_logs",
-    "x0_box",
+from harness.typed_toml import (
+    FieldError,
+    InvalidField,
+    build_dataclass,
+    check_choice,
+    describe,
+    did_you_mean,
+    join_path,
+    library_names,
+    library_path,
+    read_config,
 )
-"""Keys of the ``[sweep]`` table besides the ``grid`` and ``random`` sub-tables."""
-
-DISTRIBUTIONS = ("uniform", "loguniform", "normal", "choice", "integers")
-"""Distributions allowed in ``[sweep.random]``."""
 
 SWEEP_DIR = LIBRARY_DIR / "sweeps"
 """The library of sweep files; ``load_sweep("NAME")`` finds ``SWEEP_DIR / "NAME.toml"``."""
+
+MAX_RUNS = 100_000
+"""Most runs one sweep may expand to (points x seeds x modes; the library's largest has
+1026): a larger count, e.g. ``seeds = 1e9``, is refused before anything is expanded."""
 
 _X0_STREAM = 0x5EED_0F_0
 """First entropy word of the initial-state draws, so they never share a stream with a run."""
@@ -75,6 +83,191 @@ _X0_STREAM = 0x5EED_0F_0
 
 class SweepError(ValueError):
     """A sweep file or sweep folder is malformed; the message names the file and field."""
+
+
+# --------------------------------------------------------------------------------------
+# The [sweep] table, its seeds and its distributions (typed, checked where they are defined)
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SeedRange:
+    """``seeds = {start = S, count = N}``: the seeds ``S, S+1, ..., S+N-1``."""
+
+    count: int
+    start: int = 0
+
+    def __post_init__(self) -> None:
+        if self.count < 1:
+            raise InvalidField("count", repr(self.count), "count >= 1")
+        if self.start < 0:
+            raise InvalidField("start", repr(self.start), "start >= 0")
+
+
+@dataclass(frozen=True)
+class Uniform:
+    """``{dist = "uniform", low, high}``: a float uniform on ``[low, high)``."""
+
+    low: float
+    high: float
+
+    def __post_init__(self) -> None:
+        if not self.low < self.high:
+            raise InvalidField("high", f"low = {self.low!r}, high = {self.high!r}", "low < high")
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return float(rng.uniform(self.low, self.high))
+
+
+@dataclass(frozen=True)
+class LogUniform:
+    """``{dist = "loguniform", low, high}``: ``exp`` of a uniform on ``[log low, log high)``."""
+
+    low: float
+    high: float
+
+    def __post_init__(self) -> None:
+        if not self.low > 0:
+            raise InvalidField("low", repr(self.low), "low > 0 for a log-uniform draw")
+        if not self.low < self.high:
+            raise InvalidField("high", f"low = {self.low!r}, high = {self.high!r}", "low < high")
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return float(math.exp(rng.uniform(math.log(self.low), math.log(self.high))))
+
+
+@dataclass(frozen=True)
+class Normal:
+    """``{dist = "normal", mean, std}``: a normal float."""
+
+    mean: float
+    std: float
+
+    def __post_init__(self) -> None:
+        if not self.std >= 0:
+            raise InvalidField("std", repr(self.std), "std >= 0")
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return float(rng.normal(self.mean, self.std))
+
+
+@dataclass(frozen=True)
+class Integers:
+    """``{dist = "integers", low, high}``: an int in ``[low, high]`` (both included)."""
+
+    low: int
+    high: int
+
+    def __post_init__(self) -> None:
+        if not self.low < self.high:
+            raise InvalidField("high", f"low = {self.low!r}, high = {self.high!r}", "low < high")
+
+    def draw(self, rng: np.random.Generator) -> int:
+        return int(rng.integers(self.low, self.high, endpoint=True))
+
+
+@dataclass(frozen=True)
+class Choice:
+    """``{dist = "choice", values = [...]}``: one of the values, equally likely."""
+
+    values: tuple[Any, ...]
+
+    def __post_init__(self) -> None:
+        if not self.values:
+            raise InvalidField("values", "an empty array", "a non-empty array of values")
+
+    def draw(self, rng: np.random.Generator) -> Any:
+        return copy.deepcopy(self.values[int(rng.integers(len(self.values)))])
+
+
+Draw = Uniform | LogUniform | Normal | Integers | Choice
+
+DISTRIBUTIONS: dict[str, type] = {
+    "uniform": Uniform,
+    "loguniform": LogUniform,
+    "normal": Normal,
+    "choice": Choice,
+    "integers": Integers,
+}
+"""Distributions allowed in ``[sweep.random]``: ``dist`` name -> its parameter dataclass."""
+
+_SEEDS_EXPECTED = "a count (int >= 1), an array of ints >= 0, or a table {start = int, count = int}"
+
+
+@dataclass(frozen=True)
+class SweepTable:
+    """The ``[sweep]`` table as written (see the module docstring); checked per field here,
+    against the base scenario in :func:`parse_sweep`."""
+
+    name: str | None = None
+    """Sweep name; default: the base scenario's."""
+    scenario: str | None = None
+    """Base scenario (library name, or a path relative to the sweep file's folder)."""
+    seeds: int | tuple[int, ...] | SeedRange | None = field(
+        default=None, metadata={"expected": _SEEDS_EXPECTED}
+    )
+    """A count ``N`` (seeds ``0..N-1``), a list of seeds, or a :class:`SeedRange`; default:
+    the base scenario's ``run.seeds``."""
+    modes: tuple[str, ...] | None = None
+    """Controller modes of every (point, seed); default: the base scenario's."""
+    samples: int | None = None
+    """Random draws per grid point; default 1 with ``[sweep.random]``, else 0."""
+    random_seed: int = 0
+    """Seed of the parameter draws (not of the runs)."""
+    save_logs: bool = False
+    """Also keep every run's ``RunLog`` as ``.npz``."""
+    x0_box: tuple[float, ...] | None = None
+    """Half-widths (state units, each >= 0) of the per-seed initial-state box."""
+    grid: Mapping[str, Any] = field(default_factory=dict)
+    """``"dotted.path" = [values]`` (or linked ``"a, b" = [[va, vb], ...]``)."""
+    random: Mapping[str, Any] = field(default_factory=dict)
+    """``"dotted.path" = {dist = ..., ...}``, parsed by :func:`_parse_draw`."""
+
+    def __post_init__(self) -> None:
+        if self.name is not None and not self.name:
+            raise InvalidField("name", "an empty string", "a non-empty string")
+        if isinstance(self.seeds, int) and self.seeds < 1:
+            raise InvalidField("seeds", repr(self.seeds), _SEEDS_EXPECTED)
+        if isinstance(self.seeds, tuple):
+            if not self.seeds or any(s < 0 for s in self.seeds):
+                raise InvalidField("seeds", repr(list(self.seeds)), _SEEDS_EXPECTED)
+            if len(set(self.seeds)) != len(self.seeds):
+                raise InvalidField("seeds", f"duplicates in {list(self.seeds)}", "each seed once")
+        if self.samples is not None and self.samples < 0:
+            raise InvalidField("samples", repr(self.samples), "an int >= 0")
+        if self.random and self.samples == 0:
+            raise InvalidField("samples", "0 with [sweep.random] given", "samples >= 1")
+        if self.random_seed < 0:
+            raise InvalidField("random_seed", repr(self.random_seed), "an int >= 0")
+        if self.x0_box is not None:
+            bad = [v for v in self.x0_box if not v >= 0]
+            if bad:
+                raise InvalidField("x0_box", repr(list(self.x0_box)), "half-widths >= 0")
+
+    @property
+    def seed_count(self) -> int | None:
+        """How many seeds ``seeds`` names (None: the base scenario's), without expanding."""
+        if self.seeds is None:
+            return None
+        if isinstance(self.seeds, int):
+            return self.seeds
+        if isinstance(self.seeds, SeedRange):
+            return self.seeds.count
+        return len(self.seeds)
+
+    def seed_list(self, default: tuple[int, ...]) -> tuple[int, ...]:
+        """The seeds, expanded (``default``: the base scenario's ``run.seeds``)."""
+        if self.seeds is None:
+            return default
+        if isinstance(self.seeds, int):
+            return tuple(range(self.seeds))
+        if isinstance(self.seeds, SeedRange):
+            return tuple(range(self.seeds.start, self.seeds.start + self.seeds.count))
+        return self.seeds
+
+
+SWEEP_KEYS = tuple(f.name for f in SweepTable.__dataclass_fields__.values())
+"""Keys of the ``[sweep]`` table (including the ``grid`` and ``random`` sub-tables)."""
 
 
 @dataclass(frozen=True)
@@ -101,6 +294,7 @@ class SweepSpec:
         points: Parameter points, each a mapping dotted path -> value (``({},)`` if none).
         save_logs: Keep every run's ``RunLog`` as ``<out>/logs/<id>.npz``.
         source: Where the sweep was read from.
+        x0_box: Half-widths of the per-seed initial-state box (state units), or None.
     """
 
     name: str
@@ -185,7 +379,7 @@ def run_id(params: Mapping[str, Any], seed: int, mode: str) -> str:
 def _split_path(path: str) -> list[str]:
     parts = path.split(".")
     if not path or any(not p for p in parts):
-        raise SweepError(f"bad field path {path!r}; expected dotted names like 'plant.params.dt'")
+        raise SweepError(f"found {path!r}; expected dotted names like 'plant.params.dt'")
     if parts[0] == "plant" and len(parts) > 2 and parts[1] == "params":
         parts = ["plant", *parts[2:]]
     elif parts[0] == "solver" and len(parts) > 2 and parts[1] == "settings":
@@ -201,7 +395,7 @@ def apply_overrides(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> di
     table); the last key may be new (a field left at its default).
 
     Raises:
-        SweepError: a path does not lead into the scenario.
+        SweepError: a path does not lead into the scenario (``found ...; expected ...``).
     """
     data = copy.deepcopy(dict(base))
     for path, value in overrides.items():
@@ -211,142 +405,172 @@ def apply_overrides(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> di
             where = ".".join(parts[: depth + 1])
             if isinstance(node, list):
                 if not key.isdigit() or int(key) >= len(node):
-                    raise SweepError(
-                        f"field path {path!r}: {where!r} needs an index below {len(node)}"
-                    )
+                    raise SweepError(f"found {where!r}; expected an index below {len(node)} there")
                 node = node[int(key)]
             elif isinstance(node, dict):
                 if key not in node:
+                    known = sorted(str(k) for k in node)
                     raise SweepError(
-                        f"field path {path!r}: no table {where!r} in the scenario; known: "
-                        f"{', '.join(sorted(node))}"
+                        f"found no table {where!r} in the scenario; expected one of "
+                        f"{', '.join(known)}{did_you_mean(key, known)}"
                     )
                 node = node[key]
             else:
-                raise SweepError(f"field path {path!r}: {where!r} is a value, not a table")
+                raise SweepError(f"found {where!r} is a value; expected a table")
         last = parts[-1]
         if isinstance(node, list):
             if not last.isdigit() or int(last) >= len(node):
-                raise SweepError(f"field path {path!r}: index {last!r} out of range")
+                raise SweepError(f"found index {last!r}; expected an index below {len(node)}")
             node[int(last)] = copy.deepcopy(value)
         elif isinstance(node, dict):
             node[last] = copy.deepcopy(value)
         else:
-            raise SweepError(f"field path {path!r}: cannot set a field inside a value")
+            raise SweepError(f"found {'.'.join(parts[:-1])!r} is a value; expected a table")
     return data
 
 
-def _seeds(value: Any, source: str) -> tuple[int, ...]:
-    def bad() -> SweepError:
-        return SweepError(
-            f"{source}: sweep.seeds: found {value!r}; expected a count (int >= 1), a list of "
-            "ints >= 0, or a table {start = int, count = int}"
-        )
-
-    if isinstance(value, bool):
-        raise bad()
-    if isinstance(value, int):
-        if value < 1:
-            raise bad()
-        return tuple(range(value))
-    if isinstance(value, list):
-        if not value or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in value):
-            raise bad()
-        if len(set(value)) != len(value):
-            raise SweepError(f"{source}: sweep.seeds: found duplicates in {value!r}")
-        return tuple(value)
-    if isinstance(value, Mapping):
-        start, count = value.get("start", 0), value.get("count")
-        if set(value) - {"start", "count"} or not isinstance(count, int) or count < 1:
-            raise bad()
-        if isinstance(start, bool) or not isinstance(start, int) or start < 0:
-            raise bad()
-        return tuple(range(start, start + count))
-    raise bad()
+# --------------------------------------------------------------------------------------
+# Parsing
+# --------------------------------------------------------------------------------------
 
 
-def _draw(spec: Any, rng: np.random.Generator, where: str) -> Any:
-    if not isinstance(spec, Mapping) or spec.get("dist") not in DISTRIBUTIONS:
-        raise SweepError(
-            f"{where}: found {spec!r}; expected a table with dist = one of "
-            f"{', '.join(DISTRIBUTIONS)}"
+def _parse_draw(spec: Any, path: str) -> Draw:
+    """One ``[sweep.random]`` entry: a table with ``dist`` and that distribution's fields."""
+    if not isinstance(spec, Mapping):
+        raise FieldError(path, f"found {describe(spec)}; expected a table {{dist = ..., ...}}")
+    if "dist" not in spec:
+        raise FieldError(
+            join_path(path, "dist"),
+            f"missing required field; expected one of {', '.join(DISTRIBUTIONS)}",
         )
     dist = spec["dist"]
-    needs = {
-        "uniform": ("low", "high"),
-        "loguniform": ("low", "high"),
-        "normal": ("mean", "std"),
-        "choice": ("values",),
-        "integers": ("low", "high"),
-    }[dist]
-    extra = set(spec) - {"dist", *needs}
-    missing = [k for k in needs if k not in spec]
-    if missing or extra:
-        raise SweepError(
-            f"{where}: dist = {dist!r} takes exactly {', '.join(needs)}; "
-            f"missing {missing}, unknown {sorted(extra)}"
-        )
-    if dist == "choice":
-        values = spec["values"]
-        if not isinstance(values, list) or not values:
-            raise SweepError(f"{where}: values must be a non-empty list, got {values!r}")
-        return copy.deepcopy(values[int(rng.integers(len(values)))])
-    a, b = (spec[k] for k in needs)
-    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (a, b)):
-        raise SweepError(f"{where}: {needs[0]} and {needs[1]} must be numbers, got {a!r}, {b!r}")
-    if dist == "normal":
-        if b < 0:
-            raise SweepError(f"{where}: std must be >= 0, got {b!r}")
-        return float(rng.normal(a, b))
-    if not a < b:
-        raise SweepError(f"{where}: needs low < high, got low = {a!r}, high = {b!r}")
-    if dist == "uniform":
-        return float(rng.uniform(a, b))
-    if dist == "integers":
-        return int(rng.integers(int(a), int(b), endpoint=True))
-    if a <= 0:
-        raise SweepError(f"{where}: loguniform needs low > 0, got {a!r}")
-    return float(math.exp(rng.uniform(math.log(a), math.log(b))))
+    check_choice(dist, join_path(path, "dist"), list(DISTRIBUTIONS), "distribution")
+    rest = {k: v for k, v in spec.items() if k != "dist"}
+    return build_dataclass(DISTRIBUTIONS[dist], rest, path)
 
 
-def _grid_axis(key: str, values: list[Any], source: str) -> list[dict[str, Any]]:
+def _grid_axis(key: str, values: Any, path: str) -> list[dict[str, Any]]:
     """One grid axis: ``"a" = [v, ...]``, or linked paths ``"a, b" = [[va, vb], ...]``.
 
     Linked paths vary together (one axis, not a product): e.g. a disturbance amplitude and
     the certificate's bound ``b`` that must follow it.
     """
+    if not isinstance(values, list) or not values:
+        raise FieldError(path, f"found {describe(values)}; expected a non-empty array")
     paths = [p.strip() for p in key.split(",")]
     if len(paths) == 1:
         return [{paths[0]: v} for v in values]
     if any(not p for p in paths) or len(set(paths)) != len(paths):
-        raise SweepError(f"{source}: sweep.grid.{key!r}: expected distinct comma-separated paths")
+        raise FieldError(path, f"found key {key!r}; expected distinct comma-separated paths")
     out = []
-    for v in values:
+    for i, v in enumerate(values):
         if not isinstance(v, list) or len(v) != len(paths):
-            raise SweepError(
-                f"{source}: sweep.grid.{key!r}: found entry {v!r}; expected a list of "
-                f"{len(paths)} values, one per linked path"
+            raise FieldError(
+                f"{path}[{i}]",
+                f"found {describe(v)}; expected a list of {len(paths)} values, one per linked path",
             )
         out.append(dict(zip(paths, v, strict=True)))
     return out
 
 
-def _x0_box(value: Any, nx: int, source: str) -> tuple[float, ...] | None:
-    """Validate ``sweep.x0_box``: ``nx`` half-widths >= 0 (state units), or absent."""
-    if value is None:
-        return None
-    ok = (
-        isinstance(value, list)
-        and len(value) == nx
-        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        and all(math.isfinite(v) and v >= 0 for v in value)
-    )
-    if not ok:
-        raise SweepError(
-            f"{source}: sweep.x0_box: found {value!r}; expected {nx} finite half-widths >= 0 "
-            "(one per state component)"
+def _check_path(base: Mapping[str, Any], path: str, where: str) -> None:
+    """A dotted override path must lead into the base scenario."""
+    try:
+        apply_overrides(base, {path: None})
+    except SweepError as err:
+        raise FieldError(where, str(err)) from None
+
+
+def _base_scenario(
+    data: Mapping[str, Any], table: SweepTable, source: str, base_dir: Path | None
+) -> Scenario:
+    """The base scenario: the one ``sweep.scenario`` names, or the rest of the file."""
+    if table.scenario is None:
+        try:
+            return parse_scenario(data, source=source)
+        except ScenarioError as err:  # the file's own scenario part: its message as it is
+            raise SweepError(str(err)) from None
+    if data:
+        raise FieldError(
+            "sweep.scenario",
+            f"found also {', '.join(sorted(data))} in the file; expected only [sweep] when "
+            "sweep.scenario names the base scenario",
         )
-    return tuple(float(v) for v in value)
+    ref = Path(table.scenario)
+    if base_dir is not None and not ref.is_absolute() and (base_dir / ref).exists():
+        ref = base_dir / ref
+    try:
+        return load_scenario(scenario_path(ref))
+    except ScenarioError as err:
+        raise FieldError("sweep.scenario", str(err)) from None
+
+
+def _parse(data: Mapping[str, Any], source: str, base_dir: Path | None) -> SweepSpec:
+    data = dict(data)
+    raw = data.pop("sweep", None)
+    if raw is None:
+        raise FieldError("sweep", "missing required table; expected a [sweep] section")
+    if not isinstance(raw, dict):
+        raise FieldError("sweep", f"found {describe(raw)}; expected a table [sweep]")
+    table = build_dataclass(SweepTable, raw, "sweep")
+    base = _base_scenario(data, table, source, base_dir)
+    base_dict = base.resolved()
+    modes = check_modes(list(table.modes), "sweep.modes") if table.modes else base.modes
+    if table.x0_box is not None and len(table.x0_box) != len(base.run.x0):
+        raise FieldError(
+            "sweep.x0_box",
+            f"found {list(table.x0_box)}; expected {len(base.run.x0)} finite half-widths >= 0 "
+            "(one per state component)",
+        )
+    axes = []
+    for key, values in table.grid.items():
+        where = join_path("sweep.grid", key)
+        axis = _grid_axis(key, values, where)
+        for path in axis[0]:
+            _check_path(base_dict, path, where)
+        axes.append(axis)
+    draws = {}
+    for path, spec in table.random.items():
+        where = join_path("sweep.random", path)
+        draws[path] = _parse_draw(spec, where)
+        _check_path(base_dict, path, where)
+    samples = table.samples if table.samples is not None else (1 if draws else 0)
+    n_points = math.prod(len(axis) for axis in axes) * (samples if draws else 1)
+    n_seeds = table.seed_count if table.seed_count is not None else len(base.run.seeds)
+    n_runs = n_points * n_seeds * len(modes)
+    if n_runs > MAX_RUNS:
+        raise FieldError(
+            "sweep",
+            f"found {n_points} points x {n_seeds} seeds x {len(modes)} modes = {n_runs} runs; "
+            f"expected at most {MAX_RUNS} runs (MAX_RUNS)",
+        )
+    seeds = table.seed_list(base.run.seeds)
+    rng = np.random.default_rng(table.random_seed)
+    points: list[dict[str, Any]] = []
+    for combo in itertools.product(*axes):
+        grid_point = {k: v for entry in combo for k, v in entry.items()}
+        if not draws:
+            points.append(grid_point)
+            continue
+        for _ in range(samples):
+            points.append({**grid_point, **{p: d.draw(rng) for p, d in draws.items()}})
+    for point in points:  # every run's scenario, in every sweep mode, before any run starts
+        scenario = apply_overrides(base_dict, point)
+        scenario["controller"]["modes"] = list(modes)
+        try:
+            parse_scenario(scenario, source=f"{source} at {point}" if point else source)
+        except ScenarioError as err:
+            raise SweepError(str(err)) from None
+    return SweepSpec(
+        name=table.name if table.name is not None else base.name,
+        base=base_dict,
+        seeds=seeds,
+        modes=modes,
+        points=tuple(points),
+        save_logs=table.save_logs,
+        source=source,
+        x0_box=table.x0_box,
+    )
 
 
 def parse_sweep(
@@ -354,106 +578,24 @@ def parse_sweep(
 ) -> SweepSpec:
     """Validate a parsed sweep file (TOML dict with a ``[sweep]`` table) into a SweepSpec.
 
-    Every expanded scenario is validated up front, so a bad grid value is reported before any
-    run starts.
+    The ``[sweep]`` table goes through the same typed validation as scenario files
+    (:func:`harness.typed_toml.build_dataclass` on :class:`SweepTable` and the
+    distribution dataclasses); then every expanded scenario is validated in every sweep
+    mode, so a bad grid value is reported before any run starts.
 
     Raises:
-        SweepError: the ``[sweep]`` table is malformed or an expanded scenario is invalid
-            (the message names the file, the field and the parameter point).
+        SweepError: one line ``FILE: FIELD: found ...; expected ...`` (an expanded scenario's
+            message also names the parameter point).
     """
-    data = dict(data)
-    table = data.pop("sweep", None)
-    if not isinstance(table, Mapping):
-        raise SweepError(f"{source}: no [sweep] table; a sweep file needs one")
-    unknown = set(table) - set(SWEEP_KEYS) - {"grid", "random"}
-    if unknown:
-        raise SweepError(
-            f"{source}: sweep: unknown keys {sorted(unknown)}; known: "
-            f"{', '.join((*SWEEP_KEYS, 'grid', 'random'))}"
-        )
     try:
-        if "scenario" in table:
-            if set(data):
-                raise SweepError(
-                    f"{source}: sweep.scenario names a base scenario; the file must then hold "
-                    f"only [sweep], found also {sorted(data)}"
-                )
-            ref = Path(str(table["scenario"]))
-            if base_dir is not None and not ref.is_absolute() and (base_dir / ref).exists():
-                ref = base_dir / ref
-            base = load_scenario(scenario_path(ref))
-        else:
-            base = parse_scenario(data, source=source)
-    except ScenarioError as err:
-        raise SweepError(f"{source}: base scenario: {err}") from None
-    base_dict = base.resolved()
-    seeds = _seeds(table.get("seeds", list(base.run.seeds)), source)
-    modes = table.get("modes", list(base.modes))
-    if not isinstance(modes, list) or not modes or not all(isinstance(m, str) for m in modes):
-        raise SweepError(f"{source}: sweep.modes: found {modes!r}; expected a list of mode names")
-    grid = table.get("grid", {})
-    random_table = table.get("random", {})
-    for key, tab in (("grid", grid), ("random", random_table)):
-        if not isinstance(tab, Mapping):
-            raise SweepError(f"{source}: sweep.{key} must be a table, got {tab!r}")
-    for path, values in grid.items():
-        if not isinstance(values, list) or not values:
-            raise SweepError(
-                f"{source}: sweep.grid.{path!r}: found {values!r}; expected a non-empty list"
-            )
-    axes = [_grid_axis(path, values, source) for path, values in grid.items()]
-    x0_box = _x0_box(table.get("x0_box"), len(base.run.x0), source)
-    samples = table.get("samples", 1 if random_table else 0)
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 0:
-        raise SweepError(f"{source}: sweep.samples: found {samples!r}; expected an int >= 0")
-    if random_table and samples == 0:
-        raise SweepError(f"{source}: sweep.random is given but sweep.samples = 0")
-    random_seed = table.get("random_seed", 0)
-    if isinstance(random_seed, bool) or not isinstance(random_seed, int) or random_seed < 0:
-        raise SweepError(f"{source}: sweep.random_seed: found {random_seed!r}; expected int >= 0")
-    save_logs = table.get("save_logs", False)
-    if not isinstance(save_logs, bool):
-        raise SweepError(f"{source}: sweep.save_logs: found {save_logs!r}; expected true/false")
-    rng = np.random.default_rng(random_seed)
-    grid_points = [
-        {k: v for entry in combo for k, v in entry.items()} for combo in itertools.product(*axes)
-    ]
-    points: list[dict[str, Any]] = []
-    for gp in grid_points:
-        if not random_table:
-            points.append(gp)
-            continue
-        for _ in range(samples):
-            drawn = {
-                path: _draw(spec, rng, f"{source}: sweep.random.{path!r}")
-                for path, spec in random_table.items()
-            }
-            points.append({**gp, **drawn})
-    for point in points:
-        try:
-            parse_scenario(apply_overrides(base_dict, point), source=f"{source} at {point}")
-        except SweepError as err:
-            raise SweepError(f"{source}: {err}") from None
-        except ScenarioError as err:
-            raise SweepError(str(err)) from None
-    name = table.get("name", base.name)
-    if not isinstance(name, str) or not name:
-        raise SweepError(f"{source}: sweep.name: found {name!r}; expected a non-empty string")
-    return SweepSpec(
-        name=name,
-        base=base_dict,
-        seeds=seeds,
-        modes=tuple(modes),
-        points=tuple(points),
-        save_logs=save_logs,
-        source=source,
-        x0_box=x0_box,
-    )
+        return _parse(data, source, base_dir)
+    except FieldError as err:
+        raise SweepError(f"{source}: {err}") from None
 
 
 def list_sweeps() -> list[str]:
     """Names of the sweep files in the library (:data:`SWEEP_DIR`), sorted."""
-    return sorted(p.stem for p in SWEEP_DIR.glob("*.toml"))
+    return library_names(SWEEP_DIR)
 
 
 def sweep_path(path_or_name: str | Path) -> Path:
@@ -465,22 +607,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     """Read and validate a sweep file, given by path or by bare library name.
 
     Raises:
-        SweepError: no such file (the message lists the library's sweeps), malformed TOML or
-            an invalid sweep.
+        SweepError: no such file (the message names the closest library sweep and lists
+            them all), malformed TOML or an invalid sweep.
     """
-    path = sweep_path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        import difflib
-
-        known = list_sweeps()
-        close = difflib.get_close_matches(path.stem, known, n=1, cutoff=0.6)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise SweepError(
-            f"{path}: no such sweep file{hint}; library sweeps ({SWEEP_DIR}): "
-            f"{', '.join(known) or 'none'}"
-        ) from None
-    except tomllib.TOMLDecodeError as err:
-        raise SweepError(f"{path}: malformed TOML: {err}") from None
-    return parse_sweep(data, source=str(path), base_dir=path.parent)
+    resolved, data = read_config(path, SWEEP_DIR, "sweep", SweepError)
+    return parse_sweep(data, source=str(resolved), base_dir=resolved.parent)

@@ -15,130 +15,44 @@ and its constructor; :func:`make_solver` builds one from an :class:`~rhc.ocp.OCP
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, fields
+from collections.abc import Mapping
+from dataclasses import fields
 from typing import Any
 
 from rhc.ocp import OCP
 from rhc.solvers.base import OCPSolver
-from rhc.solvers.bspline_flat import BSplineFlatSolver
-from rhc.solvers.lq_exact import FiniteHorizonLQ
-from rhc.solvers.qp_backends import QP_BACKENDS
+from rhc.solvers.bspline_flat import (
+    BSPLINE_MAX_INTERVALS,
+    BSPLINE_MAX_PLAN_POINTS,
+    BSplineFlatSettings,
+    BSplineFlatSolver,
+)
+from rhc.solvers.lq_exact import LQ_MAX_GRID, FiniteHorizonLQ, LQExactSettings
+from rhc.solvers.settings import SettingsError
 from rhc.solvers.tpbvp import (
+    TPBVP_MAX_GRID,
     CollocationSettings,
     CollocationTPBVPSolver,
     ShootingSettings,
     ShootingTPBVPSolver,
 )
-from rhc.solvers.transcription import METHODS, DirectTranscriptionSolver
+from rhc.solvers.transcription import (
+    TRANSCRIPTION_MAX_INTERVALS,
+    DirectTranscriptionSolver,
+    TranscriptionSettings,
+)
 
-
-def _check_int(owner: str, name: str, value: Any, low: int, high: int | None = None) -> None:
-    if (
-        not isinstance(value, int)
-        or isinstance(value, bool)
-        or value < low
-        or (high is not None and value > high)
-    ):
-        bound = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{owner}.{name} must be an int {bound}, got {value!r}")
-
-
-def _check_tol(owner: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise ValueError(f"{owner}.tol must be a number > 0, got {value!r}")
-
-
-@dataclass(frozen=True)
-class BSplineFlatSettings:
-    """Settings of ``"bspline_flat"``."""
-
-    n_intervals: int = 10
-    """Uniform spline intervals ``N`` on ``[0, T]`` (thesis: 10)."""
-    qp_backend: str = "daqp"
-    """QP solver for the input-bounded linear case: ``"daqp"``, ``"osqp"``, ``"qpoases"``."""
-    samples_per_interval: int = 8
-    """Plan grid points per spline interval, knots included."""
-    precompute_unconstrained: bool = True
-    """Without input bounds, solve by the precomputed linear map ``c = G x0``."""
-    n_quad: int = 10
-    """Gauss-Legendre points per interval for the nonlinear cost and input box."""
-    max_iter: int = 200
-    """IPOPT iteration limit (nonlinear / terminal-set cases)."""
-    tol: float = 1e-9
-    """IPOPT convergence tolerance."""
-
-    def __post_init__(self) -> None:
-        owner = "BSplineFlatSettings"
-        _check_int(owner, "n_intervals", self.n_intervals, 1)
-        _check_int(owner, "samples_per_interval", self.samples_per_interval, 1)
-        _check_int(owner, "n_quad", self.n_quad, 1)
-        _check_int(owner, "max_iter", self.max_iter, 1)
-        _check_tol(owner, self.tol)
-        if self.qp_backend not in QP_BACKENDS:
-            raise ValueError(
-                f"{owner}.qp_backend must be one of {sorted(QP_BACKENDS)}, got {self.qp_backend!r}"
-            )
-        if not isinstance(self.precompute_unconstrained, bool):
-            raise TypeError(
-                f"{owner}.precompute_unconstrained must be a bool, "
-                f"got {self.precompute_unconstrained!r}"
-            )
-
-
-@dataclass(frozen=True)
-class TranscriptionSettings:
-    """Settings of ``"transcription"``."""
-
-    n_intervals: int = 50
-    """Control intervals ``N`` (piecewise-constant input)."""
-    method: str = "multiple_shooting"
-    """``"multiple_shooting"`` (RK4) or ``"collocation"`` (Radau)."""
-    rk4_substeps: int = 4
-    """RK4 steps per interval (multiple shooting)."""
-    collocation_degree: int = 3
-    """Radau polynomial degree (collocation), 1..9."""
-    max_iter: int = 500
-    """IPOPT iteration limit."""
-    tol: float = 1e-9
-    """IPOPT convergence tolerance."""
-
-    def __post_init__(self) -> None:
-        owner = "TranscriptionSettings"
-        _check_int(owner, "n_intervals", self.n_intervals, 1)
-        _check_int(owner, "rk4_substeps", self.rk4_substeps, 1)
-        _check_int(owner, "collocation_degree", self.collocation_degree, 1, 9)
-        _check_int(owner, "max_iter", self.max_iter, 1)
-        _check_tol(owner, self.tol)
-        if self.method not in METHODS:
-            raise ValueError(f"{owner}.method must be one of {METHODS}, got {self.method!r}")
-
-
-@dataclass(frozen=True)
-class LQExactSettings:
-    """Settings of ``"lq_exact"``."""
-
-    n_grid: int = 501
-    """Plan grid points on ``[0, T]``."""
-
-    def __post_init__(self) -> None:
-        _check_int("LQExactSettings", "n_grid", self.n_grid, 2)
-
-
-SOLVERS: dict[str, tuple[type, Callable[..., OCPSolver]]] = {
+SOLVERS: dict[str, tuple[type, type]] = {
     "bspline_flat": (BSplineFlatSettings, BSplineFlatSolver),
     "transcription": (TranscriptionSettings, DirectTranscriptionSolver),
     "lq_exact": (LQExactSettings, FiniteHorizonLQ),
-    "tpbvp_shooting": (
-        ShootingSettings,
-        lambda ocp, **values: ShootingTPBVPSolver(ocp, ShootingSettings(**values)),
-    ),
-    "tpbvp_collocation": (
-        CollocationSettings,
-        lambda ocp, **values: CollocationTPBVPSolver(ocp, CollocationSettings(**values)),
-    ),
+    "tpbvp_shooting": (ShootingSettings, ShootingTPBVPSolver),
+    "tpbvp_collocation": (CollocationSettings, CollocationTPBVPSolver),
 }
-"""Solver name -> (settings dataclass, constructor ``ctor(ocp, **settings)``)."""
+"""Solver name -> (settings dataclass, solver class ``cls(ocp, settings)``).
+
+Each settings dataclass lives next to its solver and holds the defaults, limits and checks;
+the solver constructors take an instance and restate none of them."""
 
 
 def solver_settings(name: str, values: Mapping[str, Any] | None = None) -> Any:
@@ -177,16 +91,26 @@ def make_solver(name: str, ocp: OCP, settings: Any = None) -> OCPSolver:
             f"settings for solver {name!r} must be {cls.__name__}, a mapping or None, "
             f"got {type(settings).__name__}"
         )
-    return ctor(ocp, **asdict(settings))
+    return ctor(ocp, settings)
 
 
 __all__ = [
+    "BSPLINE_MAX_INTERVALS",
+    "BSPLINE_MAX_PLAN_POINTS",
+    "LQ_MAX_GRID",
     "SOLVERS",
+    "TPBVP_MAX_GRID",
+    "TRANSCRIPTION_MAX_INTERVALS",
     "BSplineFlatSettings",
     "BSplineFlatSolver",
+    "CollocationSettings",
+    "CollocationTPBVPSolver",
     "DirectTranscriptionSolver",
     "FiniteHorizonLQ",
     "LQExactSettings",
+    "SettingsError",
+    "ShootingSettings",
+    "ShootingTPBVPSolver",
     "TranscriptionSettings",
     "make_solver",
     "solver_settings",

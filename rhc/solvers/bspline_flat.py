@@ -49,6 +49,13 @@ from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.ipopt_common import ipopt_options, ipopt_status
 from rhc.solvers.qp_backends import QP_BACKENDS, QPBackend, make_qp_backend
+from rhc.solvers.settings import (
+    SettingsError,
+    check_bool,
+    check_choice,
+    check_int,
+    check_positive,
+)
 
 DEGREE = 3
 """Polynomial degree of the flat-output splines (cubic)."""
@@ -191,19 +198,57 @@ def _linear_map(fun: ca.Function, n_in: int) -> np.ndarray | None:
     return np.asarray(ca.Function("j", [z], [ca.jacobian(expr, z)])(0), dtype=float)
 
 
+BSPLINE_MAX_INTERVALS = 500
+"""Largest ``n_intervals``: the plan-grid basis holds ``K x 3 n_out x n_out (N + 3)`` floats."""
+BSPLINE_MAX_PLAN_POINTS = 10_001
+"""Largest plan grid, ``n_intervals * samples_per_interval + 1`` points (about 0.5 GB of
+basis values at the caps for two flat outputs)."""
+
+
+@dataclass(frozen=True)
+class BSplineFlatSettings:
+    """Settings of ``"bspline_flat"`` (:class:`BSplineFlatSolver`); checked at construction."""
+
+    n_intervals: int = 10
+    """Uniform spline intervals ``N`` on ``[0, T]`` (thesis: 10), 1..BSPLINE_MAX_INTERVALS."""
+    qp_backend: str = "daqp"
+    """QP solver for the input-bounded linear case: ``"daqp"``, ``"osqp"``, ``"qpoases"``."""
+    samples_per_interval: int = 8
+    """Plan grid points per spline interval, knots included (>= 1)."""
+    precompute_unconstrained: bool = True
+    """Without input bounds, solve by the precomputed linear map ``c = G x0`` (False forces
+    the QP path, for checks)."""
+    n_quad: int = 10
+    """Gauss-Legendre points per interval for the nonlinear cost and input box (1..64)."""
+    max_iter: int = 200
+    """IPOPT iteration limit (nonlinear / terminal-set cases; the QP backend gets >= 1000)."""
+    tol: float = 1e-9
+    """IPOPT convergence tolerance (> 0)."""
+
+    def __post_init__(self) -> None:
+        check_int(self, "n_intervals", 1, BSPLINE_MAX_INTERVALS)
+        check_int(self, "samples_per_interval", 1, BSPLINE_MAX_PLAN_POINTS - 1)
+        if self.n_intervals * self.samples_per_interval + 1 > BSPLINE_MAX_PLAN_POINTS:
+            raise SettingsError(
+                type(self).__name__,
+                "samples_per_interval",
+                self.samples_per_interval,
+                f"n_intervals * samples_per_interval + 1 <= {BSPLINE_MAX_PLAN_POINTS} plan "
+                f"points (n_intervals = {self.n_intervals})",
+            )
+        check_int(self, "n_quad", 1, 64)
+        check_int(self, "max_iter", 1, 10**6)
+        check_positive(self, "tol")
+        check_choice(self, "qp_backend", sorted(QP_BACKENDS))
+        check_bool(self, "precompute_unconstrained")
+
+
 class BSplineFlatSolver:
     """Flat-output B-spline solver (QP for linear flat maps, IPOPT otherwise).
 
     Args:
         ocp: The problem; its model must have a known flat parametrisation (or pass ``flat``).
-        n_intervals: Number of uniform spline intervals ``N`` on ``[0, T]`` (>= 1).
-        qp_backend: ``"daqp"``, ``"osqp"`` or ``"qpoases"`` (linear, input-bounded case).
-        samples_per_interval: Plan grid points per interval (the knots included), >= 1.
-        precompute_unconstrained: Use the precomputed linear map when the problem has no
-            input bounds (False forces the QP path, for checks).
-        n_quad: Gauss-Legendre points per piece for the nonlinear cost and input box.
-        max_iter: Iteration limit of IPOPT (and of the QP backend where it has one).
-        tol: IPOPT convergence tolerance.
+        settings: :class:`BSplineFlatSettings` (None: the defaults).
         flat: Flat parametrisation; by default looked up by model name.
     """
 
@@ -212,29 +257,14 @@ class BSplineFlatSolver:
     def __init__(
         self,
         ocp: OCP,
-        n_intervals: int = 10,
-        qp_backend: str = "daqp",
-        samples_per_interval: int = 8,
-        precompute_unconstrained: bool = True,
-        n_quad: int = 10,
-        max_iter: int = 200,
-        tol: float = 1e-9,
+        settings: BSplineFlatSettings | None = None,
         flat: FlatParametrization | None = None,
     ) -> None:
-        for label, val, low in (
-            ("n_intervals", n_intervals, 1),
-            ("samples_per_interval", samples_per_interval, 1),
-            ("n_quad", n_quad, 1),
-            ("max_iter", max_iter, 1),
-        ):
-            if not isinstance(val, int) or isinstance(val, bool) or val < low:
-                raise ValueError(f"{label} must be an int >= {low}, got {val!r}")
-        if qp_backend not in QP_BACKENDS:
-            raise ValueError(
-                f"unknown qp_backend {qp_backend!r}; expected one of {sorted(QP_BACKENDS)}"
-            )
-        if not tol > 0:
-            raise ValueError(f"tol must be > 0, got {tol}")
+        settings = BSplineFlatSettings() if settings is None else settings
+        if not isinstance(settings, BSplineFlatSettings):
+            raise TypeError(f"settings must be BSplineFlatSettings, got {type(settings).__name__}")
+        self.settings = settings
+        n_intervals, samples_per_interval = settings.n_intervals, settings.samples_per_interval
         model = ocp.model
         if flat is None:
             if model.name not in FLAT_PARAMETRIZATIONS:
@@ -248,9 +278,9 @@ class BSplineFlatSolver:
         self._nx, self._nu = model.nx, model.nu  # CasADi size queries cost microseconds
         self.flat = flat
         self.n_intervals = n_intervals
-        self.qp_backend_name = qp_backend
-        self.max_iter = max_iter
-        self.tol = tol
+        self.qp_backend_name = settings.qp_backend
+        self.max_iter = settings.max_iter
+        self.tol = settings.tol
         self.basis = _SplineBasis(ocp.horizon, n_intervals)
         n_out = flat.n_outputs
         self.n_var = n_out * self.basis.n_coef
@@ -274,7 +304,7 @@ class BSplineFlatSolver:
                 "nlp"
                 if ocp.terminal_constraint is not None
                 else "map"
-                if (not ocp.has_input_bounds and precompute_unconstrained)
+                if (not ocp.has_input_bounds and settings.precompute_unconstrained)
                 else "qp"
             )
             if self._mode == "qp" or ocp.terminal_alpha is not None:
@@ -283,7 +313,7 @@ class BSplineFlatSolver:
             self._mode = "nlp"
         self._nlp: ca.Function | None = None
         if self._mode == "nlp" or ocp.terminal_alpha is not None:
-            self._build_nlp(n_quad)
+            self._build_nlp(settings.n_quad)
 
     # ------------------------------------------------------------------ construction
     def _build_linear(self, sx: np.ndarray, su: np.ndarray, samples_per_interval: int) -> None:

@@ -15,6 +15,7 @@ a matrix-vector product.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -23,6 +24,7 @@ from rhc.models import nonlinearity
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus
 from rhc.solvers.base import checked_initial_state
+from rhc.solvers.settings import check_int
 
 RICCATI_RTOL = 1e-11
 """Relative tolerance of the Riccati and closed-loop integrations."""
@@ -69,18 +71,39 @@ def _not_linear_message(ocp: OCP) -> str:
     return f"lq_exact needs a linear model; {model.name!r}: {defect}; {use}"
 
 
+LQ_MAX_GRID = 100_001
+"""Largest ``n_grid``: the plan and the state-transition matrices on it take
+``n_grid (nx^2 + 3 nx + nu)`` floats (about 20 MB at the cap for ``nx = 4``)."""
+
+
+@dataclass(frozen=True)
+class LQExactSettings:
+    """Settings of ``"lq_exact"`` (:class:`FiniteHorizonLQ`)."""
+
+    n_grid: int = 501
+    """Plan grid points on ``[0, T]``, 2..LQ_MAX_GRID."""
+
+    def __post_init__(self) -> None:
+        check_int(self, "n_grid", 2, LQ_MAX_GRID)
+
+
 class FiniteHorizonLQ:
     """Exact (to integration tolerance) solver of the unconstrained linear-quadratic OCP.
 
     Args:
         ocp: Problem with a *linear* model, no input bounds, no terminal set and no terminal
             equality (ValueError otherwise).
-        n_grid: Number of plan grid points on ``[0, T]`` (>= 2).
+        settings: :class:`LQExactSettings` (None: the defaults).
     """
 
     name = "lq_exact"
 
-    def __init__(self, ocp: OCP, n_grid: int = 501) -> None:
+    def __init__(self, ocp: OCP, settings: LQExactSettings | None = None) -> None:
+        settings = LQExactSettings() if settings is None else settings
+        if not isinstance(settings, LQExactSettings):
+            raise TypeError(f"settings must be LQExactSettings, got {type(settings).__name__}")
+        self.settings = settings
+        n_grid = settings.n_grid
         if not ocp.model.is_linear:
             raise ValueError(_not_linear_message(ocp))
         if ocp.has_input_bounds:
@@ -94,8 +117,6 @@ class FiniteHorizonLQ:
             )
         if ocp.terminal_constraint is not None:
             raise ValueError("lq_exact cannot impose a terminal equality constraint")
-        if not isinstance(n_grid, int) or n_grid < 2:
-            raise ValueError(f"n_grid must be an int >= 2, got {n_grid!r}")
         self.ocp = ocp
         self.n_grid = n_grid
         nx = ocp.model.nx

@@ -36,6 +36,7 @@ from scipy.optimize import root
 from rhc.models import van_der_pol
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
+from rhc.solvers.settings import check_choice, check_int, check_positive
 
 BLOWUP_NORM = 1e8
 """``|(x, lam)|`` above which a shooting integration is stopped as diverged."""
@@ -164,14 +165,9 @@ class _Pontryagin:
         return warm_start, nu
 
 
-def _check_positive_int(name: str, value: object, minimum: int = 1) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-
-
-def _check_positive(name: str, value: object) -> None:
-    if not isinstance(value, int | float) or not value > 0:
-        raise ValueError(f"{name} must be a number > 0, got {value!r}")
+TPBVP_MAX_GRID = 100_001
+"""Largest point count of any TPBVP grid setting (``n_output``, ``n_nodes``, ``max_nodes``,
+``n_segments``): each point holds a ``2 nx`` state-costate vector and its Jacobian blocks."""
 
 
 @dataclass(frozen=True)
@@ -202,15 +198,12 @@ class ShootingSettings:
     n_output: int = 201
 
     def __post_init__(self) -> None:
-        _check_positive_int("ShootingSettings.n_segments", self.n_segments)
-        _check_positive_int("ShootingSettings.max_fev", self.max_fev)
-        _check_positive_int("ShootingSettings.n_output", self.n_output, 2)
+        check_int(self, "n_segments", 1, TPBVP_MAX_GRID)
+        check_int(self, "max_fev", 1, 10**7)
+        check_int(self, "n_output", 2, TPBVP_MAX_GRID)
         for name in ("rtol", "atol", "xtol", "residual_tol"):
-            _check_positive(f"ShootingSettings.{name}", getattr(self, name))
-        if self.root_method not in ("hybr", "lm"):
-            raise ValueError(
-                f"ShootingSettings.root_method must be 'hybr' or 'lm', got {self.root_method!r}"
-            )
+            check_positive(self, name)
+        check_choice(self, "root_method", ("hybr", "lm"))
 
 
 class _Diverged(RuntimeError):
@@ -435,12 +428,12 @@ class CollocationSettings:
     n_gauss: int = 5
 
     def __post_init__(self) -> None:
-        _check_positive_int("CollocationSettings.n_nodes", self.n_nodes, 2)
-        _check_positive_int("CollocationSettings.max_nodes", self.max_nodes, 2)
-        _check_positive_int("CollocationSettings.n_output", self.n_output, 2)
-        _check_positive_int("CollocationSettings.n_gauss", self.n_gauss)
-        _check_positive("CollocationSettings.tol", self.tol)
-        _check_positive("CollocationSettings.bc_tol", self.bc_tol)
+        check_int(self, "n_nodes", 2, TPBVP_MAX_GRID)
+        check_int(self, "max_nodes", 2, TPBVP_MAX_GRID)
+        check_int(self, "n_output", 2, TPBVP_MAX_GRID)
+        check_int(self, "n_gauss", 1, 64)
+        check_positive(self, "tol")
+        check_positive(self, "bc_tol")
 
 
 class CollocationTPBVPSolver:

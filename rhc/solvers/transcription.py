@@ -23,6 +23,7 @@ differences of states).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -31,6 +32,7 @@ from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.base import checked_initial_state
 from rhc.solvers.ipopt_common import ipopt_options, ipopt_status
+from rhc.solvers.settings import check_choice, check_int, check_positive
 
 METHODS = ("multiple_shooting", "collocation")
 """Available transcriptions."""
@@ -56,50 +58,61 @@ def _radau_coefficients(degree: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return tau, c_mat, d_vec, b_vec
 
 
+TRANSCRIPTION_MAX_INTERVALS = 10_000
+"""Largest ``n_intervals``: the NLP has ``(nx + nu) N`` variables (times the collocation
+degree), built symbolically once."""
+
+
+@dataclass(frozen=True)
+class TranscriptionSettings:
+    """Settings of ``"transcription"`` (:class:`DirectTranscriptionSolver`)."""
+
+    n_intervals: int = 50
+    """Control intervals ``N`` (piecewise-constant input), 1..TRANSCRIPTION_MAX_INTERVALS."""
+    method: str = "multiple_shooting"
+    """``"multiple_shooting"`` (RK4) or ``"collocation"`` (Radau)."""
+    rk4_substeps: int = 4
+    """RK4 steps per interval (multiple shooting), 1..1000."""
+    collocation_degree: int = 3
+    """Radau polynomial degree (collocation), 1..9."""
+    max_iter: int = 500
+    """IPOPT iteration limit."""
+    tol: float = 1e-9
+    """IPOPT convergence tolerance (> 0)."""
+
+    def __post_init__(self) -> None:
+        check_int(self, "n_intervals", 1, TRANSCRIPTION_MAX_INTERVALS)
+        check_int(self, "rk4_substeps", 1, 1000)
+        check_int(self, "collocation_degree", 1, 9)
+        check_int(self, "max_iter", 1, 10**6)
+        check_positive(self, "tol")
+        check_choice(self, "method", METHODS)
+
+
 class DirectTranscriptionSolver:
     """CasADi + IPOPT direct method (multiple shooting or Radau collocation).
 
     Args:
         ocp: Any problem (model, box, terminal set, terminal equality).
-        n_intervals: Number of control intervals ``N`` (>= 1).
-        method: ``"multiple_shooting"`` or ``"collocation"``.
-        rk4_substeps: RK4 steps per interval (multiple shooting), >= 1.
-        collocation_degree: Radau polynomial degree (collocation), 1..9.
-        max_iter: IPOPT iteration limit.
-        tol: IPOPT convergence tolerance.
+        settings: :class:`TranscriptionSettings` (None: the defaults).
     """
 
     name = "transcription"
 
-    def __init__(
-        self,
-        ocp: OCP,
-        n_intervals: int = 50,
-        method: str = "multiple_shooting",
-        rk4_substeps: int = 4,
-        collocation_degree: int = 3,
-        max_iter: int = 500,
-        tol: float = 1e-9,
-    ) -> None:
-        for label, val, low, high in (
-            ("n_intervals", n_intervals, 1, 10**6),
-            ("rk4_substeps", rk4_substeps, 1, 1000),
-            ("collocation_degree", collocation_degree, 1, 9),
-            ("max_iter", max_iter, 1, 10**6),
-        ):
-            if not isinstance(val, int) or isinstance(val, bool) or not low <= val <= high:
-                raise ValueError(f"{label} must be an int in [{low}, {high}], got {val!r}")
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
-        if not tol > 0:
-            raise ValueError(f"tol must be > 0, got {tol}")
+    def __init__(self, ocp: OCP, settings: TranscriptionSettings | None = None) -> None:
+        settings = TranscriptionSettings() if settings is None else settings
+        if not isinstance(settings, TranscriptionSettings):
+            raise TypeError(
+                f"settings must be TranscriptionSettings, got {type(settings).__name__}"
+            )
+        self.settings = settings
         self.ocp = ocp
-        self.n_intervals = n_intervals
-        self.method = method
-        self.rk4_substeps = rk4_substeps
-        self.collocation_degree = collocation_degree
-        self.t_grid = np.linspace(0.0, ocp.horizon, n_intervals + 1)
-        self._build(max_iter, tol)
+        self.n_intervals = settings.n_intervals
+        self.method = settings.method
+        self.rk4_substeps = settings.rk4_substeps
+        self.collocation_degree = settings.collocation_degree
+        self.t_grid = np.linspace(0.0, ocp.horizon, self.n_intervals + 1)
+        self._build(settings.max_iter, settings.tol)
 
     # ------------------------------------------------------------------ construction
     def _stage(self) -> ca.Function:
