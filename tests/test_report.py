@@ -272,3 +272,27 @@ def test_report_of_something_else_is_one_line_exit_2(tmp_path: Path, capsys, wha
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(target) in err[0] and "expected" in err[0]
     assert not (tmp_path / "report.html").exists()
+
+
+def test_overlay_report_labels_the_runs(compare_dir: Path, tmp_path: Path) -> None:
+    scenario = compare_dir.parent / "report_probe_v1.toml"
+    out = tmp_path / "overlay"
+    runs = [f"{scenario}:unmodified=plain", f"{scenario}:corrected=fixed"]
+    assert main(["overlay", *runs, "--out", str(out), "--quiet", "--report"]) == 0
+    page = _page(out)
+    data = json.loads(parse_page(page).blocks["histories-data"])
+    assert data["modes"] == ["plain", "fixed"]
+    rows = _table_with(page, "label", "scenario", "mode")[1:]
+    assert [(r[0][0], r[2][0]) for r in rows] == [("plain", "unmodified"), ("fixed", "corrected")]
+    # the page's command recomputes the same numbers
+    cmd = reproduce_command(
+        out, json.loads((out / "scenario.json").read_text()), ["plain", "fixed"]
+    )
+    argv = shlex.split(cmd)[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "again")
+    assert main([*argv, "--quiet"]) == 0
+    old = json.loads((out / "metrics.json").read_text())
+    new = json.loads((tmp_path / "again" / "metrics.json").read_text())
+    assert [new[k]["integrated_cost"] for k in ("plain", "fixed")] == [
+        old[k]["integrated_cost"] for k in ("plain", "fixed")
+    ]

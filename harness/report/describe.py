@@ -117,7 +117,7 @@ def plant_effects(plant: Mapping[str, Any]) -> list[str]:
         value = _num(params.get(name))
         if value is None or value == absent:
             continue
-        out.append(f"{phrase} {name} = {value:g}" + (f" {unit}" if unit else ""))
+        out.append(f"{phrase}: {name} = {value:g}" + (f" {unit}" if unit else ""))
     return out
 
 

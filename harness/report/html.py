@@ -231,7 +231,7 @@ PAGE_JS = r"""
         title: {text: sig.title, font: {size: 14}}, height: 280,
         margin: {l: 60, r: 20, t: 36, b: 40},
         xaxis: {title: {text: "t [s]"}}, yaxis: {title: {text: sig.unit}},
-        legend: {orientation: "h"}
+        legend: {orientation: "h", x: 1, xanchor: "right", y: 1.02, yanchor: "bottom"}
       }, config);
       plots.push(div);
     });
