@@ -5,8 +5,9 @@ leaf packages' commands named in :data:`LEAF_COMMANDS` (``sweep``, ``bench``, ``
 run/compare options in :data:`RUN_OPTIONS` (``--video``, ``--snapshot``, ``--report``) and
 overlay options in :data:`OVERLAY_OPTIONS` (``--report``).
 
-Exit codes: :data:`EXIT_OK` 0 success; :data:`EXIT_FAILED` 1 a run failed or a
-regression mismatched; :data:`EXIT_USAGE` 2 bad usage or a bad scenario (one message on
+Exit codes: :data:`EXIT_OK` 0 success; :data:`EXIT_FAILED` 1 a run failed, a
+regression mismatched, or an unexpected error (one line; ``RHC_TRACEBACK=1`` shows the
+traceback); :data:`EXIT_USAGE` 2 bad usage or a bad scenario (one message on
 stderr, no traceback); :data:`EXIT_INTERRUPTED` 130 on Ctrl-C (run folders are written
 atomically, so nothing is left half-written).
 
@@ -25,6 +26,7 @@ import argparse
 import importlib
 import importlib.util
 import math
+import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -42,6 +44,9 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
 PROG = "rhc-harness"
+
+TRACEBACK_ENV = "RHC_TRACEBACK"
+"""Set to a non-empty value to let an unexpected exception's traceback through (for bug reports)."""
 
 LEAF_COMMANDS: tuple[str, ...] = ("harness.sweeps.cli", "harness.bench.cli", "harness.report.cli")
 """Modules whose ``add_command(subparsers)`` adds a subcommand (``sweep``, ``bench``,
@@ -594,3 +599,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FileExistsError as err:
         _err(f"{err}; pass --force to replace it")
         return EXIT_USAGE
+    except Exception as err:  # unforeseen: one line; the traceback on request
+        if os.environ.get(TRACEBACK_ENV):
+            raise
+        _err(f"unexpected {type(err).__name__}: {err} (set {TRACEBACK_ENV}=1 for the traceback)")
+        return EXIT_FAILED

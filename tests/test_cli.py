@@ -219,3 +219,32 @@ def test_help_lists_core_commands(tmp_path, flag):
     assert res.returncode == 0
     for command in ("list", "show", "run", "compare", "regress"):
         assert command in res.stdout
+
+
+def test_an_unexpected_error_is_one_line_and_the_traceback_is_on_request(monkeypatch, capsys):
+    from harness import cli
+
+    def broken(args):
+        raise RuntimeError("terminal region search did not settle")
+
+    real = cli.build_parser
+
+    def parser_with_broken_list():
+        parser = real()
+        parser.set_defaults(handler=broken)
+        for action in parser._subparsers._group_actions:  # every subcommand
+            for sub in action.choices.values():
+                sub.set_defaults(handler=broken)
+        return parser
+
+    monkeypatch.setattr(cli, "build_parser", parser_with_broken_list)
+    monkeypatch.delenv(cli.TRACEBACK_ENV, raising=False)
+    assert cli.main(["list"]) == cli.EXIT_FAILED
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [
+        "rhc-harness: error: unexpected RuntimeError: terminal region search did not settle "
+        "(set RHC_TRACEBACK=1 for the traceback)"
+    ]
+    monkeypatch.setenv(cli.TRACEBACK_ENV, "1")
+    with pytest.raises(RuntimeError, match="did not settle"):
+        cli.main(["list"])
