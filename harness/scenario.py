@@ -54,6 +54,7 @@ from harness.typed_toml import (
     coerce_array,
     describe,
     drop_none,
+    field_error,
     finite_float,
     join_path,
     library_names,
@@ -77,6 +78,10 @@ TERMINAL_KINDS = ("lyapunov", "explicit", "none")
 
 MAX_CERTIFICATE_SAMPLES = 100_000
 """Most sampled states of a certificate's ``K_J`` estimate (``robustness.n_samples``)."""
+
+MAX_SWEEP_SUBSTEPS = 100_000
+"""Most RK4 substeps of the correction's backward sweep, ``ocp.horizon /
+controller.sweep_max_step`` (250 at the default 0.02 s over T = 5 s)."""
 
 MAX_STEPS = 10_000_000
 """Most physics steps a run may take, ``duration / plant.dt`` (20000 s at dt = 2 ms): a longer
@@ -805,6 +810,8 @@ def _parse_controller(data: Mapping[str, Any]) -> ControllerSpec:
         try:
             built = ctl.ControllerSettings(mode=mode, period=period, **options)
         except (ValueError, TypeError) as err:
+            if getattr(err, "field", None):  # the settings name the field: report it there
+                raise field_error("controller", ctl.ControllerSettings, err) from None
             raise FieldError("controller", f"rejected for mode {mode!r}: {err}") from None
     # every ControllerSettings field, defaults filled in, so resolved() is complete
     options = {name: getattr(built, name) for name in fields}
@@ -938,7 +945,8 @@ def _parse_goldens(data: Mapping[str, Any]) -> GoldenSpec:
 def _check_timing(plant: PlantSpec, ocp: OCPSpec, controller: ControllerSpec, run: RunSpec) -> None:
     """The cross-field timing rules, all before anything is built: the run's step count is
     at most :data:`MAX_STEPS`, ``h`` is a whole multiple of ``dt``, the duration a whole
-    multiple of ``h``, and the horizon ``T`` exceeds what each controller mode needs."""
+    multiple of ``h``, the horizon ``T`` exceeds what each controller mode needs, and the
+    correction sweep takes at most :data:`MAX_SWEEP_SUBSTEPS` substeps over ``T``."""
     from rhc.controller import MODES
 
     h, dt = controller.period, plant.dt
@@ -971,6 +979,14 @@ def _check_timing(plant: PlantSpec, ocp: OCPSpec, controller: ControllerSpec, ru
                 f"found T = {ocp.horizon} s with controller.period = {h} s; expected T > {need} "
                 f"for mode {mode!r}",
             )
+    max_step = controller.options.get("sweep_max_step")
+    if isinstance(max_step, float) and max_step > 0 and ocp.horizon / max_step > MAX_SWEEP_SUBSTEPS:
+        raise FieldError(
+            "controller.sweep_max_step",
+            f"found {max_step} s with ocp.horizon = {ocp.horizon} s, "
+            f"{ocp.horizon / max_step:.3g} sweep substeps; expected at most {MAX_SWEEP_SUBSTEPS} "
+            "(MAX_SWEEP_SUBSTEPS)",
+        )
 
 
 _TOP_KEYS = (

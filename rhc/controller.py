@@ -45,6 +45,7 @@ import numpy as np
 from rhc import extremal
 from rhc.plan import Plan
 from rhc.solvers.base import OCPSolver
+from rhc.solvers.settings import check_int
 
 InputSchedule = Callable[[float], np.ndarray]
 """``u(tau)`` ``(nu,)`` for ``tau`` in s since the period start, ``0 <= tau < h``."""
@@ -113,6 +114,9 @@ DELAYED_ALIGNMENTS = ("start", "time_aligned")
 INFO_KEYS = ("dx0_norm", "sweep_time", "correction_time", "prediction_time", "du_max")
 """Per-period diagnostics every mode reports (``nan`` where a mode has no such step)."""
 
+PREDICTION_MAX_STEPS = 100_000
+"""Largest ``prediction_steps``: the RK4 steps of one period's prediction run at every period."""
+
 
 @dataclass(frozen=True)
 class ControllerSettings:
@@ -165,15 +169,7 @@ class ControllerSettings:
             )
         if not self.period > 0:
             raise ValueError(f"ControllerSettings.period must be > 0 s, got {self.period}")
-        if (
-            not isinstance(self.prediction_steps, int)
-            or isinstance(self.prediction_steps, bool)
-            or self.prediction_steps < 1
-        ):
-            raise ValueError(
-                f"ControllerSettings.prediction_steps must be an int >= 1, "
-                f"got {self.prediction_steps!r}"
-            )
+        check_int(self, "prediction_steps", 1, PREDICTION_MAX_STEPS)
         for name in ("correction_enabled", "warm_start"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(

@@ -82,7 +82,9 @@ def test_settings_validation_names_the_bad_value():
         ControllerSettings(mode="ideal", period=0.5, delay_source="wall")
     with pytest.raises(ValueError, match="correction must be one of .* got 'clip'"):
         ControllerSettings(mode="corrected", period=0.5, correction="clip")
-    with pytest.raises(ValueError, match="prediction_steps must be an int >= 1, got 0"):
+    with pytest.raises(
+        ValueError, match=r"prediction_steps: found 0; expected an int in \[1, 100000\]"
+    ):
         ControllerSettings(mode="unmodified", period=0.5, prediction_steps=0)
     with pytest.raises(TypeError, match="correction_enabled must be a bool"):
         ControllerSettings(mode="corrected", period=0.5, correction_enabled=1)

@@ -181,6 +181,17 @@ SCENARIO_CASES = [
         "solver.n_output: found 1000000000; expected an int in [2, 100001]",
     ),
     (
+        "prediction_steps_cap",
+        _edit(CONTROLLER, CONTROLLER + "prediction_steps = 1000000000\n"),
+        "controller.prediction_steps: found 1000000000; expected an int in [1, 100000]",
+    ),
+    (
+        "correction_sweep_substep_cap",
+        _edit(CONTROLLER, CONTROLLER + "sweep_max_step = 1e-12\n"),
+        "controller.sweep_max_step: found 1e-12 s with ocp.horizon = 5.0 s, 5e+12 sweep "
+        "substeps; expected at most 100000 (MAX_SWEEP_SUBSTEPS)",
+    ),
+    (
         "certificate_samples_cap",
         BASE + "\n[robustness]\nb = 1.0\nregion_radius = 5.0\nn_samples = 1000000000\n",
         "robustness.n_samples: found 1000000000; expected an int in [1, 100000]",
