@@ -199,7 +199,7 @@ def test_bench_page(browser, pages) -> None:
         _check_common(page, errors, n_images_min=0)
         bars = page.evaluate(
             "() => Array.from(document.querySelectorAll('#bar-plots .js-plotly-plot'))"
-            ".map(d => [d.data.length, d.data[0].type, d.data[0].y.length])"
+            ".map(d => [d.data.length, d.data[0].type, d.data[0].x.length])"
         )
         assert bars == [[1, "bar", 2], [1, "bar", 3], [1, "bar", 2]]
         marks = page.evaluate(

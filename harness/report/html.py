@@ -253,14 +253,17 @@ PAGE_JS = r"""
       div.className = "plot";
       div.id = "bars-" + k;
       barHost.appendChild(div);
-      var trace = {type: "bar", x: chart.labels, y: chart.values, marker: {color: chart.colors},
-                   name: chart.title, text: chart.texts, textposition: "auto"};
-      var shapes = chart.line === null ? [] : [{type: "line", xref: "paper", x0: 0, x1: 1,
-        y0: chart.line, y1: chart.line, line: {dash: "dash", color: "#444"}}];
+      // horizontal bars: the long measurement names read on the y axis
+      var trace = {type: "bar", orientation: "h", y: chart.labels, x: chart.values,
+                   marker: {color: chart.colors}, name: chart.title, text: chart.texts,
+                   textposition: "auto"};
+      var shapes = chart.line === null ? [] : [{type: "line", yref: "paper", y0: 0, y1: 1,
+        x0: chart.line, x1: chart.line, line: {dash: "dash", color: "#444"}}];
       Plotly.newPlot(div, [trace], {
-        title: {text: chart.title, font: {size: 14}}, height: 380,
-        margin: {l: 70, r: 20, t: 40, b: 140},
-        yaxis: {title: {text: chart.unit}, type: chart.log ? "log" : "linear"},
+        title: {text: chart.title, font: {size: 14}}, height: 110 + 26 * chart.labels.length,
+        margin: {l: 430, r: 20, t: 40, b: 50},
+        xaxis: {title: {text: chart.unit}, type: chart.log ? "log" : "linear"},
+        yaxis: {autorange: "reversed", automargin: true},
         shapes: shapes
       }, config);
     });
