@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 
 from harness.controllers.base import PlanController
+from harness.runner import whole_multiple
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus
 from rhc.solvers.base import checked_initial_state
@@ -131,8 +132,8 @@ class DompcSolver:
 
     def __init__(self, ocp: OCP, settings: DompcSettings | None = None) -> None:
         settings = DompcSettings() if settings is None else settings
-        n = round(ocp.horizon / settings.t_step)
-        if n < 1 or abs(n * settings.t_step - ocp.horizon) > 1e-9 * max(1.0, ocp.horizon):
+        n = whole_multiple(ocp.horizon, settings.t_step)
+        if n is None:
             raise ValueError(
                 f"the horizon T = {ocp.horizon} s is not a whole multiple of t_step = "
                 f"{settings.t_step} s"
