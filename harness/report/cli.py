@@ -155,8 +155,11 @@ def add_overlay_options(parser: argparse.ArgumentParser) -> None:
 def _write(out: Path, video: Path | None) -> int:
     try:
         path = write_report(out, video=video, command=_command_line())
-    except (OSError, ValueError) as err:
-        _err(f"cannot write the report of {out}: {err} (the run folder is complete)")
+    except Exception as err:  # a page defect must not cost the finished folder
+        _err(
+            f"cannot write the report of {out}: {type(err).__name__}: {err} "
+            "(the folder is complete)"
+        )
         return 1
     print(f"report: {path}")
     return 0
