@@ -296,3 +296,10 @@ def test_overlay_report_labels_the_runs(compare_dir: Path, tmp_path: Path) -> No
     assert [new[k]["integrated_cost"] for k in ("plain", "fixed")] == [
         old[k]["integrated_cost"] for k in ("plain", "fixed")
     ]
+
+
+def test_a_report_that_cannot_be_written_is_one_line_and_exit_1(tmp_path: Path, capsys) -> None:
+    args = argparse.Namespace(report=True, video=False, video_dir=str(tmp_path))
+    assert after_run(args, SimpleNamespace(name="x"), {}, tmp_path) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(tmp_path) in err[0] and "the folder is complete" in err[0]
