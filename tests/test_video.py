@@ -412,3 +412,104 @@ def test_explicit_mujoco_gl_is_honoured_and_fallback_order(monkeypatch):
 def test_real_probe_reports_a_gl_renderer(backend):
     result = render.probe_backend(backend)
     assert result.ok and result.backend == backend and result.detail
+
+
+class _Frames:
+    """A frame sink that keeps copies of the raw RGB arrays (before any encoding)."""
+
+    def __init__(self, size):
+        self.size, self.frames = size, []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def write(self, frame):
+        self.frames.append(np.array(frame))
+
+
+def test_frames_rendered_in_two_processes_equal_the_serial_frames(backend):
+    from harness.video.compose import frame_times, tracks_of
+    from harness.video.frames import render_frames
+
+    settings = VideoSettings(fps=FPS, size=PANE)
+    tracks = tracks_of(LOGS, BoxScene)
+    times = frame_times(tracks, FPS)
+    sinks = []
+
+    def open_sink(size):
+        sinks.append(_Frames(size))
+        return sinks[-1]
+
+    _, serial_procs = render_frames(BoxScene, tracks, settings, times, open_sink, procs=1)
+    _, parallel_procs = render_frames(BoxScene, tracks, settings, times, open_sink, procs=2)
+    assert (serial_procs, parallel_procs) == (1, 2)
+    serial, parallel = sinks
+    assert serial.size == parallel.size == (2 * PANE[0], PANE[1])
+    assert len(serial.frames) == len(parallel.frames) == times.size == 20
+    for i, (a, b) in enumerate(zip(serial.frames, parallel.frames, strict=True)):
+        assert np.array_equal(a, b), f"frame {i} differs between 1 and 2 render processes"
+    # the frames are not trivially equal: the rovers move between the first and last
+    assert np.count_nonzero(np.any(serial.frames[0] != serial.frames[-1], axis=2)) > 500
+
+
+def test_parallel_video_matches_the_frame_count_and_reports_its_processes(backend, tmp_path):
+    out = tmp_path / "par.mp4"
+    res = render_comparison_video(
+        LOGS, BoxScene, out, VideoSettings(fps=FPS, size=PANE, render_procs=2)
+    )
+    frames, count = decode(out)
+    assert res.render_procs == 2 and res.n_frames == count == len(frames) == 20
+    with pytest.raises(ValueError, match="render_procs must be an int >= 1"):
+        VideoSettings(render_procs=0)
+
+
+def test_a_scene_builder_that_does_not_pickle_renders_in_this_process(backend, tmp_path):
+    def closure(colors):  # a local function cannot be sent to a worker
+        return BoxScene(colors)
+
+    res = render_comparison_video(
+        LOGS, closure, tmp_path / "c.mp4", VideoSettings(fps=FPS, size=PANE, render_procs=2)
+    )
+    assert res.render_procs == 1 and res.n_frames == 20
+
+
+def test_default_render_procs_one_per_cpu_for_long_videos(monkeypatch):
+    from harness.video import frames
+
+    monkeypatch.setattr(frames, "available_cpus", lambda: 2)
+    assert frames.default_render_procs(600) == 2  # the main job: 20 s at 30 fps
+    assert frames.default_render_procs(90) == 1  # one worker per 60 frames at most
+    assert frames.default_render_procs(600, gl=False) == 1  # the 2-D view draws in ms
+
+
+def test_progress_is_plain_lines_every_ten_percent_off_a_tty():
+    import io
+
+    from harness.video.progress import FrameProgress
+
+    stream = io.StringIO()
+    progress = FrameProgress("video", stream=stream)  # a StringIO is not a TTY
+    for done in range(1, 201):
+        progress(done, 200)
+    progress.close()
+    lines = stream.getvalue().splitlines()
+    assert "\r" not in stream.getvalue()
+    assert lines[0] == "video: 1/200 frames (0 %)"  # the start
+    assert lines[1:] == [f"video: {20 * k}/200 frames ({10 * k} %)" for k in range(1, 11)]
+
+
+def test_progress_draws_a_tqdm_bar_on_a_tty():
+    import io
+
+    from harness.video.progress import FrameProgress
+
+    stream = io.StringIO()
+    progress = FrameProgress("video", stream=stream, tty=True)
+    for done in range(1, 31):
+        progress(done, 30)
+    progress.close()
+    text = stream.getvalue()
+    assert "\r" in text and "30/30" in text and "frame" in text

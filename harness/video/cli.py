@@ -8,8 +8,12 @@ After a run folder is written (so a missing renderer never costs the other artif
 * ``--snapshot T1,T2,...`` writes PNG stills of those simulated instants (s) into
   ``<run folder>/snapshots/``.
 
-Only plants that log a replayable MuJoCo pose (``extra["qpos"]`` of the rover, 9 entries) can
-be filmed; other plants get a message naming the plant kind.
+The scene is chosen per plant (:func:`scene_for`): the MuJoCo rover is replayed in its MuJoCo
+arena from ``extra["qpos"]``; the pymunk rover is drawn top-down in 2-D from its logged
+``extra["pose"]`` (chassis and wheels); any other plant whose model's state holds planar
+positions (:data:`PLANAR_MODELS`) is drawn in 2-D as its tracked point with a velocity arrow.
+A model without planar positions gets one line naming it. Rendering reports its progress
+(:class:`harness.video.progress.FrameProgress`) unless ``--quiet``.
 """
 
 from __future__ import annotations
@@ -23,8 +27,12 @@ from typing import Any
 from harness.scenario import Scenario
 
 PROG = "rhc-harness"
-FILMABLE_PLANTS = ("mujoco_rover",)
-"""Plant kinds whose logs carry a MuJoCo pose the replay scene can show."""
+
+PLANAR_MODELS: dict[str, tuple[tuple[int, int], tuple[int, int] | None]] = {
+    "double_integrator_2d": ((0, 2), (1, 3)),
+}
+"""Nominal models whose state holds planar positions: model name -> (state indices of the
+tracked point's ``(x, y)``, of its velocity ``(v_x, v_y)`` or None)."""
 
 DEFAULT_VIDEO_DIR = Path("videos")
 
@@ -56,8 +64,59 @@ def video_path(video_dir: Path, scenario: str, modes: tuple[str, ...]) -> Path:
     return video_dir / f"{scenario}__{'-'.join(modes)}.mp4"
 
 
+def _procs(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--render-procs wants an integer >= 1, got {text!r}")
+    return value
+
+
 def _err(message: str) -> None:
     print(f"{PROG}: error: {message}", file=sys.stderr)
+
+
+class Unfilmable(ValueError):
+    """The scenario's plant and model have no scene to film them in."""
+
+
+def scene_for(scenario: Scenario) -> tuple[Any, tuple[int, int]]:
+    """The scene that films ``scenario``'s runs and the state indices of its tracked point.
+
+    Returns:
+        ``(scene, point_indices)``: a MuJoCo scene builder or a 2-D view builder (see
+        :func:`harness.video.compose.render_comparison_video`).
+
+    Raises:
+        Unfilmable: no scene fits (the message names the plant kind and the model).
+    """
+    kind, params = scenario.plant.kind, scenario.plant.params
+    model = scenario.model.name
+    if kind == "mujoco_rover":
+        from harness.plants.rover_model import geometry_from
+        from harness.video.scenes import RoverSceneBuilder
+
+        return RoverSceneBuilder(geometry_from(params), _target(scenario)), (0, 2)
+    if model not in PLANAR_MODELS:
+        raise Unfilmable(
+            f"cannot film plant kind {kind!r} with model {model!r}: the 2-D view needs a model "
+            f"whose state holds planar positions ({', '.join(PLANAR_MODELS)}), the MuJoCo "
+            "replay the mujoco_rover plant"
+        )
+    from harness.video.planar import PlanarViewBuilder, RoverOutline
+
+    point, velocity = PLANAR_MODELS[model]
+    if kind == "pymunk_rover":
+        body = RoverOutline(params.la, params.half_track, params.wheel_radius)
+        return PlanarViewBuilder(velocity, body, pose_channel="pose"), point
+    return PlanarViewBuilder(velocity), point
+
+
+def _target(scenario: Scenario) -> tuple[float, float]:
+    target = getattr(scenario.plant.params, "target", (0.0, 0.0))
+    return (float(target[0]), float(target[1]))
 
 
 def after_run(
@@ -66,38 +125,52 @@ def after_run(
     """After the run folder ``out`` is written: the requested video and snapshots; exit code."""
     if not (args.video or args.snapshot):
         return 0
-    if scenario.plant.kind not in FILMABLE_PLANTS:
-        _err(
-            f"cannot film plant kind {scenario.plant.kind!r}: video and snapshots need one of "
-            f"{', '.join(FILMABLE_PLANTS)} (the run folder {out} is complete)"
-        )
+    try:
+        builder, point = scene_for(scenario)
+    except Unfilmable as err:
+        _err(f"{err} (the run folder {out} is complete)")
         return 1
-    filmed = {mode: log for mode, log in logs.items() if "qpos" in log.extra and len(log.t) > 1}
-    if not filmed:
-        _err(f"no run logged a pose to replay (the run folder {out} is complete)")
-        return 1
-
-    from harness.plants.rover_model import geometry_from
-    from harness.video.compose import VideoSettings, render_comparison_video, render_snapshots
+    from harness.video.compose import (
+        VideoSettings,
+        pose_channel,
+        render_comparison_video,
+        render_snapshots,
+    )
+    from harness.video.progress import FrameProgress
     from harness.video.render import RendererUnavailable
-    from harness.video.scenes import rover_scene_builder
 
-    params = scenario.plant.params
-    target = tuple(float(v) for v in getattr(params, "target", (0.0, 0.0)))
-    settings = VideoSettings(fps=args.fps, size=args.pane_size, target=target)
-    builder = rover_scene_builder(geometry_from(params), target=target)
+    channel = pose_channel(builder)
+    filmed = {
+        mode: log
+        for mode, log in logs.items()
+        if (channel is None or channel in log.extra) and len(log.t) > 1
+    }
+    if not filmed:
+        what = "a pose to replay" if channel else "more than one state"
+        _err(f"no run logged {what} (the run folder {out} is complete)")
+        return 1
+    settings = VideoSettings(
+        fps=args.fps,
+        size=args.pane_size,
+        target=_target(scenario),
+        point_indices=point,
+        render_procs=getattr(args, "render_procs", None),
+    )
     code = 0
     try:
         if args.video:
             path = video_path(Path(args.video_dir), scenario.name, tuple(filmed))
             path.parent.mkdir(parents=True, exist_ok=True)
-            progress = _progress_bar(args, "video")
-            result = render_comparison_video(filmed, builder, path, settings, progress=progress)
-            if progress is not None:
-                progress.close()
+            progress = None if getattr(args, "quiet", False) else FrameProgress("video")
+            try:
+                result = render_comparison_video(filmed, builder, path, settings, progress)
+            finally:
+                if progress is not None:
+                    progress.close()
             print(
                 f"wrote {result.path} ({result.n_frames} frames, {result.width}x{result.height}, "
-                f"{result.duration:.1f} s at {result.fps} fps, rendered in {result.total_s:.0f} s)"
+                f"{result.duration:.1f} s at {result.fps} fps, rendered in {result.total_s:.0f} s "
+                f"by {result.render_procs} process{'es' if result.render_procs > 1 else ''})"
             )
         if args.snapshot:
             paths = render_snapshots(filmed, args.snapshot, out / "snapshots", builder, settings)
@@ -106,29 +179,6 @@ def after_run(
         _err(f"{err}\n(the run folder {out} is complete; only the video is missing)")
         code = 1
     return code
-
-
-class _Bar:
-    """``progress(done, total)`` adapter onto a tqdm bar."""
-
-    def __init__(self, desc: str) -> None:
-        from tqdm import tqdm
-
-        self._bar = tqdm(desc=desc, unit="frame", file=sys.stderr, leave=False)
-
-    def __call__(self, done: int, total: int) -> None:
-        self._bar.total = total
-        self._bar.n = done
-        self._bar.refresh()
-
-    def close(self) -> None:
-        self._bar.close()
-
-
-def _progress_bar(args: argparse.Namespace, desc: str) -> _Bar | None:
-    if getattr(args, "quiet", False) or not sys.stderr.isatty():
-        return None
-    return _Bar(desc)
 
 
 def add_options(parser: argparse.ArgumentParser) -> None:
@@ -151,6 +201,13 @@ def add_options(parser: argparse.ArgumentParser) -> None:
         default=(640, 480),
         metavar="WxH",
         help="size of one mode's pane in pixels (default 640x480)",
+    )
+    group.add_argument(
+        "--render-procs",
+        type=_procs,
+        default=None,
+        metavar="N",
+        help="processes rendering the video's frames (default: one per CPU, 1 for short videos)",
     )
     group.add_argument(
         "--video-dir",

@@ -40,8 +40,13 @@ MODE_COLORS: dict[str, RGBA] = {
     "delayed": (0.60, 0.30, 0.70, 1.0),
     "unmodified": (0.85, 0.35, 0.15, 1.0),
     "corrected": (0.20, 0.45, 0.80, 1.0),
+    "ideal+observer": (0.25, 0.25, 0.25, 1.0),
+    "delayed+observer": (0.40, 0.15, 0.50, 1.0),
+    "unmodified+observer": (0.90, 0.60, 0.10, 1.0),
+    "corrected+observer": (0.10, 0.65, 0.35, 1.0),
 }
-"""Chassis/trail colour of each controller mode (RGBA in [0, 1])."""
+"""Chassis/trail colour of each controller mode (RGBA in [0, 1]); an observer mode is told
+apart from its mode (``corrected+observer`` green beside ``corrected``'s blue)."""
 
 _EXTRA_COLORS: tuple[RGBA, ...] = (
     (0.20, 0.65, 0.30, 1.0),
@@ -113,7 +118,10 @@ class VideoSettings:
         reflections: Render floor reflections (about 2x slower on a software rasteriser).
         crf: x264 constant rate factor (0 lossless ... 51 worst; 23 is x264's default).
         preset: x264 speed preset (``"ultrafast"`` ... ``"veryslow"``).
-        threaded_encoding: Encode in a worker thread through a bounded queue.
+        threaded_encoding: Encode in a worker thread through a bounded queue (one render
+            process only; with workers this process encodes while they render).
+        render_procs: Processes rendering the frames (1: in this process; None: automatic,
+            :func:`harness.video.frames.default_render_procs`).
     """
 
     fps: int = 30
@@ -129,8 +137,14 @@ class VideoSettings:
     crf: int = 23
     preset: str = "veryfast"
     threaded_encoding: bool = True
+    render_procs: int | None = None
 
     def __post_init__(self) -> None:
+        procs = self.render_procs
+        if procs is not None and (
+            isinstance(procs, bool) or not isinstance(procs, int) or procs < 1
+        ):
+            raise ValueError(f"render_procs must be an int >= 1 or None, got {procs!r}")
         if not (isinstance(self.fps, int) and self.fps > 0):
             raise ValueError(f"fps must be a positive int, got {self.fps!r}")
         w, h = self.size
@@ -154,8 +168,10 @@ class VideoResult:
         fps: Frame rate.
         width, height: Frame size in pixels.
         duration: Simulated duration covered, s.
-        render_s: Wall time spent posing, rendering and drawing, s.
+        render_s: Wall time spent rendering the frames (posing, rendering, drawing; with
+            worker processes: their start and the waits for frames), encoding excluded, s.
         total_s: Wall time of the whole call including encoding, s.
+        render_procs: Processes that rendered the frames.
     """
 
     path: Path
@@ -166,6 +182,7 @@ class VideoResult:
     duration: float
     render_s: float
     total_s: float
+    render_procs: int = 1
 
 
 # ------------------------------------------------------------------------------- geometry
@@ -219,6 +236,41 @@ def hud_band(n_rows: int, height: int) -> float:
     return min(0.6, (HUD_ROW_PX * n_rows + 8) / height)
 
 
+def framing_extent(
+    points_xy: np.ndarray,
+    aspect: float,
+    margin: float = 0.6,
+    top_reserve: float = 0.0,
+) -> tuple[float, float, float]:
+    """The overhead view that contains every point: its centre and half height.
+
+    Shared by the MuJoCo camera (:func:`framing_camera`) and the 2-D view
+    (:mod:`harness.video.planar`), so both frame a run alike.
+
+    Args:
+        points_xy: Ground positions ``(N, 2)`` in m (the union of all trajectories).
+        aspect: Image width / height.
+        margin: Free border in m on each side.
+        top_reserve: Fraction of the image height at the top kept free of the points
+            (room for the head-up display), in ``[0, 1)``.
+
+    Returns:
+        ``(cx, cy, half_h)`` in m: the world point at the image centre and half the height
+        of the ground strip the image shows (at least 0.5 m).
+    """
+    if not 0.0 <= top_reserve < 1.0:
+        raise ValueError(f"top_reserve must be in [0, 1), got {top_reserve!r}")
+    pts = np.asarray(points_xy, dtype=float).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.size == 0:
+        raise ValueError("framing needs at least one finite (x, y) point")
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    center = 0.5 * (lo + hi)
+    half_h = max(0.5 * (hi[1] - lo[1]) / (1.0 - top_reserve), 0.5 * (hi[0] - lo[0]) / aspect, 0.5)
+    # usable rows: world y in [cy - V, cy + V - 2 r V]; centre the points in them
+    return float(center[0]), float(center[1] + top_reserve * half_h), float(half_h)
+
+
 def framing_camera(
     model: mujoco.MjModel,
     points_xy: np.ndarray,
@@ -236,19 +288,10 @@ def framing_camera(
         top_reserve: Fraction of the image height at the top kept free of the points
             (room for the head-up display), in ``[0, 1)``.
     """
-    if not 0.0 <= top_reserve < 1.0:
-        raise ValueError(f"top_reserve must be in [0, 1), got {top_reserve!r}")
-    pts = np.asarray(points_xy, dtype=float).reshape(-1, 2)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if pts.size == 0:
-        raise ValueError("framing_camera needs at least one finite (x, y) point")
-    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
-    center = 0.5 * (lo + hi)
-    half_h = max(0.5 * (hi[1] - lo[1]) / (1.0 - top_reserve), 0.5 * (hi[0] - lo[0]) / aspect, 0.5)
+    cx, cy, half_h = framing_extent(points_xy, aspect, margin, top_reserve)
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    # usable rows: world y in [lookat - V, lookat + V - 2 r V]; centre the points in them
-    cam.lookat[:] = [center[0], center[1] + top_reserve * half_h, 0.0]
+    cam.lookat[:] = [cx, cy, 0.0]
     cam.azimuth = 90.0
     cam.elevation = -90.0
     cam.distance = half_h / math.tan(math.radians(model.vis.global_.fovy) / 2.0)
@@ -270,8 +313,18 @@ def _named_camera(model: mujoco.MjModel, name: str) -> mujoco.MjvCamera:
 
 
 @dataclass(frozen=True)
-class _Track:
-    """One run's arrays, validated, with zero-order-hold lookup by simulated time."""
+class Track:
+    """One run's arrays, validated, with zero-order-hold lookup by simulated time.
+
+    Plain arrays only, so a track pickles cheaply into a render worker process.
+
+    Attributes:
+        label: Pane label (the mode).
+        t: ``(N,)`` s. x: ``(N, nx)``. u: ``(N, nu)`` or ``(N-1, nu)``.
+        qpos: The pose channel replayed (``(N, nq)`` or ``(N-1, nq)``; ``(0, 0)`` when the
+            view needs none). qpos_t: the times of its rows, s.
+        failure: The run's plant failure (``time``, ``cause``) or None.
+    """
 
     label: str
     t: np.ndarray
@@ -282,25 +335,29 @@ class _Track:
     failure: Any
 
     @staticmethod
-    def of(label: str, log: RunLogLike) -> _Track:
+    def of(label: str, log: RunLogLike, channel: str | None = "qpos") -> Track:
+        """Validate ``log``; ``channel``: the ``extra`` entry holding the pose (None: none)."""
         t = np.asarray(log.t, dtype=float).reshape(-1)
         x = np.asarray(log.x, dtype=float)
         u = np.asarray(log.u, dtype=float)
-        extra = getattr(log, "extra", None)
-        if extra is None or "qpos" not in extra:
-            raise ValueError(f"log {label!r} has no extra['qpos'] channel to replay")
-        qpos = np.asarray(extra["qpos"], dtype=float)
         if t.size == 0 or np.any(np.diff(t) < 0):
             raise ValueError(f"log {label!r}: t must be non-empty and non-decreasing")
         if x.ndim != 2 or x.shape[0] != t.size:
             raise ValueError(f"log {label!r}: x must be ({t.size}, nx), got {x.shape}")
+        failure = getattr(log, "failure", None)
+        if channel is None:
+            return Track(label, t, x, u, np.zeros((0, 0)), t[:0], failure)
+        extra = getattr(log, "extra", None)
+        if extra is None or channel not in extra:
+            raise ValueError(f"log {label!r} has no extra[{channel!r}] channel to replay")
+        qpos = np.asarray(extra[channel], dtype=float)
         if qpos.ndim != 2 or qpos.shape[0] not in (t.size, t.size - 1) or qpos.shape[0] == 0:
             raise ValueError(
-                f"log {label!r}: extra['qpos'] must be ({t.size}, nq) or ({t.size - 1}, nq), "
-                f"got {qpos.shape}"
+                f"log {label!r}: extra[{channel!r}] must be ({t.size}, nq) or "
+                f"({t.size - 1}, nq), got {qpos.shape}"
             )
         qpos_t = t if qpos.shape[0] == t.size else t[1:]
-        return _Track(label, t, x, u, qpos, qpos_t, getattr(log, "failure", None))
+        return Track(label, t, x, u, qpos, qpos_t, failure)
 
     @staticmethod
     def _index(times: np.ndarray, at: float) -> int:
@@ -385,7 +442,9 @@ def draw_hud(
             col += width(text)
 
 
-def _draw_target(image: np.ndarray, pixel: np.ndarray) -> None:
+def draw_target(image: np.ndarray, pixel: np.ndarray) -> None:
+    """Draw the target mark (white ring and cross) centred on continuous pixel ``(column, row)``
+    in place; nothing when it is not finite."""
     if not np.all(np.isfinite(pixel)):
         return
     c = (int(round(pixel[0])), int(round(pixel[1])))
@@ -437,23 +496,151 @@ def add_trail_geoms(
     return added
 
 
-# ------------------------------------------------------------------------------ composer
+# ------------------------------------------------------------------------- shared by views
+
+
+class View(Protocol):
+    """Draws the composed frame of some runs at any simulated time (one per process)."""
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """``(width, height)`` of a composed frame in pixels."""
+        ...
+
+    def frame(self, at: float, out: np.ndarray | None = None) -> np.ndarray:
+        """The RGB frame ``(height, width, 3)`` uint8 at simulated time ``at`` (s), drawn
+        into ``out`` when given."""
+        ...
+
+    def close(self) -> None:
+        """Free what the view holds (a GL context)."""
+        ...
+
+
+class ViewBuilder(Protocol):
+    """Makes a :class:`View` of validated tracks (the 2-D view of :mod:`harness.video.planar`).
+
+    A plain :data:`SceneBuilder` (MuJoCo replay scene) is the other kind of scene argument.
+    Builders are pickled into render worker processes, so they should be plain data.
+
+    Attributes:
+        pose_channel: The ``RunLog.extra`` entry the view replays, or None (state only).
+    """
+
+    pose_channel: str | None
+
+    def build_view(self, tracks: Sequence[Track], settings: VideoSettings) -> View:
+        """The view of ``tracks`` (in pane order) drawn as ``settings`` say."""
+        ...
+
+
+Scene = SceneBuilder | ViewBuilder
+"""What the public functions film with: a MuJoCo :data:`SceneBuilder` or a :class:`ViewBuilder`."""
+
+
+def pose_channel(scene: Scene) -> str | None:
+    """The ``extra`` channel ``scene`` replays (``"qpos"`` for a MuJoCo scene builder)."""
+    return getattr(scene, "pose_channel", "qpos")
+
+
+def tracks_of(logs: Mapping[str, RunLogLike], scene: Scene) -> list[Track]:
+    """Validated tracks of ``logs`` (label -> log, pane order) for ``scene``."""
+    if not logs:
+        raise ValueError("need at least one log to render, got none")
+    channel = pose_channel(scene)
+    return [Track.of(str(label), log, channel) for label, log in logs.items()]
+
+
+def build_view(scene: Scene, tracks: Sequence[Track], settings: VideoSettings) -> View:
+    """The :class:`View` that draws ``tracks`` with ``scene``."""
+    if hasattr(scene, "build_view"):
+        return scene.build_view(tracks, settings)
+    return _Composer(tracks, scene, settings)
+
+
+def uses_gl(scene: Scene) -> bool:
+    """Whether ``scene`` renders through OpenGL (a MuJoCo scene; a 2-D view does not)."""
+    return bool(getattr(scene, "uses_gl", True))
+
+
+def composed_size(n_runs: int, settings: VideoSettings) -> tuple[int, int]:
+    """``(width, height)`` of a composed frame: one pane per run side by side, or one pane
+    (overlay)."""
+    w, h = settings.size
+    return (w if settings.layout == "overlay" else w * n_runs), h
+
+
+def track_colors(tracks: Sequence[Track]) -> list[RGBA]:
+    """Each run's colour: :data:`MODE_COLORS` by label, else a fixed palette by position."""
+    return [_color_for(tr.label, i) for i, tr in enumerate(tracks)]
+
+
+def time_span(tracks: Sequence[Track]) -> tuple[float, float]:
+    """``(t0, t_end)`` in s: the earliest start and the latest end over the runs."""
+    return min(float(tr.t[0]) for tr in tracks), max(float(tr.t[-1]) for tr in tracks)
+
+
+def trail_times(t0: float, t_end: float, fps: int) -> np.ndarray:
+    """Times (s) at which the trail samples the tracked point: one per video frame plus one,
+    at most :data:`MAX_TRAIL`, uniform over ``[t0, t_end]``."""
+    n_trail = min(MAX_TRAIL, max(2, int(math.ceil((t_end - t0) * fps)) + 1))
+    return np.linspace(t0, t_end, n_trail)
+
+
+def thin_trail(xy: np.ndarray, spacing: float) -> list[int]:
+    """Indices of the trail vertices ``xy`` ``(m, 2)`` kept: the first, then each one at least
+    ``spacing`` (m) from the last kept."""
+    keep = [0]
+    for i in range(1, len(xy)):
+        if np.linalg.norm(xy[i] - xy[keep[-1]]) >= spacing:
+            keep.append(i)
+    return keep
+
+
+def run_status(track: Track, at: float) -> str | None:
+    """The HUD's red status of ``track`` at ``at`` (s): its failure, or that it has ended."""
+    fail = track.failure
+    if fail is not None and at >= float(getattr(fail, "time", track.t[-1])):
+        return (
+            f"stopped at {float(getattr(fail, 'time', track.t[-1])):.2f} s: "
+            + str(getattr(fail, "cause", fail))[:60]
+        )
+    if at > float(track.t[-1]) + 1e-9:
+        return f"run ended at {float(track.t[-1]):.2f} s"
+    return None
+
+
+def decorate(
+    image: np.ndarray,
+    tracks: Sequence[Track],
+    colors: Sequence[RGBA],
+    at: float,
+    target_pixel: np.ndarray,
+) -> None:
+    """Draw the target mark at ``target_pixel`` (continuous ``(column, row)``) and one HUD
+    block per run (stacked in the order given) into ``image`` in place."""
+    draw_target(image, target_pixel)
+    for row, (tr, color) in enumerate(zip(tracks, colors, strict=True)):
+        draw_hud(image, tr.label, at, tr.state(at), tr.input(at), color, run_status(tr, at), row)
+
+
+# ------------------------------------------------------------------------ MuJoCo replay
 
 
 class _Composer:
-    """Poses, renders and decorates the composed frame at any simulated time."""
+    """Poses, renders and decorates the MuJoCo replay frame at any simulated time."""
 
     def __init__(
         self,
-        logs: Mapping[str, RunLogLike],
+        tracks: Sequence[Track],
         scene_builder: SceneBuilder,
         settings: VideoSettings,
     ) -> None:
-        if not logs:
+        if not tracks:
             raise ValueError("need at least one log to render, got none")
         self.settings = settings
-        self.tracks = [_Track.of(str(label), log) for label, log in logs.items()]
-        self.colors = [_color_for(tr.label, i) for i, tr in enumerate(self.tracks)]
+        self.tracks = list(tracks)
+        self.colors = track_colors(self.tracks)
         overlay = settings.layout == "overlay"
         self.scene = scene_builder(self.colors)
         self.model = self.scene.model
@@ -462,8 +649,7 @@ class _Composer:
         w, h = settings.size
         gl = self.model.vis.global_
         gl.offwidth, gl.offheight = max(gl.offwidth, w), max(gl.offheight, h)
-        self.t0 = min(float(tr.t[0]) for tr in self.tracks)
-        self.t_end = max(float(tr.t[-1]) for tr in self.tracks)
+        self.t0, self.t_end = time_span(self.tracks)
         if settings.camera is None:
             idx = settings.point_indices
             pts = [tr.points(idx) for tr in self.tracks] + [np.array([settings.target])]
@@ -480,9 +666,8 @@ class _Composer:
             self.trail_radius = 0.004 * 2.0 * self.camera.distance * math.tan(fovy / 2.0)
         else:
             self.trail_radius = 0.02
-        n_trail = min(MAX_TRAIL, max(2, int(math.ceil(self.duration * settings.fps)) + 1))
-        self._trail_times = np.linspace(self.t0, self.t_end, n_trail)
-        max_geom = 1000 + len(self.tracks) * (n_trail + 1)
+        self._trail_times = trail_times(self.t0, self.t_end, settings.fps)
+        max_geom = 1000 + len(self.tracks) * (self._trail_times.size + 1)
         self.renderer = OffscreenRenderer(
             self.model,
             w,
@@ -497,14 +682,13 @@ class _Composer:
 
     @property
     def frame_size(self) -> tuple[int, int]:
-        w, h = self.settings.size
-        return w * self.panes, h
+        return composed_size(len(self.tracks), self.settings)
 
     @property
     def duration(self) -> float:
         return self.t_end - self.t0
 
-    def _pose(self, rover: int, track: _Track, at: float) -> None:
+    def _pose(self, rover: int, track: Track, at: float) -> None:
         self.scene.set_pose(self.data, rover, track.pose(at))
 
     def _trail_points(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -516,51 +700,31 @@ class _Composer:
         """
         if self._trail_world is None:
             idx = list(self.settings.point_indices)
-            spacing = 3.0 * self.trail_radius
             self._trail_world = []
             for tr in self.tracks:
                 xy = np.array([tr.state(s)[idx] for s in self._trail_times])
-                keep = [0]
-                for i in range(1, len(xy)):
-                    if np.linalg.norm(xy[i] - xy[keep[-1]]) >= spacing:
-                        keep.append(i)
+                keep = thin_trail(xy, 3.0 * self.trail_radius)
                 pts = np.column_stack([xy[keep], np.full(len(keep), TRAIL_HEIGHT)])
                 self._trail_world.append((self._trail_times[keep], pts))
         return self._trail_world
-
-    def _status(self, track: _Track, at: float) -> str | None:
-        fail = track.failure
-        if fail is not None and at >= float(getattr(fail, "time", track.t[-1])):
-            return (
-                f"stopped at {float(getattr(fail, 'time', track.t[-1])):.2f} s: "
-                + str(getattr(fail, "cause", fail))[:60]
-            )
-        if at > float(track.t[-1]) + 1e-9:
-            return f"run ended at {float(track.t[-1]):.2f} s"
-        return None
 
     def _decorate(self, image: np.ndarray, tracks: Sequence[int], at: float) -> None:
         s = self.settings
         w, h = s.size
         tgt = np.array([[s.target[0], s.target[1], 0.0]])
-        _draw_target(image, world_to_pixel(self.renderer.scene, w, h, tgt)[0])
-        for row, k in enumerate(tracks):
-            tr = self.tracks[k]
-            draw_hud(
-                image,
-                tr.label,
-                at,
-                tr.state(at),
-                tr.input(at),
-                self.colors[k],
-                self._status(tr, at),
-                row=row,
-            )
+        decorate(
+            image,
+            [self.tracks[k] for k in tracks],
+            [self.colors[k] for k in tracks],
+            at,
+            world_to_pixel(self.renderer.scene, w, h, tgt)[0],
+        )
 
-    def frame(self, at: float) -> np.ndarray:
+    def frame(self, at: float, out: np.ndarray | None = None) -> np.ndarray:
         """The composed RGB frame ``(height, panes * width, 3)`` at simulated time ``at``."""
         w, h = self.settings.size
-        out = np.empty((h, w * self.panes, 3), dtype=np.uint8)
+        if out is None:
+            out = np.empty((h, w * self.panes, 3), dtype=np.uint8)
         for k, tr in enumerate(self.tracks):
             self._pose(k, tr, at)
         mujoco.mj_forward(self.model, self.data)
@@ -610,23 +774,37 @@ def n_video_frames(duration: float, fps: int) -> int:
     return max(1, int(math.ceil(duration * fps - 1e-9)))
 
 
+def frame_times(tracks: Sequence[Track], fps: int) -> np.ndarray:
+    """Simulated time (s) of every video frame: ``t0 + i / fps``, :func:`n_video_frames` of
+    them."""
+    t0, t_end = time_span(tracks)
+    n = n_video_frames(t_end - t0, fps)
+    return np.array([t0 + i / fps for i in range(n)])
+
+
 def render_comparison_video(
     logs: Mapping[str, RunLogLike],
-    scene_builder: SceneBuilder,
+    scene_builder: Scene,
     out_path: str | os.PathLike[str],
     settings: VideoSettings = VideoSettings(),
     progress: Callable[[int, int], None] | None = None,
 ) -> VideoResult:
     """Render several runs (label -> log, e.g. mode -> RunLog) into one MP4.
 
+    Frames are rendered in ``settings.render_procs`` worker processes (None: automatic, see
+    :func:`harness.video.frames.default_render_procs`) and encoded in this process in frame
+    order; one process renders here, without workers. The frames are the same either way.
+
     Args:
-        logs: Runs to show, in pane order; each needs ``t``, ``x``, ``u``, ``extra["qpos"]``.
-        scene_builder: Builds the replay scene with one free-joint rover per run, coloured
-            as given (in ``side_by_side`` each pane draws only its own rover); see
-            :func:`harness.video.scenes.rover_scene_builder`.
+        logs: Runs to show, in pane order; each needs ``t``, ``x``, ``u`` and the scene's
+            pose channel (``extra["qpos"]`` for a MuJoCo scene builder).
+        scene_builder: A MuJoCo :data:`SceneBuilder` that builds the replay scene with one
+            free-joint rover per run, coloured as given (in ``side_by_side`` each pane draws
+            only its own rover; see :func:`harness.video.scenes.rover_scene_builder`), or a
+            :class:`ViewBuilder` (the 2-D view, :mod:`harness.video.planar`).
         out_path: The ``.mp4`` to write (replaced atomically).
-        settings: Frame rate, pane size, layout, camera, encoder quality.
-        progress: Called as ``progress(frames_done, n_frames)`` after each frame.
+        settings: Frame rate, pane size, layout, camera, encoder quality, render processes.
+        progress: Called as ``progress(frames_done, n_frames)`` after each frame is encoded.
 
     Returns:
         A :class:`VideoResult`; the file holds :func:`n_video_frames` frames.
@@ -634,45 +812,49 @@ def render_comparison_video(
     Raises:
         harness.video.render.RendererUnavailable: no offscreen GL backend (nothing is written).
     """
+    from harness.video.frames import default_render_procs, render_frames
+
     start = time.perf_counter()
-    composer = _Composer(logs, scene_builder, settings)
-    render_s = 0.0
-    try:
-        n = n_video_frames(composer.duration, settings.fps)
-        width, height = composer.frame_size
-        with VideoWriter(
+    tracks = tracks_of(logs, scene_builder)
+    times = frame_times(tracks, settings.fps)
+    t0, t_end = time_span(tracks)
+    procs = settings.render_procs or default_render_procs(times.size, uses_gl(scene_builder))
+    procs = max(1, min(procs, times.size))
+    width = height = 0
+
+    def open_writer(size: tuple[int, int]) -> VideoWriter:
+        nonlocal width, height
+        width, height = size
+        return VideoWriter(
             out_path,
             width,
             height,
             settings.fps,
             settings.crf,
             settings.preset,
-            threaded=settings.threaded_encoding,
-        ) as writer:
-            for i in range(n):
-                t_render = time.perf_counter()
-                frame = composer.frame(composer.t0 + i / settings.fps)
-                render_s += time.perf_counter() - t_render
-                writer.write(frame)
-                if progress is not None:
-                    progress(i + 1, n)
-    finally:
-        composer.close()
+            # workers' frames live in shared memory slots reused at once: encode inline
+            threaded=settings.threaded_encoding and procs == 1,
+        )
+
+    render_s, procs = render_frames(
+        scene_builder, tracks, settings, times, open_writer, procs, progress
+    )
     return VideoResult(
         path=Path(out_path),
-        n_frames=n,
+        n_frames=times.size,
         fps=settings.fps,
         width=width,
         height=height,
-        duration=composer.duration,
+        duration=t_end - t0,
         render_s=render_s,
         total_s=time.perf_counter() - start,
+        render_procs=procs,
     )
 
 
 def render_single_video(
     log: RunLogLike,
-    scene_builder: SceneBuilder,
+    scene_builder: Scene,
     out_path: str | os.PathLike[str],
     label: str = "run",
     settings: VideoSettings = VideoSettings(),
@@ -687,29 +869,29 @@ def render_snapshots(
     logs: Mapping[str, RunLogLike],
     times: Sequence[float],
     out_dir: str | os.PathLike[str],
-    scene_builder: SceneBuilder,
+    scene_builder: Scene,
     settings: VideoSettings = VideoSettings(),
     prefix: str = "snapshot",
 ) -> list[Path]:
-    """Write PNG stills of the composed frame at the simulated ``times`` (s).
+    """Write PNG stills of the composed frame at the simulated ``times`` (s), in this process.
 
     Returns:
         The written paths, ``<out_dir>/<prefix>_t<seconds, 3 decimals>s.png``, in the order
         of ``times``; each image is ``(height, panes * width)`` like the video's frames.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    composer = _Composer(logs, scene_builder, settings)
+    view = build_view(scene_builder, tracks_of(logs, scene_builder), settings)
     paths: list[Path] = []
     try:
+        out.mkdir(parents=True, exist_ok=True)
         for at in times:
             if not math.isfinite(at):
                 raise ValueError(f"snapshot time must be finite, got {at!r}")
-            rgb = composer.frame(float(at))
+            rgb = view.frame(float(at))
             path = out / f"{prefix}_t{float(at):08.3f}s.png"
             if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
                 raise OSError(f"could not write {path}")
             paths.append(path)
     finally:
-        composer.close()
+        view.close()
     return paths

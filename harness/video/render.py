@@ -178,6 +178,17 @@ def select_backend(refresh: bool = False) -> str:
         raise RendererUnavailable(_unavailable_message(results))
 
 
+def adopt_backend(backend: str) -> None:
+    """Use ``backend`` in this process without probing (a render worker adopts the backend its
+    parent selected; the environment variables are set as :func:`select_backend` sets them)."""
+    global _selected
+    with _lock:
+        _selected = backend
+        os.environ.setdefault("MUJOCO_GL", backend)
+        if backend in BACKENDS:
+            os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+
+
 def _gl_context_class(backend: str) -> Any:
     """The ``GLContext`` class of ``backend`` (imports ``mujoco.<backend>`` on first use)."""
     if backend in BACKENDS:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import mujoco
@@ -48,14 +49,30 @@ class RoverReplayScene:
         data.qpos[adr : adr + self.nq] = q
 
 
+@dataclass(frozen=True)
+class RoverSceneBuilder:
+    """A :data:`SceneBuilder` for the MuJoCo rover: plain data, so it pickles into render
+    worker processes.
+
+    Attributes:
+        geometry: A ``RoverGeometry`` (None: the default rover).
+        target: Target point ``(x, y)`` in m, marked in the arena.
+        arena_half_size: Half the side of the square arena in m.
+    """
+
+    geometry: Any = None
+    target: tuple[float, float] = (0.0, 0.0)
+    arena_half_size: float = 4.0
+
+    def __call__(self, colors: Sequence[RGBA]) -> PoseScene:
+        """The arena with one rover per colour."""
+        return RoverReplayScene(colors, self.geometry, self.target, self.arena_half_size)
+
+
 def rover_scene_builder(
     geometry: Any = None,
     target: tuple[float, float] = (0.0, 0.0),
     arena_half_size: float = 4.0,
 ) -> SceneBuilder:
     """A :data:`SceneBuilder` for the MuJoCo rover (``geometry``: a ``RoverGeometry``)."""
-
-    def build(colors: Sequence[RGBA]) -> PoseScene:
-        return RoverReplayScene(colors, geometry, target, arena_half_size)
-
-    return build
+    return RoverSceneBuilder(geometry, tuple(target), arena_half_size)
