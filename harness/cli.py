@@ -36,7 +36,13 @@ import numpy as np
 
 from harness import tables
 from harness.artifacts import OutputError, check_output_folder
-from harness.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
+from harness.scenario import (
+    Scenario,
+    ScenarioError,
+    list_scenarios,
+    load_scenario,
+    parse_override,
+)
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -78,8 +84,10 @@ def _err(message: str) -> None:
     print(f"{PROG}: error: {message}", file=sys.stderr)
 
 
-def _load(name: str) -> Scenario:
-    return load_scenario(name)
+def _load(name: str, args: argparse.Namespace | None = None) -> Scenario:
+    """The scenario ``name`` with the command's ``--set`` overrides (when it takes them)."""
+    pairs = getattr(args, "set", None) or []
+    return load_scenario(name, dict(parse_override(text) for text in pairs))
 
 
 def _parse_modes(text: str | None) -> tuple[str, ...] | None:
@@ -313,7 +321,7 @@ def _list_plugins() -> int:
 def _cmd_show(args: argparse.Namespace) -> int:
     from harness.experiment import describe_setup
 
-    scenario = _load(args.scenario)
+    scenario = _load(args.scenario, args)
     sys.stdout.write(scenario.to_toml())
     sys.stdout.write("\n" + "".join(f"# {line}\n" for line in describe_setup(scenario)))
     return EXIT_OK
@@ -322,7 +330,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from harness.experiment import run_scenario
 
-    scenario = _load(args.scenario)
+    scenario = _load(args.scenario, args)
     mode = args.mode or scenario.modes[0]
     seed = scenario.seed if args.seed is None else args.seed
     scenario = scenario.with_overrides(modes=[mode], seed=seed)
@@ -336,7 +344,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_compare(args: argparse.Namespace) -> int:
     from harness.experiment import compare_scenario
 
-    scenario = _load(args.scenario)
+    scenario = _load(args.scenario, args)
     modes = _parse_modes(args.modes) or scenario.modes
     seed = scenario.seed if args.seed is None else args.seed
     scenario = scenario.with_overrides(modes=modes, seed=seed)
@@ -366,7 +374,7 @@ def _cmd_overlay(args: argparse.Namespace) -> int:
     labels = [label for _, _, label in specs]
     if len(set(labels)) != len(labels):
         raise UsageError(f"overlay labels must be distinct, got {labels}; name them MODE=LABEL")
-    loaded = {name: _load(name) for name, _, _ in specs}  # every file validated first
+    loaded = {name: _load(name, args) for name, _, _ in specs}  # every file validated first
     first = loaded[specs[0][0]]
     for name, scenario in loaded.items():
         same = scenario.ocp.Q_array.shape == first.ocp.Q_array.shape and bool(
@@ -485,6 +493,22 @@ PLUGIN_COMMANDS = ("list", "show", "run", "compare", "overlay", "regress", "swee
 """Commands that take ``--plugin MODULE`` (repeatable): the modules scenario files may use."""
 
 
+SET_COMMANDS = ("show", "run", "compare", "overlay", "sweep")
+"""Commands that take ``--set PATH=VALUE`` (repeatable): change a field before validation."""
+
+
+def add_set_option(p: argparse.ArgumentParser) -> None:
+    """``--set PATH=VALUE`` (repeatable), read by :func:`harness.scenario.parse_override`."""
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="set a scenario field before validation, e.g. --set run.duration=2.0 "
+        '(repeatable; VALUE is TOML: 0.5, [1.0, 2.0], "rk4"; a bare word is a string)',
+    )
+
+
 def _add_plugin_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--plugin",
@@ -562,6 +586,8 @@ def build_parser() -> argparse.ArgumentParser:
             module.add_options(run_parser)
     for command in PLUGIN_COMMANDS:
         _add_plugin_option(subparsers.choices[command])
+    for command in SET_COMMANDS:
+        add_set_option(subparsers.choices[command])
     return parser
 
 

@@ -28,6 +28,7 @@ being edited when they gain a field.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib
 import inspect
@@ -53,6 +54,7 @@ from harness.typed_toml import (
     coerce,
     coerce_array,
     describe,
+    did_you_mean,
     drop_none,
     field_error,
     finite_float,
@@ -1078,11 +1080,124 @@ def scenario_path(path_or_name: str | Path) -> Path:
     return library_path(path_or_name, LIBRARY_DIR)
 
 
-def load_scenario(path_or_name: str | Path) -> Scenario:
+def load_scenario(path_or_name: str | Path, overrides: Mapping[str, Any] | None = None) -> Scenario:
     """Load and validate a scenario file or a library scenario by bare name.
+
+    Args:
+        path_or_name: A ``.toml`` path or a library name.
+        overrides: Dotted path -> value set before validation (``--set``; see
+            :func:`apply_overrides`).
 
     Raises:
         ScenarioError: the file is missing, malformed or fails validation.
     """
     path, data = read_config(path_or_name, LIBRARY_DIR, "scenario", ScenarioError)
+    data = apply_set_options(data, overrides or {}, str(path))
     return parse_scenario(data, source=str(path))
+
+
+# --------------------------------------------------------------------------------------
+# Overrides (sweep points, --set)
+# --------------------------------------------------------------------------------------
+
+
+def _split_path(path: str) -> list[str]:
+    """The keys of a dotted override path; ``plant.params.X`` and ``solver.settings.X`` are the
+    flat ``[plant]`` / ``[solver]`` keys ``X`` (the tables' documented nesting)."""
+    parts = path.split(".")
+    if not path or any(not p for p in parts):
+        raise ScenarioError(f"found {path!r}; expected dotted names like 'plant.params.dt'")
+    if parts[0] == "plant" and len(parts) > 2 and parts[1] == "params":
+        parts = ["plant", *parts[2:]]
+    elif parts[0] == "solver" and len(parts) > 2 and parts[1] == "settings":
+        parts = ["solver", *parts[2:]]
+    return parts
+
+
+def apply_overrides(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """A deep copy of the scenario dict ``base`` with dotted-path ``overrides`` set.
+
+    ``plant.params.X`` sets ``X`` in ``[plant]``; ``disturbance.N.X`` indexes the list of
+    ``[[disturbance]]`` tables. Intermediate tables must exist (a typo is an error, not a new
+    table); the last key may be new (a field left at its default).
+
+    Raises:
+        ScenarioError: a path does not lead into the scenario (``found ...; expected ...``).
+
+    Used by sweeps (their grid points and draws) and by the command line's ``--set``.
+    """
+    data = copy.deepcopy(dict(base))
+    for path, value in overrides.items():
+        parts = _split_path(path)
+        node: Any = data
+        for depth, key in enumerate(parts[:-1]):
+            where = ".".join(parts[: depth + 1])
+            if isinstance(node, list):
+                if not key.isdigit() or int(key) >= len(node):
+                    raise ScenarioError(
+                        f"found {where!r}; expected an index below {len(node)} there"
+                    )
+                node = node[int(key)]
+            elif isinstance(node, dict):
+                if key not in node:
+                    known = sorted(str(k) for k in node)
+                    raise ScenarioError(
+                        f"found no table {where!r} in the scenario; expected one of "
+                        f"{', '.join(known)}{did_you_mean(key, known)}"
+                    )
+                node = node[key]
+            else:
+                raise ScenarioError(f"found {where!r} is a value; expected a table")
+        last = parts[-1]
+        if isinstance(node, list):
+            if not last.isdigit() or int(last) >= len(node):
+                raise ScenarioError(f"found index {last!r}; expected an index below {len(node)}")
+            node[int(last)] = copy.deepcopy(value)
+        elif isinstance(node, dict):
+            node[last] = copy.deepcopy(value)
+        else:
+            raise ScenarioError(f"found {'.'.join(parts[:-1])!r} is a value; expected a table")
+    return data
+
+
+def apply_set_options(
+    data: Mapping[str, Any], overrides: Mapping[str, Any], source: str
+) -> dict[str, Any]:
+    """:func:`apply_overrides` for the ``--set`` option: an error names ``source`` and the option.
+
+    Raises:
+        ScenarioError: ``SOURCE: --set PATH: found ...; expected ...``.
+    """
+    out = dict(data)
+    for key, value in overrides.items():
+        try:
+            out = apply_overrides(out, {key: value})
+        except ScenarioError as err:
+            raise ScenarioError(f"{source}: --set {key}: {err}") from None
+    return out
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"PATH=VALUE"`` (the ``--set`` option) as ``(path, value)``.
+
+    VALUE is read as a TOML value (``2.5``, ``[1.0, 0.0]``, ``"rk4"``, ``true``); a bare word
+    that is not one (``rk4``) is taken as that string.
+
+    Raises:
+        ScenarioError: no ``=``, or an empty path.
+    """
+    path, sep, raw = text.partition("=")
+    path = path.strip()
+    if not sep or not path:
+        raise ScenarioError(f"--set {text!r}: expected PATH=VALUE, e.g. run.duration=2.0")
+    raw = raw.strip()
+    try:
+        value = parse_toml(f"value = {raw}")["value"]
+    except FieldError:  # malformed, or nested deeper than MAX_NESTING
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.+-]*", raw):
+            raise ScenarioError(
+                f"--set {text!r}: found {raw!r}; expected a TOML value (a number, "
+                '"string", [array], true/false) or a bare word'
+            ) from None
+        value = raw
+    return path, value

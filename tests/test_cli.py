@@ -248,3 +248,32 @@ def test_an_unexpected_error_is_one_line_and_the_traceback_is_on_request(monkeyp
     monkeypatch.setenv(cli.TRACEBACK_ENV, "1")
     with pytest.raises(RuntimeError, match="did not settle"):
         cli.main(["list"])
+
+
+def test_set_overrides_a_field_before_validation_and_names_a_bad_path(capsys):
+    from harness import cli
+
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "run.duration=2.0"]) == 0
+    shown = capsys.readouterr().out
+    assert "duration = 2.0" in shown and "duration = 20.0" not in shown
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "solver.name=transcription"]) == 0
+    assert 'name = "transcription"' in capsys.readouterr().out
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "rum.duration=2"]) == cli.EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--set rum.duration: found no table 'rum'" in err[0]
+    assert "did you mean 'run'?" in err[0]
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "run.duration=nan"]) == 2
+    assert "run.duration: found nan; expected a finite number" in capsys.readouterr().err
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "run.duration"]) == 2
+    assert "expected PATH=VALUE" in capsys.readouterr().err
+
+
+def test_parse_override_reads_toml_values_and_bare_words():
+    from harness.scenario import ScenarioError, parse_override
+
+    assert parse_override("run.x0=[1.0, 2]") == ("run.x0", [1.0, 2])
+    assert parse_override(" plant.integrator = rk4 ") == ("plant.integrator", "rk4")
+    assert parse_override('model.name="van_der_pol"') == ("model.name", "van_der_pol")
+    assert parse_override("controller.delay_source=true") == ("controller.delay_source", True)
+    with pytest.raises(ScenarioError, match="expected a TOML value"):
+        parse_override("run.x0=[1, 2")

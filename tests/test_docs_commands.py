@@ -29,6 +29,7 @@ PLACEHOLDERS = {
     "S": "0",
     "a,b": "ideal,corrected",
     "...": "out",
+    "N": "2",
 }
 """What the docs' placeholders stand for when a documented command is parsed."""
 
@@ -63,6 +64,9 @@ def test_documented_command_parses_and_names_a_real_library_entry(page: str, arg
     parser = build_parser()
     tokens = [a.strip("[]") for a in argv]
     concrete = [PLACEHOLDERS.get(a, a) for a in tokens if a]
+    positional = {"sweep": "SPEC", "run": "NAME", "compare": "NAME", "show": "NAME"}
+    if len(concrete) > 1 and concrete[1].startswith("-") and concrete[0] in positional:
+        concrete.insert(1, PLACEHOLDERS[positional[concrete[0]]])  # an option named in prose
     if len(concrete) == 1:  # a mention of the command's name in prose: it must exist
         concrete.append("--help")
         with pytest.raises(SystemExit) as exc:
@@ -125,3 +129,48 @@ def test_every_import_in_the_docs_python_examples_resolves() -> None:
                 exec(code, {})  # noqa: S102 - the project's own documentation
             except ImportError as exc:
                 pytest.fail(f"{page}: `{code}` fails: {exc}")
+
+
+EVERYDAY_SHORTENING = {
+    "run": ["--set", "run.duration=1.0"],
+    "compare": ["--set", "run.duration=1.0"],
+    "regress": ["thesis_ch2_double_integrator_v1"],
+    "sweep": [
+        "--set",
+        "sweep.seeds=1",
+        "--set",
+        'sweep.grid={ "controller.period" = [0.5] }',
+        "--set",
+        "run.duration=1.0",
+        "--no-plots",
+    ],
+    "bench": ["--only", "correction", "--no-dask"],
+}
+"""Short overrides that keep each everyday command to seconds (same command, less simulated
+time)."""
+
+
+def _everyday_commands() -> list[list[str]]:
+    section = (ROOT / "README.md").read_text().split("## Everyday use", 1)[1].split("\n## ", 1)[0]
+    block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
+    return [shlex.split(line.split("#", 1)[0]) for line in block.splitlines() if line.strip()]
+
+
+@pytest.mark.slow
+def test_readme_everyday_use_block_runs(tmp_path: Path, monkeypatch, capsys) -> None:
+    from harness import cli
+
+    commands = _everyday_commands()
+    assert [c[1] for c in commands][:3] == ["list", "show", "run"], commands
+    monkeypatch.chdir(tmp_path)
+    for argv in commands:
+        assert argv[0] == "rhc-harness"
+        args = argv[1:] + EVERYDAY_SHORTENING.get(argv[1], [])
+        code = cli.main(args)
+        out, err = capsys.readouterr()
+        assert code == 0, f"`{' '.join(args)}` exited {code}:\n{err[-2000:]}"
+        assert "Traceback" not in err
+    videos = list((tmp_path / "videos").glob("rover_ch4_delay_v1__*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 10_000
+    assert (tmp_path / "runs" / "rover_ch4_delay_v1" / "compare_seed0" / "metrics.json").is_file()
+    assert list((tmp_path / "runs" / "sweeps").glob("*/summary.csv"))

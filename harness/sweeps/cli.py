@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.artifacts import OutputError, error_cause
+from harness.scenario import ScenarioError, parse_override
 from harness.sweeps.run import run_sweep
 from harness.sweeps.spec import SweepError, load_sweep
 
@@ -79,8 +80,9 @@ def sweep_main(args: argparse.Namespace) -> int:
     try:
         if args.scheduler is not None:
             check_scheduler(args.scheduler)
-        spec = load_sweep(args.spec)
-    except SweepError as err:
+        overrides = dict(parse_override(text) for text in getattr(args, "set", None) or [])
+        spec = load_sweep(args.spec, overrides)
+    except (SweepError, ScenarioError) as err:
         _error(str(err))
         return 2
     out = Path(args.out) if args.out else Path("runs") / "sweeps" / spec.name

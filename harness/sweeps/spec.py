@@ -52,18 +52,19 @@ from harness.scenario import (
     LIBRARY_DIR,
     Scenario,
     ScenarioError,
+    apply_set_options,
     check_modes,
     load_scenario,
     parse_scenario,
     scenario_path,
 )
+from harness.scenario import apply_overrides as scenario_overrides
 from harness.typed_toml import (
     FieldError,
     InvalidField,
     build_dataclass,
     check_choice,
     describe,
-    did_you_mean,
     join_path,
     library_names,
     library_path,
@@ -376,57 +377,12 @@ def run_id(params: Mapping[str, Any], seed: int, mode: str) -> str:
     return digest({"params": dict(params), "seed": int(seed), "mode": str(mode)})[:16]
 
 
-def _split_path(path: str) -> list[str]:
-    parts = path.split(".")
-    if not path or any(not p for p in parts):
-        raise SweepError(f"found {path!r}; expected dotted names like 'plant.params.dt'")
-    if parts[0] == "plant" and len(parts) > 2 and parts[1] == "params":
-        parts = ["plant", *parts[2:]]
-    elif parts[0] == "solver" and len(parts) > 2 and parts[1] == "settings":
-        parts = ["solver", *parts[2:]]
-    return parts
-
-
 def apply_overrides(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
-    """A deep copy of the scenario dict ``base`` with dotted-path ``overrides`` set.
-
-    ``plant.params.X`` sets ``X`` in ``[plant]``; ``disturbance.N.X`` indexes the list of
-    ``[[disturbance]]`` tables. Intermediate tables must exist (a typo is an error, not a new
-    table); the last key may be new (a field left at its default).
-
-    Raises:
-        SweepError: a path does not lead into the scenario (``found ...; expected ...``).
-    """
-    data = copy.deepcopy(dict(base))
-    for path, value in overrides.items():
-        parts = _split_path(path)
-        node: Any = data
-        for depth, key in enumerate(parts[:-1]):
-            where = ".".join(parts[: depth + 1])
-            if isinstance(node, list):
-                if not key.isdigit() or int(key) >= len(node):
-                    raise SweepError(f"found {where!r}; expected an index below {len(node)} there")
-                node = node[int(key)]
-            elif isinstance(node, dict):
-                if key not in node:
-                    known = sorted(str(k) for k in node)
-                    raise SweepError(
-                        f"found no table {where!r} in the scenario; expected one of "
-                        f"{', '.join(known)}{did_you_mean(key, known)}"
-                    )
-                node = node[key]
-            else:
-                raise SweepError(f"found {where!r} is a value; expected a table")
-        last = parts[-1]
-        if isinstance(node, list):
-            if not last.isdigit() or int(last) >= len(node):
-                raise SweepError(f"found index {last!r}; expected an index below {len(node)}")
-            node[int(last)] = copy.deepcopy(value)
-        elif isinstance(node, dict):
-            node[last] = copy.deepcopy(value)
-        else:
-            raise SweepError(f"found {'.'.join(parts[:-1])!r} is a value; expected a table")
-    return data
+    """:func:`harness.scenario.apply_overrides`, its errors as :class:`SweepError`."""
+    try:
+        return scenario_overrides(base, overrides)
+    except ScenarioError as err:
+        raise SweepError(str(err)) from None
 
 
 # --------------------------------------------------------------------------------------
@@ -505,15 +461,29 @@ def _base_scenario(
         raise FieldError("sweep.scenario", str(err)) from None
 
 
-def _parse(data: Mapping[str, Any], source: str, base_dir: Path | None) -> SweepSpec:
+def _parse(
+    data: Mapping[str, Any],
+    source: str,
+    base_dir: Path | None,
+    overrides: Mapping[str, Any] | None = None,
+) -> SweepSpec:
     data = dict(data)
     raw = data.pop("sweep", None)
     if raw is None:
         raise FieldError("sweep", "missing required table; expected a [sweep] section")
     if not isinstance(raw, dict):
         raise FieldError("sweep", f"found {describe(raw)}; expected a table [sweep]")
-    table = build_dataclass(SweepTable, raw, "sweep")
-    base = _base_scenario(data, table, source, base_dir)
+    sweep_set = {k: v for k, v in (overrides or {}).items() if k.split(".")[0] == "sweep"}
+    base_set = {k: v for k, v in (overrides or {}).items() if k not in sweep_set}
+    try:
+        raw = apply_set_options({"sweep": raw}, sweep_set, source)["sweep"]
+        table = build_dataclass(SweepTable, raw, "sweep")
+        base = _base_scenario(data, table, source, base_dir)
+        if base_set:
+            base_data = apply_set_options(base.resolved(), base_set, source)
+            base = parse_scenario(base_data, source=source)
+    except ScenarioError as err:
+        raise SweepError(str(err)) from None
     base_dict = base.resolved()
     modes = check_modes(list(table.modes), "sweep.modes") if table.modes else base.modes
     if table.x0_box is not None and len(table.x0_box) != len(base.run.x0):
@@ -574,21 +544,26 @@ def _parse(data: Mapping[str, Any], source: str, base_dir: Path | None) -> Sweep
 
 
 def parse_sweep(
-    data: Mapping[str, Any], source: str = "<string>", base_dir: Path | None = None
+    data: Mapping[str, Any],
+    source: str = "<string>",
+    base_dir: Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> SweepSpec:
     """Validate a parsed sweep file (TOML dict with a ``[sweep]`` table) into a SweepSpec.
 
     The ``[sweep]`` table goes through the same typed validation as scenario files
     (:func:`harness.typed_toml.build_dataclass` on :class:`SweepTable` and the
     distribution dataclasses); then every expanded scenario is validated in every sweep
-    mode, so a bad grid value is reported before any run starts.
+    mode, so a bad grid value is reported before any run starts. ``overrides`` (dotted
+    path -> value, the ``--set`` option) change the ``[sweep]`` table (``sweep.*`` paths) or
+    the base scenario (every other path) before that.
 
     Raises:
         SweepError: one line ``FILE: FIELD: found ...; expected ...`` (an expanded scenario's
             message also names the parameter point).
     """
     try:
-        return _parse(data, source, base_dir)
+        return _parse(data, source, base_dir, overrides)
     except FieldError as err:
         raise SweepError(f"{source}: {err}") from None
 
@@ -603,12 +578,13 @@ def sweep_path(path_or_name: str | Path) -> Path:
     return library_path(path_or_name, SWEEP_DIR)
 
 
-def load_sweep(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep file, given by path or by bare library name.
+def load_sweep(path: str | Path, overrides: Mapping[str, Any] | None = None) -> SweepSpec:
+    """Read and validate a sweep file, given by path or by bare library name
+    (``overrides``: see :func:`parse_sweep`).
 
     Raises:
         SweepError: no such file (the message names the closest library sweep and lists
             them all), malformed TOML or an invalid sweep.
     """
     resolved, data = read_config(path, SWEEP_DIR, "sweep", SweepError)
-    return parse_sweep(data, source=str(resolved), base_dir=resolved.parent)
+    return parse_sweep(data, source=str(resolved), base_dir=resolved.parent, overrides=overrides)
