@@ -35,7 +35,10 @@ def _factory(kind: str, noisy: bool):
 @pytest.mark.parametrize("noisy", [False, True], ids=["deterministic", "random"])
 @pytest.mark.parametrize("kind", sorted(PLANTS))
 def test_every_registered_plant_keeps_the_contract(kind: str, noisy: bool) -> None:
-    check_plant(_factory(kind, noisy), X0, CheckSettings(random=noisy, n_steps=12))
+    # a plant of several rovers (nx = 4 N) gets X0 for each rover, 1.2 m apart in y
+    nx = params_type(kind)().n_rovers * 4 if kind == "mujoco_formation" else X0.size
+    x0 = np.concatenate([X0 + [0.0, 0.0, 1.2 * k, 0.0] for k in range(nx // X0.size)])
+    check_plant(_factory(kind, noisy), x0, CheckSettings(random=noisy, n_steps=12))
 
 
 # -- a correct toy plant and broken variants of it ------------------------------------------

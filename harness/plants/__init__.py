@@ -21,6 +21,7 @@ from harness.plants.base import Disturbance, Plant, PlantFailure, PlantSegment
 PLANTS: dict[str, str] = {
     "ode": "harness.plants.ode",
     "mujoco_rover": "harness.plants.mujoco_rover",
+    "mujoco_formation": "harness.plants.mujoco_formation",
     "pymunk_rover": "harness.plants.pymunk_rover",
 }
 """Plant kind (as written in a scenario's ``[plant] kind``) -> module path."""

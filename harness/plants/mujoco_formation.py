@@ -1,0 +1,736 @@
+"""N MuJoCo differential-drive rovers in one world: the "real" plant of formation control.
+
+The scene is composed with :func:`harness.plants.rover_model.build_scene` from the one rover
+model: ``n_rovers`` copies named ``"rover0"``, ``"rover1"``, ..., each with its own colour
+and its own parameter draw, on a floor sized to ``N``. One ``mj_step`` advances all rovers;
+rover-rover contacts are on (MuJoCo's default collision masks), and every physics step the
+plant counts the rover pairs in contact (channel ``rover_contacts``) and keeps the first
+contact of each pair in :attr:`MujocoFormationPlant.collisions`: a collision marks the run,
+it does not stop it.
+
+Per-rover draws (from ``draw_seed`` when the plant is built, so the compiled world is fixed
+for a scenario; rover ``i``'s draw does not depend on ``N``):
+
+* wheel friction ``wheel_friction * (1 + friction_spread * U(-1, 1))``;
+* actuator lag ``actuator_lag + lag_spread * U(0, 1)`` s;
+* nominal mass factor of the input map ``mass_factor * (1 + mass_spread * U(-1, 1))``.
+
+State and input are the stacked per-rover ones: ``x = [x_0, ..., x_{N-1}]`` with
+``x_i = [p_x, v_x, p_y, v_y]`` of rover ``i``'s off-axis point (``nx = 4 N``), and
+``u = [u_0, ..., u_{N-1}]`` with ``u_i = p_i''`` desired (``nu = 2 N``). The input path of each
+rover is that of :mod:`harness.plants.mujoco_rover` (the same flat map
+``rhc.flat._input_to_wrench``, wheel split, nominal gear and actuator clip), evaluated for all
+rovers in one numpy call per physics step; the failure rules are the single rover's (flip,
+wheels spinning in place, chassis spin), vectorised, and the cause names the rover.
+
+Per-step channels in :attr:`PlantSegment.extra` (``N`` rovers):
+
+| key              | shape        | unit    | meaning                                             |
+|------------------|--------------|---------|-----------------------------------------------------|
+| ``accel``        | (n, 2N)      | m/s^2   | measured ``p_i''`` (finite difference per step)     |
+| ``g``            | (n, 2N)      | m/s^2   | ``accel - u``: the model mismatch per rover         |
+| ``qpos``         | (n+1, 9N)    | m, -, rad | every rover's pose (replay)                       |
+| ``heading``      | (n+1, N)     | rad     | chassis headings                                    |
+| ``yaw_rate``     | (n+1, N)     | rad/s   | world yaw rates                                     |
+| ``wheel_torque`` | (n, 2N)      | N m     | applied joint torques (right, left per rover)       |
+| ``wheel_slip``   | (n+1, 2N)    | m/s     | rim speed minus wheel-centre forward speed          |
+| ``min_separation`` | (n+1,)     | m       | smallest distance between two off-axis points       |
+| ``rover_contacts`` | (n+1,)     | -       | rover pairs in contact at the state                 |
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import mujoco
+import numpy as np
+
+from harness.plants.base import (
+    Disturbance,
+    InputSchedule,
+    PlantFailure,
+    PlantSegment,
+    check_n_steps,
+    input_at,
+    sample_schedule,
+    stopped_segment,
+)
+from harness.plants.mujoco_rover import (
+    _SENSORS,
+    _flip_cause,
+    _quat_mul,
+    _slip_cause,
+    _spin_cause,
+    _yaw_free,
+)
+from harness.plants.mujoco_rover import Params as RoverParams
+from harness.plants.rover_model import (
+    PALETTE,
+    ROVER_NQ,
+    RoverConstants,
+    RoverGeometry,
+    build_scene,
+    compile_scene,
+    rover_constants,
+    rover_index,
+)
+from rhc.flat import _input_to_wrench
+from rhc.models import NominalModel
+
+if TYPE_CHECKING:
+    from dm_control import mjcf
+
+MAX_ROVERS = 64
+"""Largest ``n_rovers`` (the scene, and the per-step pair distances, grow with ``N^2``)."""
+
+_NODE_CHANNELS = ("qpos", "heading", "yaw_rate", "wheel_slip", "min_separation", "rover_contacts")
+_VEL_EPS = 1e-9  # m/s: below this the initial velocity counts as zero
+_ROWS = (
+    ("offaxis_linvel", 0),
+    ("offaxis_linvel", 1),
+    ("chassis_xaxis", 0),
+    ("chassis_xaxis", 1),
+    ("offaxis_angvel", 2),
+    ("chassis_zaxis", 2),
+    ("right_wheel_linvel", 0),
+    ("left_wheel_linvel", 0),
+    ("right_wheel_linvel", 1),
+    ("left_wheel_linvel", 1),
+)
+"""The sensor values read per rover and step besides the state (sensor, component): ``v_x,
+v_y``, the chassis x axis (x, y), the yaw rate, the chassis z axis' z, the wheel centres'
+velocities (right x, left x, right y, left y)."""
+
+
+@dataclass(frozen=True)
+class Params(RoverParams):
+    """Formation plant parameters: one rover's (:class:`harness.plants.mujoco_rover.Params`,
+    the base of every rover's draw) plus the number of rovers, the spreads of the per-rover
+    draws and the arena's growth with ``N``.
+
+    ``target`` is the point a resting rover faces at reset (``heading_policy =
+    "from_velocity"``); ``align_time`` must be 0.
+    """
+
+    n_rovers: int = 2
+    """Number of rovers ``N``, 2..:data:`MAX_ROVERS`."""
+    draw_seed: int = 0
+    """Seed of the per-rover parameter draws (made once, when the plant is built)."""
+    friction_spread: float = 0.0
+    """Relative half width of the uniform wheel-friction draw (dimensionless, in [0, 1))."""
+    lag_spread: float = 0.0
+    """Width in s of the uniform actuator-lag draw added to ``actuator_lag``."""
+    mass_spread: float = 0.0
+    """Relative half width of the uniform draw of the input map's mass factor (in [0, 1))."""
+    arena_growth: float = 1.0
+    """Floor half size growth in m per ``sqrt(N)``: the half size is
+    ``arena_half_size + arena_growth * sqrt(N)``."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = self.n_rovers
+        if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= MAX_ROVERS:
+            raise ValueError(f"Params.n_rovers must be an integer in [2, {MAX_ROVERS}], got {n!r}")
+        if isinstance(self.draw_seed, bool) or not isinstance(self.draw_seed, int):
+            raise ValueError(f"Params.draw_seed must be an integer, got {self.draw_seed!r}")
+        for name in ("friction_spread", "mass_spread"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and 0 <= v < 1):
+                raise ValueError(f"Params.{name} must be a number in [0, 1), got {v!r}")
+        for name in ("lag_spread", "arena_growth"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"Params.{name} must be a finite number >= 0, got {v!r}")
+        if self.align_time != 0:
+            raise ValueError(
+                f"Params.align_time must be 0 for a formation (no alignment turn), "
+                f"got {self.align_time!r}"
+            )
+
+    @property
+    def floor_half_size(self) -> float:
+        """The floor half size in m for ``n_rovers``."""
+        return self.arena_half_size + self.arena_growth * math.sqrt(self.n_rovers)
+
+
+@dataclass(frozen=True)
+class RoverDraw:
+    """One rover's drawn parameters: its geometry (friction, lag) and input-map mass factor."""
+
+    geometry: RoverGeometry
+    mass_factor: float
+
+
+def draw_rovers(params: Params) -> list[RoverDraw]:
+    """The per-rover draws of ``params`` (three uniforms per rover, rover by rover, from
+    ``draw_seed``: rover ``i``'s draw is the same for every ``N > i``)."""
+    rng = np.random.default_rng(params.draw_seed)
+    base = params.geometry()
+    draws = []
+    for _ in range(params.n_rovers):
+        a, b, c = rng.uniform(-1.0, 1.0), rng.uniform(0.0, 1.0), rng.uniform(-1.0, 1.0)
+        geometry = replace(
+            base,
+            wheel_friction=base.wheel_friction * (1.0 + params.friction_spread * a),
+            actuator_lag=base.actuator_lag + params.lag_spread * b,
+        )
+        draws.append(RoverDraw(geometry, params.mass_factor * (1.0 + params.mass_spread * c)))
+    return draws
+
+
+def rover_names(n: int) -> list[str]:
+    """The namespaces of ``n`` rovers: ``"rover0"``, ``"rover1"``, ..."""
+    return [f"rover{i}" for i in range(n)]
+
+
+def rover_colors(n: int) -> list[tuple[float, float, float, float]]:
+    """``n`` distinct chassis colours: :data:`PALETTE`, then evenly spaced hues."""
+    if n <= len(PALETTE):
+        return list(PALETTE[:n])
+    import colorsys
+
+    return [(*colorsys.hsv_to_rgb(i / n, 0.75, 0.85), 1.0) for i in range(n)]
+
+
+def _add_sensors(scene: mjcf.RootElement, names: list[str]) -> None:
+    """The single rover's frame sensors (:data:`harness.plants.mujoco_rover._SENSORS`) for
+    every rover, named ``"<rover>_<sensor>"``."""
+    for rover in names:
+        for name, kind, objtype, element, target in _SENSORS:
+            obj = scene.find(element, f"{rover}/{target}")
+            if obj is None:
+                raise ValueError(f"the rover model has no {element} named {target!r}")
+            scene.sensor.add(kind, name=f"{rover}_{name}", objtype=objtype, objname=obj)
+
+
+class FormationPhysics:
+    """The MuJoCo side of the formation: the compiled N-rover scene, its data, the index
+    arrays of every rover's sensors, dofs and actuators, and the vectorised reads and writes.
+
+    Attributes:
+        model, data: The raw MuJoCo model and data.
+        names: Rover namespaces; indices, constants: per rover.
+        n: Number of rovers.
+        fresh: True while ``data`` holds ``mj_step1`` of the current state.
+    """
+
+    def __init__(self, params: Params, draws: list[RoverDraw]) -> None:
+        n = params.n_rovers
+        self.n = n
+        self.names = names = rover_names(n)
+        scene = build_scene(
+            [d.geometry for d in draws],
+            names=names,
+            target=params.target,
+            colors=rover_colors(n),
+            dt=params.dt,
+            arena_half_size=params.floor_half_size,
+        )
+        _add_sensors(scene, names)
+        self.model = m = compile_scene(scene)
+        self.data = d = mujoco.MjData(m)
+        self.indices = [rover_index(m, name) for name in names]
+        self.constants: list[RoverConstants] = [rover_constants(m, name) for name in names]
+        self.fresh = False
+
+        def adr(sensor: str, k: int) -> np.ndarray:
+            return np.array([int(m.sensor(f"{r}_{sensor}").adr[0]) + k for r in names])
+
+        # one gather per step: rows of :data:`_ROWS`, one column per rover (the wheel rows
+        # (2, N) each: right, left), and the stacked state
+        self._gather = np.stack([adr(sensor, k) for sensor, k in _ROWS])
+        self._x_idx = np.stack(
+            [adr("offaxis_pos", 0), adr("offaxis_linvel", 0), adr("offaxis_pos", 1)]
+            + [adr("offaxis_linvel", 1)],
+            axis=1,
+        ).ravel()
+        self._dof_r = np.array([i.wheel_dofs[0] for i in self.indices])
+        self._dof_l = np.array([i.wheel_dofs[1] for i in self.indices])
+        self._wheel_dofs = np.stack((self._dof_r, self._dof_l))
+        self._act_r = np.array([i.actuators[0] for i in self.indices])
+        self._act_l = np.array([i.actuators[1] for i in self.indices])
+        self._qpos_idx = np.concatenate(
+            [np.arange(i.qpos_adr, i.qpos_adr + ROVER_NQ) for i in self.indices]
+        )
+        self.radius = np.array([c.wheel_radius for c in self.constants])
+        self._ctrl_lim = np.array([d_.geometry.torque_limit / d_.geometry.gear for d_ in draws])
+        self._sd, self._qvel, self._qpos = d.sensordata, d.qvel, d.qpos
+        self._ctrl, self._qfrc = d.ctrl, d.qfrc_actuator
+        self._warn = d.warning.number
+        self._warn_baseline = 0
+        # geom -> rover (-1: the world), for the rover-rover contact test
+        rover_of_body = np.full(m.nbody, -1)
+        for k, idx in enumerate(self.indices):
+            for b in range(m.nbody):
+                if b == idx.frame_body or _descends(m, b, idx.frame_body):
+                    rover_of_body[b] = k
+        self.geom_rover = rover_of_body[m.geom_bodyid]
+        self.reach = max(_reach(k.geometry) for k in draws)
+        """Largest distance in m from a rover's off-axis point to any of its collision geoms
+        (plus a 5 cm margin)."""
+
+    def reset_data(self) -> None:
+        """``mj_resetData``."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.fresh = False
+
+    def settle(self, n: int) -> None:
+        """``n`` whole ``mj_step`` calls."""
+        for _ in range(n):
+            mujoco.mj_step(self.model, self.data)
+        self.fresh = False
+
+    def step1(self) -> None:
+        """``mj_step1`` of the current state unless already done."""
+        if not self.fresh:
+            mujoco.mj_step1(self.model, self.data)
+            self.fresh = True
+
+    def sense(self) -> tuple[np.ndarray, ...]:
+        """All rovers' reading of the current (step1) state: ``x`` the stacked off-axis
+        states ``(4 N,)``, then ``(th, v, w, tilt_cos)`` each ``(N,)`` and ``slip`` ``(2, N)``
+        (right, left): the single rover's :data:`~harness.plants.mujoco_rover.Reading`
+        without the finiteness flag."""
+        sd = self._sd
+        x = sd[self._x_idx]
+        g = sd[self._gather]
+        vx, vy, xx, xy, w, zz = g[:6]
+        wx, wy = g[6:8], g[8:10]
+        th = np.arctan2(xy, xx)
+        c, s = np.cos(th), np.sin(th)
+        slip = self._qvel[self._wheel_dofs] * self.radius - (c * wx + s * wy)
+        return x, th, c * vx + s * vy, w, zz, slip
+
+    def finite(self) -> bool:
+        """Whether every ``qvel`` and sensor value is finite."""
+        return bool(np.isfinite(self._qvel.sum() + self._sd.sum()))
+
+    def qpos_all(self) -> np.ndarray:
+        """Every rover's 9 ``qpos`` entries, ``(9 N,)``."""
+        return self._qpos[self._qpos_idx]
+
+    def step(self, cmd_r: np.ndarray, cmd_l: np.ndarray) -> np.ndarray:
+        """One physics step with the motor commands ``(N,)`` each clipped to the actuator
+        ranges: ``mj_step2``, then ``mj_step1`` of the new state.
+
+        Returns:
+            The applied joint torques ``(N, 2)`` (right, left) in N m.
+        """
+        lim = self._ctrl_lim
+        self._ctrl[self._act_r] = np.clip(cmd_r, -lim, lim)
+        self._ctrl[self._act_l] = np.clip(cmd_l, -lim, lim)
+        mujoco.mj_step2(self.model, self.data)
+        qf = np.array((self._qfrc[self._dof_r], self._qfrc[self._dof_l])).T
+        mujoco.mj_step1(self.model, self.data)
+        self.fresh = True
+        return qf
+
+    def contact_pairs(self) -> set[tuple[int, int]]:
+        """The rover pairs ``(i, j)``, ``i < j``, with a contact at the current state."""
+        ncon = self.data.ncon
+        if ncon == 0:
+            return set()
+        geoms = self.data.contact.geom
+        owners = self.geom_rover[geoms]
+        hit = (owners[:, 0] >= 0) & (owners[:, 1] >= 0) & (owners[:, 0] != owners[:, 1])
+        if not hit.any():
+            return set()
+        pairs = np.sort(owners[hit], axis=1)
+        return {(int(a), int(b)) for a, b in pairs}
+
+    def warned(self) -> bool:
+        """True when MuJoCo's warning counters exceed the baseline."""
+        return int(self._warn.sum()) > self._warn_baseline
+
+    def mark_warnings(self) -> None:
+        """Take the present counters as the baseline of :meth:`warned`."""
+        self._warn_baseline = int(self._warn.sum())
+
+    def warning_cause(self) -> str:
+        """The warnings raised so far, as a failure cause."""
+        names = [mujoco.mjtWarning(i).name for i in np.flatnonzero(self._warn)]
+        return "MuJoCo warning " + ", ".join(names) + " (MuJoCo reset or zeroed part of its state)"
+
+    def zero_controls(self) -> None:
+        """Motor commands and actuator states to zero."""
+        if self.data.act.size:
+            self.data.act[:] = 0.0
+        self.data.ctrl[:] = 0.0
+
+    def push(self, k: int, fx: float, fy: float) -> None:
+        """Horizontal force ``(fx, fy)`` N at rover ``k``'s off-axis point for the next step."""
+        d, idx = self.data, self.indices[k]
+        f = np.array([fx, fy, 0.0])
+        arm = d.site_xpos[idx.offaxis_site] - d.xipos[idx.chassis_body]
+        d.xfrc_applied[idx.chassis_body, :3] = f
+        d.xfrc_applied[idx.chassis_body, 3:] = np.cross(arm, f)
+
+    def place(
+        self, k: int, axle_xy: np.ndarray, th: float, v: float, w: float, settled: np.ndarray | None
+    ) -> None:
+        """Rover ``k``'s planar pose and no-side-slip velocity, as
+        :meth:`harness.plants.mujoco_rover.RoverPhysics.place`."""
+        d, idx, c = self.data, self.indices[k], self.constants[k]
+        q, dof = idx.qpos_adr, idx.dof_adr
+        quat = np.array([math.cos(th / 2), 0.0, 0.0, math.sin(th / 2)])
+        d.qpos[q : q + 2] = axle_xy
+        d.qpos[q + 3 : q + 7] = quat
+        d.qvel[dof : dof + 3] = [v * math.cos(th), v * math.sin(th), 0.0]
+        d.qvel[dof + 3 : dof + 6] = [0.0, 0.0, w]
+        d.qvel[idx.wheel_dofs[0]] = (v + c.half_track * w) / c.wheel_radius
+        d.qvel[idx.wheel_dofs[1]] = (v - c.half_track * w) / c.wheel_radius
+        if settled is not None:
+            d.qpos[q + 2] = settled[0]
+            d.qpos[q + 3 : q + 7] = _quat_mul(quat, _yaw_free(settled[1:]))
+        self.fresh = False
+
+
+def _reach(g: RoverGeometry) -> float:
+    """An upper bound in m on the horizontal distance from the off-axis point to any point
+    of the rover's collision geoms (chassis box, ballast on it, wheels, casters), plus 5 cm."""
+    hx, hy, _ = g.chassis_half_size
+    back = g.la + max(hx, g.caster_x + g.caster_radius, g.wheel_radius, abs(g.ballast_x) + hx)
+    side = max(hy, g.half_track + g.wheel_radius)
+    return math.hypot(back, side) + 0.05
+
+
+def _descends(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
+    while body > 0:
+        body = int(model.body_parentid[body])
+        if body == ancestor:
+            return True
+    return False
+
+
+class _FailureRules:
+    """The single rover's failure rules for ``N`` rovers at once (timers per rover)."""
+
+    def __init__(self, params: Params, names: list[str]) -> None:
+        self.params, self.names = params, names
+        self._cos_max_tilt = math.cos(params.max_tilt)
+        self.reset()
+
+    def reset(self) -> None:
+        """Timers to zero."""
+        n = len(self.names)
+        self.slip_time = np.zeros((2, n))  # s above slip_speed (right, left)
+        self.spin_time = np.zeros(n)  # s above spin_rate
+
+    def check(
+        self,
+        t: float,
+        elapsed: bool,
+        tilt_cos: np.ndarray,
+        slip: np.ndarray,
+        w: np.ndarray,
+    ) -> PlantFailure | None:
+        """The first failing rover's failure at the state read at ``t`` s, or None.
+
+        Args:
+            t: Time of the state in s.
+            elapsed: Whether one physics step passed since the last check.
+            tilt_cos: ``(N,)`` cosines of the chassis tilts; slip: ``(2, N)`` wheel slip
+                (right, left) in m/s; w: ``(N,)`` yaw rates in rad/s.
+        """
+        p = self.params
+        if elapsed:
+            self.slip_time = (self.slip_time + p.dt) * (np.abs(slip) > p.slip_speed)
+            self.spin_time = (self.spin_time + p.dt) * (np.abs(w) > p.spin_rate)
+        if (
+            tilt_cos.min() >= self._cos_max_tilt
+            and self.slip_time.max() <= p.slip_duration
+            and self.spin_time.max() <= p.spin_duration
+        ):
+            return None
+        flipped = tilt_cos < self._cos_max_tilt
+        slipping = (self.slip_time > p.slip_duration).any(axis=0)
+        spinning = self.spin_time > p.spin_duration
+        k = int(np.flatnonzero(flipped | slipping | spinning)[0])
+        if flipped[k]:
+            tilt = math.acos(max(-1.0, min(1.0, float(tilt_cos[k]))))
+            cause = _flip_cause(tilt, p.max_tilt)
+        elif slipping[k]:
+            cause = _slip_cause(float(np.abs(slip[:, k]).max()), p)
+        else:
+            cause = _spin_cause(float(w[k]), p)
+        return PlantFailure(t, f"{self.names[k]}: {cause}")
+
+
+class MujocoFormationPlant:
+    """``N`` MuJoCo rovers behind the :class:`~harness.plants.base.Plant` protocol.
+
+    Attributes:
+        dt: Physics step in s.
+        nx, nu: ``4 N`` and ``2 N`` (stacked per-rover double-integrator states and inputs).
+        n_rovers: ``N``.
+        params, draws: The parameters and the per-rover draws.
+        physics: The :class:`FormationPhysics`.
+        collisions: ``(t, i, j)`` of the first contact of each rover pair in this run
+            (t in s), in order of occurrence.
+        failure: The failure that stopped the plant, or None.
+    """
+
+    def __init__(self, params: Params, disturbance: Disturbance | None = None) -> None:
+        self.params = params
+        self.dt = float(params.dt)
+        self.n_rovers = n = params.n_rovers
+        self.nx, self.nu = 4 * n, 2 * n
+        self.disturbance = disturbance
+        self.draws = draw_rovers(params)
+        self.physics = FormationPhysics(params, self.draws)
+        self.model, self.data = self.physics.model, self.physics.data
+        c = self.physics.constants
+        self._mass = np.array([d.mass_factor * k.m_eff for d, k in zip(self.draws, c, strict=True)])
+        self._inertia = params.inertia_factor * np.array([k.j_eff for k in c])
+        self._la = np.array([k.la for k in c])
+        self._half_r = 0.5 * np.array([k.wheel_radius for k in c])
+        self._half_track = np.array([k.half_track for k in c])
+        self._gear_nominal = np.array(
+            [d.geometry.gear * params.nominal_gear_factor for d in self.draws]
+        )
+        self._m_eff = np.array([k.m_eff for k in c])
+        self._rules = _FailureRules(params, self.physics.names)
+        self.collisions: list[tuple[float, int, int]] = []
+        self._time = 0.0
+        self.failure: PlantFailure | None = None
+        self._x = np.zeros(self.nx)
+        self.reset(self.default_start(), np.random.default_rng(0))
+
+    def default_start(self) -> np.ndarray:
+        """A resting start ``(4 N,)``: the rovers on a square grid 1 m apart, centred."""
+        n = self.n_rovers
+        side = math.ceil(math.sqrt(n))
+        k = np.arange(n)
+        x0 = np.zeros(self.nx)
+        x0[0::4] = k // side - 0.5 * (side - 1)
+        x0[2::4] = k % side - 0.5 * (side - 1)
+        return x0
+
+    @property
+    def time(self) -> float:
+        """Current simulated time in s."""
+        return self._time
+
+    def measure(self) -> np.ndarray:
+        """Stacked off-axis states ``(4 N,)``; after a failure the last good state."""
+        if self.failure is not None:
+            return self._x.copy()
+        self.physics.step1()
+        return self.physics.sense()[0]
+
+    def _headings(self, x0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        p = self.params
+        th = np.empty(self.n_rovers)
+        for k, (px, vx, py, vy) in enumerate(x0.reshape(-1, 4)):
+            if p.heading_policy == "given":
+                th[k] = p.initial_heading
+            elif math.hypot(vx, vy) > _VEL_EPS:
+                th[k] = math.atan2(vy, vx)
+            else:
+                dx, dy = p.target[0] - px, p.target[1] - py
+                th[k] = math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-12 else 0.0
+        if p.heading_noise > 0:
+            th += p.heading_noise * rng.standard_normal(self.n_rovers)
+        return th
+
+    def reset(self, x0: np.ndarray, rng: np.random.Generator) -> None:
+        """Place every rover's off-axis point at ``(x0[4k], x0[4k+2])`` moving at
+        ``(x0[4k+1], x0[4k+3])`` (as the single rover's reset), time 0.
+
+        Raises:
+            ValueError: ``x0`` is not a finite ``(4 N,)``, or a rover starts off the floor.
+        """
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
+            raise ValueError(
+                f"x0 must be the finite stacked [p_x, v_x, p_y, v_y] of {self.n_rovers} rovers, "
+                f"shape ({self.nx},), got shape {x0.shape}"
+            )
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        half = self.params.floor_half_size
+        off = np.flatnonzero(np.abs(x0.reshape(-1, 4)[:, [0, 2]]).max(axis=1) > half - 0.3)
+        if off.size:
+            raise ValueError(
+                f"rover{off[0]} starts at {x0[4 * off[0]]:.3g}, {x0[4 * off[0] + 2]:.3g} m, "
+                f"off the floor of half size {half:.3g} m (raise arena_half_size)"
+            )
+        th = self._headings(x0, rng)
+        if self.disturbance is not None:
+            self.disturbance.reset(rng)
+        physics = self.physics
+        physics.reset_data()
+        for k, (px, _, py, _) in enumerate(x0.reshape(-1, 4)):
+            la = self._la[k]
+            axle = np.array([px - la * math.cos(th[k]), py - la * math.sin(th[k])])
+            physics.place(k, axle, th[k], 0.0, 0.0, None)
+        physics.settle(int(round(self.params.settle_time / self.dt)))
+        for k, (px, vx, py, vy) in enumerate(x0.reshape(-1, 4)):
+            la, c, s = self._la[k], math.cos(th[k]), math.sin(th[k])
+            q = physics.indices[k].qpos_adr
+            settled = np.array(self.data.qpos[q + 2 : q + 7])
+            axle = np.array([px - la * c, py - la * s])
+            physics.place(k, axle, th[k], c * vx + s * vy, (-s * vx + c * vy) / la, settled)
+        physics.zero_controls()
+        self.data.time = 0.0
+        self._time = 0.0
+        self.failure = None
+        self._rules.reset()
+        self.collisions = []
+        physics.step1()
+        reading = physics.sense()
+        self._x = reading[0]
+        self._last_node = self._node(reading)
+        self._seen: set[tuple[int, int]] = set()
+        self._note_contacts(0.0, float(self._last_node["min_separation"]))
+        physics.mark_warnings()
+
+    def _node(self, reading: tuple[np.ndarray, ...]) -> dict[str, np.ndarray]:
+        """The (n+1)-row channels' values of one reading."""
+        x, th, _, w, _, slip = reading
+        return {
+            "qpos": self.physics.qpos_all(),
+            "heading": th.copy(),
+            "yaw_rate": w.copy(),
+            "wheel_slip": slip.T.ravel(),
+            "min_separation": np.array(_min_separation(x[0::4], x[2::4])),
+            "rover_contacts": np.array(float(len(self.physics.contact_pairs()))).reshape(()),
+        }
+
+    def _note_contacts(self, t: float, separation: float) -> int:
+        """Record the pairs in contact now that were not before; the number in contact.
+
+        Two rovers whose off-axis points are farther apart than twice the reach of a rover
+        (:attr:`FormationPhysics.reach`) cannot touch, so the contact list is read only when
+        ``separation`` (the smallest distance, m) is below that.
+        """
+        if separation > 2.0 * self.physics.reach:
+            return 0
+        pairs = self.physics.contact_pairs()
+        for i, j in sorted(pairs - self._seen):
+            self.collisions.append((t, i, j))
+        self._seen |= pairs
+        return len(pairs)
+
+    def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
+        """Run ``n_steps`` physics steps applying ``schedule(tau)`` ``(2 N,)`` (held over each
+        step), all rovers in each ``mj_step``; see the contract in :mod:`harness.plants.base`."""
+        n = check_n_steps(n_steps)
+        if self.failure is not None:
+            return self._stopped(self.failure)
+        physics, rules, dt, nr = self.physics, self._rules, self.dt, self.n_rovers
+        mass, inertia, la = self._mass, self._inertia, self._la
+        half_r, track, gear = self._half_r, self._half_track, self._gear_nominal
+        disturbance = self.disturbance
+        t0 = self._time
+        u_all = sample_schedule(schedule, n, dt, self.nu)
+        t: list[float] = []
+        xs: list[np.ndarray] = []
+        us: list[np.ndarray] = []
+        nodes: dict[str, list] = {key: [] for key in _NODE_CHANNELS}
+        torque: list[np.ndarray] = []
+        fext = np.zeros((n, 2 * nr))
+        failure = None
+        physics.step1()
+        for i in range(n + 1):
+            ti = t0 + i * dt
+            if physics.warned():
+                failure = PlantFailure(ti, physics.warning_cause())
+                break
+            if not physics.finite():
+                failure = PlantFailure(ti, "non-finite rover state")
+                break
+            x, th, v, w, tilt_cos, slip = physics.sense()
+            sep = _min_separation(x[0::4], x[2::4])
+            t.append(ti)
+            xs.append(x)
+            nodes["qpos"].append(physics.qpos_all())
+            nodes["heading"].append(th)
+            nodes["yaw_rate"].append(w)
+            nodes["wheel_slip"].append(slip.T.ravel())
+            nodes["min_separation"].append(sep)
+            nodes["rover_contacts"].append(self._note_contacts(ti, sep))
+            failure = rules.check(ti, i > 0, tilt_cos, slip, w)
+            if failure is not None or i == n:
+                break
+            u = input_at(schedule, i * dt, self.nu) if u_all is None else u_all[i]
+            if not np.all(np.isfinite(u)):
+                failure = PlantFailure(ti, f"input not finite at t = {ti:.6g} s: u = {u.tolist()}")
+                break
+            us.append(np.array(u, dtype=float))
+            force, tq = _input_to_wrench(np, u[0::2], u[1::2], th, v, w, mass, inertia, la)
+            if disturbance is not None:
+                for k in range(nr):
+                    g = np.asarray(disturbance(ti, x[4 * k : 4 * k + 4], u[2 * k : 2 * k + 2]))
+                    g = g.reshape(4)
+                    fext[i, 2 * k : 2 * k + 2] = self._m_eff[k] * g[1], self._m_eff[k] * g[3]
+                    physics.push(k, self._m_eff[k] * g[1], self._m_eff[k] * g[3])
+            cmd_r = half_r * (force + tq / track) / gear
+            cmd_l = half_r * (force - tq / track) / gear
+            torque.append(physics.step(cmd_r, cmd_l).reshape(-1))
+        k = len(t)
+        if k == 0:
+            self.failure = failure
+            return self._stopped(failure)
+        m = k - 1
+        x_arr = np.array(xs).reshape(k, self.nx)
+        u_arr = np.array(us[:m], dtype=float).reshape(m, self.nu)
+        vel = np.column_stack((x_arr[:, 1::4], x_arr[:, 3::4]))  # (k, 2N): all vx, then all vy
+        accel_split = np.diff(vel, axis=0) / dt
+        accel = np.empty((m, 2 * nr))
+        accel[:, 0::2], accel[:, 1::2] = accel_split[:, :nr], accel_split[:, nr:]
+        extra = {
+            "accel": accel,
+            "g": accel - u_arr,
+            "wheel_torque": np.array(torque[:m], dtype=float).reshape(m, 2 * nr),
+            "external_force": fext[:m].copy(),
+        }
+        for key, rows in nodes.items():
+            extra[key] = np.array(rows[:k], dtype=float)
+        extra["rover_contacts"] = extra["rover_contacts"].reshape(k)
+        self._time = t[-1]
+        self.failure = failure
+        self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
+        self._x = x_arr[-1].copy()
+        return PlantSegment(
+            t=np.array(t, dtype=float), x=x_arr, u=u_arr, extra=extra, failure=failure
+        )
+
+    def _stopped(self, failure: PlantFailure | None) -> PlantSegment:
+        nr = self.n_rovers
+        steps = {key: (2 * nr,) for key in ("accel", "g", "wheel_torque", "external_force")}
+        return stopped_segment(self._time, self._x, self.nu, failure, self._last_node, steps)
+
+
+def _min_separation(px: np.ndarray, py: np.ndarray) -> float:
+    """The smallest distance in m between two of the points ``(px[k], py[k])``."""
+    i, j = _pairs(px.size)
+    dx, dy = px[i] - px[j], py[i] - py[j]
+    return math.sqrt(float((dx * dx + dy * dy).min()))
+
+
+@functools.cache
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The index pairs ``i < j`` of ``n`` points."""
+    return np.triu_indices(n, 1)
+
+
+def build(
+    params: Params, nominal: NominalModel, disturbance: Disturbance | None = None
+) -> MujocoFormationPlant:
+    """Build the formation plant; ``nominal`` is the per-rover double integrator (``nx = 4``,
+    ``nu = 2``) or its ``N``-fold stack (``nx = 4 N``, ``nu = 2 N``). A disturbance acts on
+    each rover (``g(t, x_k, u_k)`` in the rover's coordinates, one object for all)."""
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be mujoco_formation.Params, got {type(params).__name__}")
+    n = params.n_rovers
+    if (nominal.nx, nominal.nu) not in ((4, 2), (4 * n, 2 * n)):
+        raise ValueError(
+            f"the formation plant drives {n} 2D double integrators (nx = 4, nu = 2 per rover, "
+            f"or {4 * n}, {2 * n} stacked); nominal model {nominal.name!r} has nx = "
+            f"{nominal.nx}, nu = {nominal.nu}"
+        )
+    return MujocoFormationPlant(params, disturbance)
