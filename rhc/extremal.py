@@ -446,6 +446,11 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     t_nodes = np.concatenate([t[interval] + frac0 * dts[interval], [t[-1]]])
 
     gain_transition = gain @ transition
+    if not np.all(np.isfinite(gain_transition)):  # e.g. a conjugate point: S escapes
+        raise RuntimeError(
+            "the Riccati sweep diverged along the plan (C = Hxx - Hxu Huu^-1 Hux is not "
+            "positive enough there); no neighbouring-extremal correction exists"
+        )
 
     for arr in (t_nodes, gain, free_n, gain_transition):
         arr.setflags(write=False)

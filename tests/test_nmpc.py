@@ -208,3 +208,96 @@ def test_ocp_linear_rows_are_checked() -> None:
         OCP(model=ocp.model, horizon=1.0, Q=ocp.Q, R=ocp.R, P=ocp.P, G=np.ones((2, 6)), g=[1, 1])
     with pytest.raises(ValueError, match="given together"):
         OCP(model=ocp.model, horizon=1.0, Q=ocp.Q, R=ocp.R, P=ocp.P, G=np.ones((2, 7)))
+
+
+def test_corrected_is_second_order_on_the_unicycle() -> None:
+    """The thesis's correction (general AD Hessians along the unicycle plan) against re-solves
+    by the indirect method (solve_bvp, an independent continuous-time truth): the error is
+    second order in |dx0| (log-log slope near 2), the uncorrected plan's first order."""
+    from rhc import extremal
+    from rhc.solvers.tpbvp import CollocationSettings, CollocationTPBVPSolver
+
+    base = _ocp(False)
+    ocp = OCP(model=base.model, horizon=3.0, Q=base.Q, R=base.R, P=base.P)
+    bvp = CollocationTPBVPSolver(ocp, CollocationSettings(n_output=601, tol=1e-9))
+    nominal = bvp.solve(X0, NMPCSolver(ocp).solve(X0))
+    assert nominal.success, nominal.message
+    data = extremal.prepare(
+        nominal, extremal.Hamiltonian(ocp), extremal.SweepSettings(max_step=0.002)
+    )
+    direction = np.array([0.6, -0.5, 0.4, 0.3, -0.4])
+    eps = np.logspace(-3, -1, 4)
+    err_c, err_u = [], []
+    for e in eps:
+        ref = bvp.solve(X0 + e * direction, nominal)
+        cp = extremal.corrected_plan(data, e * direction)
+        u_ref = np.array([ref.u_at(t) for t in cp.t])
+        err_c.append(float(np.max(np.abs(cp.u - u_ref))))
+        err_u.append(float(np.max(np.abs(np.array([nominal.u_at(t) for t in cp.t]) - u_ref))))
+    slope_c = np.polyfit(np.log(eps), np.log(err_c), 1)[0]
+    slope_u = np.polyfit(np.log(eps), np.log(err_u), 1)[0]
+    # measured 2.01 and 1.00 (max_step 0.002; the default 0.02 s makes RK4 unstable here)
+    assert slope_c == pytest.approx(2.0, abs=0.15), err_c
+    assert slope_u == pytest.approx(1.0, abs=0.15), err_u
+    assert err_c[0] < 1e-3 * err_u[0]
+
+
+def _closed_loop(mode: str, ocp: OCP, x0: np.ndarray, periods: int, mass_factor: float = 1.0):
+    """Run ``mode`` on the nominal model as the plant (RK4, input sampled like the runner's
+    plants, 75 steps per period); ``mass_factor`` scales the plant's mass. Returns the states
+    at the period starts ``(periods + 1, 5)`` and the decisions."""
+    from rhc.controller import ControllerSettings, NominalPredictor, make_controller
+    from rhc.models import dynamic_unicycle
+
+    h = 0.15
+    settings = ControllerSettings(mode=mode, period=h, prediction_steps=75)
+    solver = NMPCSolver(ocp, NMPCSettings(warm_start_shift=h))
+    ctl = make_controller(settings, solver)
+    plant = dynamic_unicycle(mass=4.8 * mass_factor).f
+    step = NominalPredictor(plant, h, 75)
+    xs, decisions = [np.array(x0, dtype=float)], []
+    ctl.reset()
+    for k in range(periods):
+        d = ctl.decide(k, k * h, xs[-1])
+        decisions.append(d)
+        xs.append(step(xs[-1], d.schedule))
+    return np.array(xs), decisions
+
+
+def test_advanced_step_mode_with_an_exact_model_is_unmodified(limited: OCP) -> None:
+    """With the plant equal to the prediction model, x(t_{k+1}) is the prediction, the
+    sensitivity update is zero, and advanced_step applies exactly unmodified's inputs."""
+    xa, da = _closed_loop("advanced_step", limited, X0, 8)
+    xu, du = _closed_loop("unmodified", limited, X0, 8)
+    np.testing.assert_allclose(xa, xu, atol=1e-9)
+    assert max(d.info["dx0_norm"] for d in da[1:]) < 1e-12
+
+
+def test_advanced_step_mode_corrects_a_mass_mismatch(limited: OCP) -> None:
+    """Plant 10 % heavier than the model: at every period the corrected plan is closer to the
+    NLP re-solved at the measured state than the plan solved at the prediction (which is what
+    unmodified would apply), by a factor of 3 at least."""
+    from rhc.controller import NominalPredictor
+
+    xs, decisions = _closed_loop("advanced_step", limited, X0, 6, mass_factor=1.1)
+    tight = NMPCSolver(limited, NMPCSettings(tol=1e-12))
+    predict = NominalPredictor(limited.model.f, 0.15, 75)
+    for k in range(2, 6):  # period 0 applies u = 0, under which the mass does not matter
+        assert decisions[k].fallback is None
+        corrected = decisions[k].schedule.plan
+        truth = tight.solve(xs[k]).u
+        nominal = tight.solve(predict(xs[k - 1], decisions[k - 1].schedule)).u
+        assert decisions[k].info["dx0_norm"] > 1e-3
+        err_c, err_n = np.max(np.abs(corrected.u - truth)), np.max(np.abs(nominal - truth))
+        assert err_c < err_n / 3, (k, err_c, err_n)
+
+
+def test_rti_mode_tracks_the_converged_nmpc_closed_loop(limited: OCP) -> None:
+    """RTI (one SQP step per period, shift initialisation) in closed loop with the exact model
+    stays within 1 % of the ideal NMPC's closed-loop states, its feedback phase reported."""
+    xr, dr = _closed_loop("rti", limited, X0, 30)
+    xi, _ = _closed_loop("ideal", limited, X0, 30)
+    assert np.max(np.abs(xr - xi)) < 1e-2 * np.max(np.abs(xi))
+    assert all(d.fallback is None for d in dr)
+    assert all(np.isfinite(d.info["preparation_time"]) for d in dr)
+    assert np.median([d.solve_time for d in dr]) < 5e-3  # feedback only: a QP, no NLP

@@ -71,6 +71,8 @@ from rhc.models import NominalModel
 if TYPE_CHECKING:
     from dm_control import mjcf
 
+MEASUREMENTS = ("offaxis_point", "unicycle")
+"""What the plant measures and takes as input, ``Params.measurement``."""
 HEADING_POLICIES = ("from_velocity", "given")
 """``from_velocity``: heading along the initial velocity, or toward the target when the
 velocity is zero; ``given``: ``initial_heading``."""
@@ -140,9 +142,17 @@ class Params(RoverGeometry):
     """Yaw rate in rad/s counted as a spin."""
     spin_duration: float = 1.0
     """Time in s the yaw rate may exceed ``spin_rate`` before a failure is reported."""
+    measurement: str = "offaxis_point"
+    """One of :data:`MEASUREMENTS`: ``"offaxis_point"`` (this module: flat input, state
+    ``[p_x, v_x, p_y, v_y]``) or ``"unicycle"`` (:mod:`harness.plants.mujoco_unicycle`: input
+    ``[F, tau]``, state ``[x, y, th, v, w]``, for the ``dynamic_unicycle`` nominal model)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.measurement not in MEASUREMENTS:
+            raise ValueError(
+                f"Params.measurement must be one of {MEASUREMENTS}, got {self.measurement!r}"
+            )
         if not (0 < self.dt <= 0.01):
             raise ValueError(f"Params.dt must be in (0, 0.01] s, got {self.dt!r}")
         for name in (
@@ -750,9 +760,21 @@ def _yaw_free(quat: np.ndarray) -> np.ndarray:
 def build(
     params: Params, nominal: NominalModel, disturbance: Disturbance | None = None
 ) -> MujocoRoverPlant:
-    """Build the rover plant for a double-integrator nominal model (``nx = 4, nu = 2``)."""
+    """Build the rover plant for a double-integrator nominal model (``nx = 4, nu = 2``), or
+    with ``measurement = "unicycle"`` for the dynamic unicycle (``nx = 5, nu = 2``)."""
     if not isinstance(params, Params):
         raise TypeError(f"params must be mujoco_rover.Params, got {type(params).__name__}")
+    if params.measurement == "unicycle":
+        if nominal.nx != 5 or nominal.nu != 2:
+            raise ValueError(
+                f"plant.measurement = 'unicycle' drives the dynamic unicycle (nx = 5, nu = 2); "
+                f"nominal model {nominal.name!r} has nx = {nominal.nx}, nu = {nominal.nu}"
+            )
+        if disturbance is not None:
+            raise ValueError("plant.measurement = 'unicycle' takes no disturbances")
+        from harness.plants.mujoco_unicycle import MujocoUnicyclePlant
+
+        return MujocoUnicyclePlant(params)
     if nominal.nx != 4 or nominal.nu != 2:
         raise ValueError(
             f"the rover plant drives a 2D double integrator (nx = 4, nu = 2); nominal model "

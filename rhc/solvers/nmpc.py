@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
@@ -206,15 +208,18 @@ class NMPCSolver:
         rows = np.flatnonzero(equality | (np.abs(last.lam_c) > tol))
         bounds = np.flatnonzero(np.abs(last.lam_w) > tol)
         n_w, n_a = nlp.n_w, rows.size + bounds.size
-        j_a = np.vstack([jac[rows], np.eye(n_w)[bounds]])
-        kkt = np.zeros((n_w + n_a, n_w + n_a))
-        kkt[:n_w, :n_w] = hess
-        kkt[:n_w, n_w:] = j_a.T
-        kkt[n_w:, :n_w] = j_a
+        j_a = sp.vstack([sp.csr_matrix(jac[rows]), sp.eye(n_w, format="csr")[bounds]])
+        kkt = sp.bmat([[sp.csr_matrix(hess), j_a.T], [j_a, None]], format="csc")
         rhs = np.zeros((n_w + n_a, nx))
         x0_rows = np.searchsorted(rows, np.arange(nx))  # rows 0..nx-1 are X_0 - x0 (all active)
         rhs[n_w + x0_rows, np.arange(nx)] = 1.0
-        return np.linalg.solve(kkt, rhs)[:n_w]
+        # sparse LU: the KKT matrix is banded by stage, and no multithreaded dense BLAS call
+        # is left spinning into the next IPOPT solve
+        try:
+            lu = spla.splu(kkt)
+        except RuntimeError as exc:  # "Factor is exactly singular"
+            raise np.linalg.LinAlgError(f"KKT matrix singular: {exc}") from None
+        return lu.solve(rhs)[:n_w]
 
 
 class AdvancedStepNMPC:

@@ -139,14 +139,19 @@ class RTISolver:
 
     # ------------------------------------------------------------------ preparation
     def prepare(
-        self, warm_start: Plan | None, t0: float = 0.0, x_guess: np.ndarray | None = None
+        self,
+        warm_start: Plan | None,
+        t0: float = 0.0,
+        x_guess: np.ndarray | None = None,
+        shift: float | None = None,
     ) -> None:
         """Linearise at the shifted ``warm_start`` (else at ``x_guess`` held, ``u = 0``) and
-        condense; the next :meth:`feedback` uses it. ``t0``: absolute start time in s."""
+        condense; the next :meth:`feedback` uses it. ``t0``: absolute start time in s;
+        ``shift``: in s, None for ``settings.warm_start_shift``."""
         start = time.perf_counter()
         nlp, nx, nu, n = self.nlp, self.nlp.nx, self.nlp.nu, self.nlp.n
         usable = warm_start is not None and bool(np.all(np.isfinite(warm_start.x)))
-        shift = self.settings.warm_start_shift
+        shift = self.settings.warm_start_shift if shift is None else float(shift)
         if usable:
             x_first = warm_start.x_at(shift)
         elif x_guess is not None:
