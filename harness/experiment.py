@@ -226,7 +226,7 @@ def build_controller(setup: Setup, mode: str) -> Controller:
             return controllers.make_external(mode, setup, spec.period, spec.params(mode))
         except (ValueError, TypeError) as err:  # the controller refuses this scenario
             raise ScenarioError(f"{setup.scenario.source}: controller.{mode}: {err}") from None
-    return make_controller(spec.settings(mode), setup.solver)
+    return make_controller(spec.settings(mode), setup.solver, setup.scenario.estimator)
 
 
 def run_mode(

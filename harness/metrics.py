@@ -9,6 +9,10 @@ Conventions (shapes and quadrature):
 * Norms are Euclidean.
 * "The last part" of a run is ``t >= t_end - L`` with ``L = fraction * (t_end - t[0])`` or
   ``L = seconds``.
+* The steady-state error is the time mean of ``|x(t)|`` over the last
+  :data:`STEADY_STATE_FRACTION` (a quarter) of the run, ``(1/L) int |x| dt`` (trapezoid): a run
+  that passes through the origin at ``T`` but oscillates, or one that stops short of it, is
+  not ranked by where it happens to be at ``T``.
 * Ball metrics interpolate ``|x(t)|`` linearly between grid points, so crossing times are not
   quantised to the grid.
 * A log that covers no time (one sample: the plant failed on its first step) has no integrals:
@@ -29,6 +33,7 @@ __all__ = [
     "as_json_ready",
     "channel_norm_stats",
     "deadline_misses",
+    "disturbance_estimate_error",
     "fallback_count",
     "final_state_error",
     "fraction_inside_ball",
@@ -40,6 +45,7 @@ __all__ = [
     "rms",
     "seconds_label",
     "solve_time_stats",
+    "steady_state_error",
     "summarize",
     "tail_metrics",
     "time_to_enter_ball",
@@ -90,6 +96,63 @@ def final_state_error(x: Any, target: Any = None) -> float:
     last = x[-1] if x.ndim == 2 else x
     ref = np.zeros_like(last) if target is None else np.asarray(target, dtype=float)
     return float(np.linalg.norm(last - ref))
+
+
+STEADY_STATE_FRACTION = 0.25
+"""The steady-state window: the last quarter of a run (7.5 s of a 30 s run)."""
+
+
+def steady_state_error(t: Any, x: Any, fraction: float = STEADY_STATE_FRACTION) -> float:
+    """``(1/L) int |x(t)| dt`` over ``t >= t_end - L``, ``L = fraction (t_end - t[0])``
+    (trapezoid on the physics grid; ``nan`` for a single sample). Units of the state."""
+    t, x = _grid(t, x)
+    if len(t) < 2:
+        return float("nan")
+    mask = last_part(t, fraction=fraction)
+    tw, nw = t[mask], _norms(x[mask])
+    span = float(tw[-1] - tw[0])
+    return float(_trapz(nw, tw) / span) if span > 0 else float(nw[-1])
+
+
+def disturbance_estimate_error(
+    t: Any, t_k: Any, info: Mapping[str, Any], g: Any, state_names: tuple[str, ...]
+) -> dict[str, float]:
+    """The observer's estimate against the mismatch ``g`` the plant reports.
+
+    The estimate ``g_hat_<state>`` logged at ``t_k`` (``B_d d_k`` on each state it enters) is
+    used over ``[t_k, t_{k+1})``; it is compared with the mean of the plant's ``g`` over that
+    period. ``g`` ``(N, ng)`` per physics step on ``t[:-1]`` is either full-state
+    (``ng = nx``: the column of each estimated state) or has one column per estimated state, in
+    state order (the rover's ``g = p'' - u``: the accelerations of ``x2``, ``x4``).
+
+    Returns:
+        ``{"g_hat_error_rms": sqrt(mean_k |g_hat_k - g_bar_k|^2), "g_hat_error_rms_tail": the
+        same over the periods of the steady-state window}``; empty when nothing was estimated.
+    """
+    keys = [f"g_hat_{n}" for n in state_names if f"g_hat_{n}" in info]
+    g = np.asarray(g, dtype=float)
+    if not keys or g.ndim != 2 or g.shape[0] == 0:
+        return {}
+    if g.shape[1] == len(state_names):
+        g = g[:, [state_names.index(k[len("g_hat_") :]) for k in keys]]
+    elif g.shape[1] != len(keys):
+        return {}
+    t = np.asarray(t, dtype=float)[: g.shape[0]]
+    t_k = np.asarray(t_k, dtype=float)
+    est = np.column_stack([np.asarray(info[k], dtype=float) for k in keys])
+    edges = np.append(t_k, np.inf)
+    which = np.searchsorted(edges, t, side="right") - 1
+    err = np.full(len(t_k), np.nan)
+    for k in range(len(t_k)):
+        rows = which == k
+        if rows.any():
+            err[k] = float(np.sum((est[k] - g[rows].mean(axis=0)) ** 2))
+    tail = t_k >= t_k[-1] - STEADY_STATE_FRACTION * (t_k[-1] - t_k[0]) if len(t_k) else t_k
+    out = {}
+    for name, sel in (("g_hat_error_rms", np.isfinite(err)), ("g_hat_error_rms_tail", tail)):
+        vals = err[sel & np.isfinite(err)]
+        out[name] = float(np.sqrt(np.mean(vals))) if len(vals) else float("nan")
+    return out
 
 
 def integrated_cost(t: Any, x: Any, u: Any, Q: Any, R: Any) -> float:
@@ -277,12 +340,13 @@ def summarize(
             when given).
         channels: Per-step extra channels to summarise by norm (default: all of the log's).
 
-    Keys: ``final_state_error``, ``integrated_cost``, ``iae_total``, ``ise_total``,
-    ``iae_<x>``, ``ise_<x>``, ``peak_<x>``, ``rms_<x>`` per state name, ``peak_norm_tail``,
-    ``time_to_ball``, ``fraction_in_ball``, ``ball_radius`` (with ``r``),
+    Keys: ``final_state_error``, ``steady_state_error``, ``integrated_cost``, ``iae_total``,
+    ``ise_total``, ``iae_<x>``, ``ise_<x>``, ``peak_<x>``, ``rms_<x>`` per state name,
+    ``peak_norm_tail``, ``time_to_ball``, ``fraction_in_ball``, ``ball_radius`` (with ``r``),
     ``solve_time_median/p95/max``, ``deadline_misses``, ``fallback_count``, ``n_periods``,
     ``<channel>_norm_mean/p95/max``, ``<info>_mean/max`` per info column (e.g. correction
-    norms), ``t_end``, ``failed`` (0/1), ``wall_time``, ``real_time_factor`` (simulated s per
+    norms), ``g_hat_error_rms(_tail)`` (:func:`disturbance_estimate_error`, observer modes),
+    ``t_end``, ``failed`` (0/1), ``wall_time``, ``real_time_factor`` (simulated s per
     wall s).
     """
     tail = {"seconds": tail_seconds} if tail_seconds is not None else {"fraction": tail_fraction}
@@ -309,6 +373,9 @@ def summarize(
         finite = finite[np.isfinite(finite)]
         out[f"{name}_mean"] = float(np.mean(finite)) if len(finite) else float("nan")
         out[f"{name}_max"] = float(np.max(finite)) if len(finite) else float("nan")
+    if "g" in log.extra and np.asarray(t).size:
+        est = disturbance_estimate_error(t, log.t_k, log.info, log.extra["g"], log.state_names)
+        out.update(est)
     out["t_end"] = float(t[-1]) if np.asarray(t).size else float("nan")
     out["failed"] = float(log.failure is not None)
     out["wall_time"] = float(log.wall_time)
@@ -330,6 +397,7 @@ def _trajectory_metrics(
 ) -> dict[str, float]:
     """The state and input metrics of :func:`summarize` for a log with samples."""
     out: dict[str, float] = {"final_state_error": final_state_error(x)}
+    out["steady_state_error"] = steady_state_error(t, x)
     if Q is not None:
         out["integrated_cost"] = integrated_cost(t, x, u, Q, R)
     iae_v, ise_v = iae(t, x), ise(t, x)
@@ -353,7 +421,8 @@ def _empty_trajectory_metrics(
     state_names: tuple[str, ...], with_cost: bool, r: float | None
 ) -> dict[str, float]:
     """The keys of :func:`_trajectory_metrics`, all ``nan``, for a log without samples."""
-    keys = ["final_state_error"] + (["integrated_cost"] if with_cost else [])
+    keys = ["final_state_error", "steady_state_error"]
+    keys += ["integrated_cost"] if with_cost else []
     keys += ["iae_total", "ise_total"]
     for name in state_names:
         keys += [f"iae_{name}", f"ise_{name}", f"peak_{name}", f"rms_{name}"]

@@ -18,6 +18,7 @@ Layout of a file (see ``docs/scenarios.md`` for the full reference)::
     [[disturbance]]  kind = "...", then that disturbance's params fields (zero or more tables)
     [run]         x0, duration, seeds
     [robustness]  optional: b, region_radius, n_samples, region_radii
+    [estimator]   optional: rhc.estimation.EstimatorSettings fields (the ``+observer`` modes)
     [goldens]     optional: rel, abs
 
 Parameters of plants, solvers, controllers and disturbances are validated generically
@@ -340,6 +341,8 @@ class Scenario:
     run: RunSpec
     robustness: RobustnessSpec | None = None
     goldens: GoldenSpec = GoldenSpec()
+    estimator: Any = None
+    """``rhc.estimation.EstimatorSettings`` of the ``[estimator]`` table, or None."""
     source: str = field(default="<string>", compare=False)
     """Where the scenario was read from (file path or ``<string>``)."""
 
@@ -390,6 +393,8 @@ class Scenario:
         }
         if self.robustness is not None:
             out["robustness"] = plain(self.robustness)
+        if self.estimator is not None:
+            out["estimator"] = plain(self.estimator)
         return out
 
     def to_toml(self) -> str:
@@ -771,7 +776,7 @@ def check_modes(value: Any, path: str) -> tuple[str, ...]:
     if not isinstance(value, list) or not value or not all(isinstance(m, str) for m in value):
         raise FieldError(path, f"found {describe(value)}; expected a non-empty array of mode names")
     for i, mode in enumerate(value):
-        if mode not in ctl.MODES:  # an installed controller plugin joins harness.controllers
+        if mode not in ctl.ALL_MODES:  # an installed controller plugin joins harness.controllers
             _plugin_factory("controllers", mode, f"{path}[{i}]")
         _choice(mode, f"{path}[{i}]", list(known_modes()), "controller mode")
     if len(set(value)) != len(value):
@@ -949,7 +954,7 @@ def _check_timing(plant: PlantSpec, ocp: OCPSpec, controller: ControllerSpec, ru
     at most :data:`MAX_STEPS`, ``h`` is a whole multiple of ``dt``, the duration a whole
     multiple of ``h``, the horizon ``T`` exceeds what each controller mode needs, and the
     correction sweep takes at most :data:`MAX_SWEEP_SUBSTEPS` substeps over ``T``."""
-    from rhc.controller import MODES
+    from rhc.controller import ALL_MODES
 
     h, dt = controller.period, plant.dt
     steps = run.duration / dt
@@ -971,7 +976,7 @@ def _check_timing(plant: PlantSpec, ocp: OCPSpec, controller: ControllerSpec, ru
             "of the period",
         )
     for mode in controller.modes:
-        if mode not in MODES:  # an external controller checks its own horizon
+        if mode not in ALL_MODES:  # an external controller checks its own horizon
             continue
         floor = controller.settings(mode).horizon_floor
         if not ocp.horizon > floor:
@@ -1003,7 +1008,44 @@ _TOP_KEYS = (
     "run",
     "robustness",
     "goldens",
+    "estimator",
 )
+
+
+def _parse_estimator(
+    data: Mapping[str, Any], model: Any, ocp: OCPSpec, controller: ControllerSpec
+) -> Any:
+    """The optional ``[estimator]`` table; with an observer mode the estimator is designed once
+    for the model and period, so a failed offset-free condition is one message here."""
+    from rhc import estimation, offset_free
+
+    table = _optional_table(data, "estimator")
+    settings = None
+    if table is not None:
+        settings = build_dataclass(estimation.EstimatorSettings, table, "estimator")
+    observed = [m for m in controller.modes if offset_free.split_mode(m)[1]]
+    if not observed:
+        return settings
+    if not model.is_linear:
+        raise FieldError(
+            "controller.modes",
+            f"found {observed[0]!r} with the nonlinear model {model.name!r}; expected a linear "
+            "nominal model for the observer modes",
+        )
+    if ocp.u_lb is not None or ocp.u_ub is not None:
+        raise FieldError(
+            "controller.modes",
+            f"found {observed[0]!r} with ocp.u_min / ocp.u_max; expected no input box for the "
+            "observer modes (their target u_s would move it)",
+        )
+    a, b = model.linearize_origin()
+    try:
+        chosen = settings or estimation.EstimatorSettings()
+        estimation.design(a, b, ocp.Q_array, ocp.R_array, controller.period, chosen)
+    except estimation.EstimatorError as err:
+        where = join_path("estimator", err.field) if err.field else "estimator"
+        raise FieldError(where, err.detail) from None
+    return settings
 
 
 def _parse(data: Mapping[str, Any], source: str) -> Scenario:
@@ -1029,6 +1071,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     disturbances = _parse_disturbances(data, model.nx, model.nu)
     robustness = _parse_robustness(data)
     goldens = _parse_goldens(data)
+    estimator = _parse_estimator(data, model, ocp, controller)
     return Scenario(
         name=name,
         description=description,
@@ -1041,6 +1084,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
         run=run,
         robustness=robustness,
         goldens=goldens,
+        estimator=estimator,
         source=source,
     )
 

@@ -105,6 +105,11 @@ class Controller(Protocol):
 
 MODES = ("ideal", "delayed", "unmodified", "corrected")
 """Controller modes, see the module docstring."""
+OBSERVER_MODES = tuple(f"{m}+observer" for m in MODES)
+"""Each mode with disturbance estimation in its target and prediction (:mod:`rhc.offset_free`);
+their decisions report ``estimation_time`` and ``g_hat_<state>`` beside :data:`INFO_KEYS`."""
+ALL_MODES = MODES + OBSERVER_MODES
+"""Every mode :func:`make_controller` builds."""
 DELAY_SOURCES = ("simulated", "measured")
 """Where the computation delay comes from."""
 CORRECTIONS = extremal.VARIANTS
@@ -154,7 +159,7 @@ class ControllerSettings:
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
-            ("mode", self.mode, MODES),
+            ("mode", self.mode, ALL_MODES),
             ("delay_source", self.delay_source, DELAY_SOURCES),
             ("correction", self.correction, CORRECTIONS),
             ("delayed_alignment", self.delayed_alignment, DELAYED_ALIGNMENTS),
@@ -182,7 +187,8 @@ class ControllerSettings:
     def horizon_floor(self) -> float:
         """The OCP horizon ``T`` must exceed this, in s: ``h``, or ``2h`` for a time-aligned
         ``delayed`` controller (it applies the plan one period late, up to ``2h``)."""
-        aligned = self.mode == "delayed" and self.delayed_alignment == "time_aligned"
+        delayed = self.mode in ("delayed", "delayed+observer")
+        aligned = delayed and self.delayed_alignment == "time_aligned"
         return 2 * self.period if aligned else self.period
 
     def sweep_settings(self) -> extremal.SweepSettings:
@@ -577,8 +583,14 @@ class PredictAheadController(_DeferredController):
         return ControlDecision(schedule, plan.status.value, elapsed, reason, missed, info)
 
 
-def make_controller(settings: ControllerSettings, solver: OCPSolver) -> Controller:
+def make_controller(
+    settings: ControllerSettings, solver: OCPSolver, estimator: object | None = None
+) -> Controller:
     """Build the controller of ``settings.mode`` around a built ``solver``.
+
+    An observer mode (:data:`OBSERVER_MODES`) is built by :func:`rhc.offset_free.make_offset_free`
+    with ``estimator`` (``rhc.estimation.EstimatorSettings``; None: its defaults); the other
+    modes ignore ``estimator``.
 
     Raises:
         TypeError: ``settings`` is not a :class:`ControllerSettings` or ``solver`` lacks
@@ -599,6 +611,10 @@ def make_controller(settings: ControllerSettings, solver: OCPSolver) -> Controll
             f"period h = {settings.period} s is too long for the OCP horizon T = {horizon} s "
             f"(mode {settings.mode!r} needs {'2h' if aligned else 'h'} < T)"
         )
+    if settings.mode in OBSERVER_MODES:
+        from rhc.offset_free import make_offset_free
+
+        return make_offset_free(settings, solver, estimator)  # type: ignore[arg-type]
     if settings.mode == "ideal":
         return IdealController(settings, solver)
     if settings.mode == "delayed":

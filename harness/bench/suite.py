@@ -492,6 +492,19 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
         unmodified_s=per_u,
         corrected_s=per_c,
     )
+    # The disturbance observer's share of a corrected+observer period's on-line time (solve,
+    # sweep, prediction, correction and estimation, as the loop logs them; target <= 10 %).
+    scenario = load_scenario("thesis_ch4_offset_free_v1")
+    obs = run_mode(build_setup(scenario), "corrected+observer", scenario.seed)
+    parts = [obs.solve_time, *(obs.info[k] for k in ("sweep_time", "prediction_time"))]
+    busy = np.nansum([*parts, obs.info["correction_time"], obs.info["estimation_time"]], axis=0)
+    est = summarize_samples(obs.info["estimation_time"])
+    res.add(
+        sec,
+        "ch4 corrected+observer loop: estimation_time per period",
+        est,
+        ratio_to_period_online=est.median / float(np.median(busy)),
+    )
 
 
 # ------------------------------------------------------------------------------ closed loop

@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from rhc.controller import MODES, Controller
+from rhc.controller import ALL_MODES, MODES, Controller
 
 if TYPE_CHECKING:
     from harness.experiment import Setup
@@ -116,7 +116,7 @@ def register_controller(
     """
     if not isinstance(name, str) or not name.isidentifier():
         raise ValueError(f"controller mode name must be an identifier, got {name!r}")
-    if name in MODES:
+    if name in ALL_MODES:
         raise ValueError(f"{name!r} is a built-in mode ({', '.join(MODES)}); choose another name")
     if name in CONTROLLERS and not replace:
         raise ValueError(f"controller mode {name!r} is already registered (pass replace=True)")
@@ -127,12 +127,12 @@ def register_controller(
 
 def known_modes() -> tuple[str, ...]:
     """Every mode a scenario may name: the thesis modes, then the registered ones."""
-    return (*MODES, *CONTROLLERS)
+    return (*ALL_MODES, *CONTROLLERS)
 
 
 def is_external(mode: str) -> bool:
     """True when ``mode`` is a registered external controller (not a thesis mode)."""
-    return mode in CONTROLLERS and mode not in MODES
+    return mode in CONTROLLERS and mode not in ALL_MODES
 
 
 def make_external(

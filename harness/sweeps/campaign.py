@@ -262,8 +262,14 @@ def campaign_figures(records: Sequence[Mapping[str, Any]]) -> dict[str, Figure]:
     return figs
 
 
-def campaign_report(records: Sequence[Mapping[str, Any]]) -> str:
-    """Markdown: status counts, the win tables (final error, cost) and the ``B_r`` table."""
+def campaign_report(
+    records: Sequence[Mapping[str, Any]],
+    pairs: Sequence[tuple[str, str]] = (("corrected", "unmodified"),),
+    pool: bool = False,
+) -> str:
+    """Markdown: status counts, the win tables (final error, cost, and the steady-state error
+    when recorded) of each ``(a, b)`` mode pair, and the ``B_r`` table. ``pool=True`` pools
+    every parameter point into one row (a sweep of random draws has one point per draw)."""
     status: dict[str, int] = {}
     for rec in records:
         status[str(rec.get("status"))] = status.get(str(rec.get("status")), 0) + 1
@@ -280,10 +286,11 @@ def campaign_report(records: Sequence[Mapping[str, Any]]) -> str:
             for k, n in sorted(bad.items(), key=lambda kv: json.dumps(kv[0]))
         ]
         parts.append(f"\nruns that are not ok:\n\n{markdown_table(rows)}")
-    for metric in ("final_error", "ultimate_bound", "integrated_cost"):
-        rows = win_table(records, metric)
-        if rows:
-            parts.append(f"\ncorrected beats unmodified on {metric}:\n\n{markdown_table(rows)}")
+    for a, b in pairs:
+        for metric in ("final_error", "steady_state_error", "ultimate_bound", "integrated_cost"):
+            rows = win_table(records, metric, [] if pool else None, a, b)
+            if rows:
+                parts.append(f"\n{a} beats {b} on {metric}:\n\n{markdown_table(rows)}")
     balls = ball_table(records)
     if balls:
         parts.append(
@@ -301,9 +308,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("out", nargs="+", help="sweep folder(s) (runs/*.json); records pooled")
     parser.add_argument("--figures", default=None, help="also write the campaign figures here")
     parser.add_argument("--prefix", default="sweep_", help="file-name prefix of the figures")
+    parser.add_argument(
+        "--pair",
+        action="append",
+        default=None,
+        metavar="A,B",
+        help="compare mode A with mode B (repeatable; default corrected,unmodified)",
+    )
+    parser.add_argument("--pool", action="store_true", help="one row over all parameter points")
     args = parser.parse_args(argv)
+    pairs = []
+    for text in args.pair or ["corrected,unmodified"]:
+        names = text.split(",")
+        if len(names) != 2 or not all(names):
+            parser.error(f"--pair: found {text!r}; expected two modes 'A,B'")
+        pairs.append((names[0], names[1]))
     records = [rec for out in args.out for rec in load_records(out).values()]
-    print(campaign_report(records), end="")
+    print(campaign_report(records, pairs, args.pool), end="")
     if args.figures:
         folder = Path(args.figures)
         folder.mkdir(parents=True, exist_ok=True)

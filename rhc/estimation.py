@@ -1,0 +1,476 @@
+"""Disturbance estimation for offset-free receding horizon control.
+
+The nominal model is augmented with a constant disturbance state ``d`` ``(nd,)``::
+
+    x' = A x + B u + B_d d,    d' = 0,    y = C x + C_d d
+
+and the disturbance is estimated from the measurements the controller already gets (the
+state at every period start). Over one control period ``h`` the augmented model is
+discretised exactly, the input's part coming from the nominal prediction of the schedule
+actually applied::
+
+    x_{k+1} = F(x_k, u[t_k, t_k + h)) + Gamma_d d_k,    d_{k+1} = d_k,
+    Phi = e^{A h},    Gamma_d = int_0^h e^{A s} ds B_d
+
+with ``F`` the nominal model's one-period prediction (exact for a linear model, by
+superposition). Two estimators share one interface (:class:`DisturbanceEstimator`):
+
+* :class:`AugmentedObserver` (``kind = "kalman"`` or ``"luenberger"``): the steady-state
+  filter on the augmented pair ``(Phi_aug, C_aug)``; its gain is the steady-state Kalman
+  gain of the discrete Riccati equation, or placed so that the estimation error's
+  per-period poles are the designed ones. Pannocchia and Rawlings' offset-free conditions
+  (*AIChE J.* 49(2), 2003, Lemma 1 and Corollary 1) are checked at design time
+  (:func:`check_offset_free`): the augmented pair is detectable if and only if ``(C, Phi)``
+  is detectable and ``rank [[I - Phi, -Gamma_d], [C, C_d]] = n + nd``.
+* :class:`LowPassEstimator` (``kind = "lowpass"``): the period's measured mismatch
+  ``Gamma_d^+ (x_{k+1} - F(x_k, u))`` -- for the double integrator with ``B_d = B`` exactly the
+  mean of the plant's ``g`` over the period when ``g`` is constant on it -- through a first-order
+  low-pass filter of time constant ``tau``: a simpler baseline.
+
+:func:`steady_state_target` gives the target ``(x_s, u_s)`` of an estimate: the least-weighted
+steady state of the augmented model, ``A x_s + B u_s + B_d d = 0``. This module knows nothing
+of any plant; :mod:`rhc.offset_free` puts it in the controller modes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+ESTIMATOR_KINDS = ("kalman", "luenberger", "lowpass")
+"""How the disturbance is estimated (see the module docstring)."""
+DISTURBANCE_MODELS = ("input",)
+"""Where ``d`` enters: ``"input"``, ``B_d = B`` (a disturbance acting like the inputs: the
+mismatch in accelerations of a double integrator, ``nd = nu``)."""
+
+
+class EstimatorError(ValueError):
+    """An estimator setting or design is rejected.
+
+    Attributes:
+        field: The rejected setting's name (``""`` for the design as a whole).
+        detail: ``"found ...; expected ..."``.
+    """
+
+    def __init__(self, field_name: str, found: str, expected: str) -> None:
+        self.field = field_name
+        self.detail = f"found {found}; expected {expected}"
+        super().__init__(f"{field_name}: {self.detail}" if field_name else self.detail)
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The ``[estimator]`` table of a scenario (used by the ``<mode>+observer`` modes).
+
+    Attributes:
+        kind: One of :data:`ESTIMATOR_KINDS`.
+        disturbance: One of :data:`DISTURBANCE_MODELS`.
+        q_state: Process noise variance per period on each state (``kalman``), >= 0, in
+            squared state units.
+        q_disturbance: Random-walk variance per period of each disturbance component
+            (``kalman``), > 0, in squared disturbance units (m/s^2 squared for the double
+            integrator).
+        r_measurement: Measurement noise variance of each measured state (``kalman``), > 0.
+        poles: The ``n + nd`` designed per-period poles of the estimation error
+            (``luenberger``), each real in ``[0, 1)``, no value repeated more than ``ny`` times.
+        tau: Time constant of the low-pass filter in s (``lowpass``), > 0.
+    """
+
+    kind: str = "kalman"
+    disturbance: str = "input"
+    q_state: float = 1e-8
+    q_disturbance: float = 1e-3
+    r_measurement: float = 1e-6
+    poles: tuple[float, ...] = field(default=())
+    tau: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ESTIMATOR_KINDS:
+            raise EstimatorError("kind", repr(self.kind), f"one of {list(ESTIMATOR_KINDS)}")
+        if self.disturbance not in DISTURBANCE_MODELS:
+            raise EstimatorError(
+                "disturbance", repr(self.disturbance), f"one of {list(DISTURBANCE_MODELS)}"
+            )
+        for name, low, strict in (
+            ("q_state", 0.0, False),
+            ("q_disturbance", 0.0, True),
+            ("r_measurement", 0.0, True),
+            ("tau", 0.0, True),
+        ):
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and math.isfinite(value)
+            ok = ok and (value > low if strict else value >= low)
+            if not ok:
+                raise EstimatorError(
+                    name, repr(value), f"a finite number {'>' if strict else '>='} 0"
+                )
+        bad = [p for p in self.poles if not (isinstance(p, int | float) and 0.0 <= p < 1.0)]
+        if bad:
+            raise EstimatorError("poles", repr(list(self.poles)), "real poles in [0, 1)")
+        if self.kind == "luenberger" and not self.poles:
+            raise EstimatorError("poles", "none", "n + nd poles for kind = 'luenberger'")
+
+
+# ----------------------------------------------------------------------------- the model
+def disturbance_matrix(b: np.ndarray, settings: EstimatorSettings) -> np.ndarray:
+    """``B_d`` ``(nx, nd)`` of ``settings.disturbance`` for the input matrix ``b`` ``(nx, nu)``."""
+    return np.array(b, dtype=float, copy=True)
+
+
+def discretize(a: np.ndarray, b_d: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """``Phi = e^{A h}`` ``(nx, nx)`` and ``Gamma_d = int_0^h e^{A s} ds B_d`` ``(nx, nd)``.
+
+    Exact (one matrix exponential of the block matrix ``[[A, B_d], [0, 0]] h``).
+    """
+    a = np.atleast_2d(np.asarray(a, dtype=float))
+    b_d = np.asarray(b_d, dtype=float).reshape(a.shape[0], -1)
+    n, nd = b_d.shape
+    block = np.zeros((n + nd, n + nd))
+    block[:n, :n] = a
+    block[:n, n:] = b_d
+    e = scipy.linalg.expm(block * float(h))
+    return e[:n, :n], e[:n, n:]
+
+
+def augmented(
+    phi: np.ndarray, gamma_d: np.ndarray, c: np.ndarray, c_d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The augmented discrete pair: ``Phi_aug = [[Phi, Gamma_d], [0, I]]`` ``(n+nd, n+nd)`` and
+    ``C_aug = [C, C_d]`` ``(ny, n+nd)``."""
+    n, nd = gamma_d.shape
+    phi_aug = np.block([[phi, gamma_d], [np.zeros((nd, n)), np.eye(nd)]])
+    return phi_aug, np.hstack([c, c_d])
+
+
+@dataclass(frozen=True)
+class OffsetFreeCheck:
+    """Pannocchia and Rawlings' conditions on a discrete augmented model.
+
+    Attributes:
+        detectable: ``(C, Phi)`` is detectable (PBH test on every eigenvalue with ``|z| >= 1``).
+        rank: ``rank [[I - Phi, -Gamma_d], [C, C_d]]``.
+        required: ``n + nd``, the rank the condition needs.
+        augmented_detectable: The augmented pair ``(C_aug, Phi_aug)`` is detectable (PBH).
+    """
+
+    detectable: bool
+    rank: int
+    required: int
+    augmented_detectable: bool
+
+    @property
+    def ok(self) -> bool:
+        """All conditions hold (then the augmented pair is detectable)."""
+        return self.detectable and self.rank == self.required and self.augmented_detectable
+
+
+def _pbh_detectable(a: np.ndarray, c: np.ndarray, tol: float) -> bool:
+    n = a.shape[0]
+    for z in np.linalg.eigvals(a):
+        if abs(z) < 1.0 - tol:
+            continue
+        m = np.vstack([z * np.eye(n) - a, c.astype(complex)])
+        if np.linalg.matrix_rank(m, tol=tol * max(1.0, np.linalg.norm(m))) < n:
+            return False
+    return True
+
+
+def offset_free_conditions(
+    phi: np.ndarray,
+    gamma_d: np.ndarray,
+    c: np.ndarray,
+    c_d: np.ndarray,
+    tol: float = 1e-9,
+) -> OffsetFreeCheck:
+    """Check the offset-free conditions of the discrete augmented model.
+
+    Args:
+        phi: ``(n, n)``. gamma_d: ``(n, nd)``. c: ``(ny, n)``. c_d: ``(ny, nd)``.
+        tol: Relative rank tolerance.
+    """
+    phi, gamma_d = np.atleast_2d(phi), np.atleast_2d(gamma_d)
+    c, c_d = np.atleast_2d(c), np.atleast_2d(c_d)
+    n, nd = gamma_d.shape
+    m = np.block([[np.eye(n) - phi, -gamma_d], [c, c_d]])
+    rank = int(np.linalg.matrix_rank(m, tol=tol * max(1.0, np.linalg.norm(m))))
+    phi_aug, c_aug = augmented(phi, gamma_d, c, c_d)
+    return OffsetFreeCheck(
+        detectable=_pbh_detectable(phi, c, tol),
+        rank=rank,
+        required=n + nd,
+        augmented_detectable=_pbh_detectable(phi_aug, c_aug, tol),
+    )
+
+
+def check_offset_free(
+    phi: np.ndarray, gamma_d: np.ndarray, c: np.ndarray, c_d: np.ndarray
+) -> OffsetFreeCheck:
+    """:func:`offset_free_conditions`, raising :class:`EstimatorError` when one fails."""
+    check = offset_free_conditions(phi, gamma_d, c, c_d)
+    n, nd = np.atleast_2d(gamma_d).shape
+    ny = np.atleast_2d(c).shape[0]
+    if not check.detectable:
+        raise EstimatorError(
+            "", "(C, Phi) not detectable", "a detectable measurement of the nominal model"
+        )
+    if check.rank != check.required:
+        raise EstimatorError(
+            "",
+            f"rank [[I - Phi, -Gamma_d], [C, C_d]] = {check.rank} (n = {n}, nd = {nd}, ny = {ny})",
+            f"n + nd = {check.required} (the disturbance must be distinguishable from the "
+            "state's own steady states; it needs nd <= ny)",
+        )
+    if not check.augmented_detectable:
+        raise EstimatorError("", "the augmented pair not detectable", "a detectable pair")
+    return check
+
+
+# ----------------------------------------------------------------------------- gains
+def kalman_gain(
+    phi_aug: np.ndarray, c_aug: np.ndarray, q_w: np.ndarray, r_v: np.ndarray
+) -> np.ndarray:
+    """Steady-state Kalman filter gain ``L`` ``(n+nd, ny)`` (filter form,
+    ``z_k = z_k^- + L (y_k - C_aug z_k^-)``) from the discrete Riccati equation of the prior
+    covariance ``P = Phi P Phi' - Phi P C'(C P C' + R)^-1 C P Phi' + Q_w``."""
+    p = scipy.linalg.solve_discrete_are(phi_aug.T, c_aug.T, q_w, r_v)
+    s = c_aug @ p @ c_aug.T + r_v
+    return np.linalg.solve(s.T, (p @ c_aug.T).T).T
+
+
+def placed_gain(phi_aug: np.ndarray, c_aug: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """Filter gain ``L`` ``(n+nd, ny)`` whose error dynamics ``(I - L C_aug) Phi_aug`` have the
+    eigenvalues ``poles``: ``M = Phi_aug L`` places ``Phi_aug - M C_aug`` (similar to it)."""
+    res = scipy.signal.place_poles(phi_aug.T, c_aug.T, np.asarray(poles, dtype=float))
+    m = res.gain_matrix.T
+    return np.linalg.solve(phi_aug, m)
+
+
+def error_poles(phi_aug: np.ndarray, c_aug: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Eigenvalues of the estimation error's per-period dynamics ``(I - L C_aug) Phi_aug``."""
+    n = phi_aug.shape[0]
+    return np.linalg.eigvals((np.eye(n) - gain @ c_aug) @ phi_aug)
+
+
+# ----------------------------------------------------------------------------- target
+@dataclass(frozen=True)
+class TargetMap:
+    """The steady-state target as a linear map of the estimate: ``[x_s; u_s] = T d``.
+
+    ``(x_s, u_s)`` minimises ``x_s' Q x_s + u_s' R u_s`` subject to
+    ``A x_s + B u_s + B_d d = 0`` (the regulated states as close to the origin as the
+    disturbance allows; zero offset in every state the inputs can hold at the origin).
+
+    Attributes:
+        x_of_d: ``(nx, nd)``. u_of_d: ``(nu, nd)``.
+    """
+
+    x_of_d: np.ndarray
+    u_of_d: np.ndarray
+
+    def __call__(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_s (nx,), u_s (nu,))`` for the estimate ``d`` ``(nd,)``."""
+        return self.x_of_d @ d, self.u_of_d @ d
+
+
+def steady_state_target(
+    a: np.ndarray, b: np.ndarray, b_d: np.ndarray, q: np.ndarray, r: np.ndarray
+) -> TargetMap:
+    """The :class:`TargetMap` of the continuous-time model ``(A, B, B_d)`` and weights ``Q, R``.
+
+    Raises:
+        EstimatorError: some disturbance direction cannot be held at a steady state
+            (``range B_d`` not inside ``range [A, B]``).
+    """
+    a, b, b_d = (np.atleast_2d(np.asarray(m, dtype=float)) for m in (a, b, b_d))
+    n, nu = b.shape
+    nd = b_d.shape[1]
+    w = scipy.linalg.block_diag(np.asarray(q, dtype=float), np.asarray(r, dtype=float))
+    ab = np.hstack([a, b])
+    kkt = np.block([[w, ab.T], [ab, np.zeros((n, n))]])
+    rhs = np.vstack([np.zeros((n + nu, nd)), -b_d])
+    sol = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
+    xu = sol[: n + nu]
+    residual = ab @ xu + b_d
+    if np.max(np.abs(residual), initial=0.0) > 1e-9 * max(1.0, np.max(np.abs(b_d))):
+        raise EstimatorError(
+            "disturbance",
+            f"a disturbance the inputs cannot balance (|A x_s + B u_s + B_d e_j| = "
+            f"{np.max(np.abs(residual)):.3g})",
+            "range B_d inside range [A, B]",
+        )
+    return TargetMap(x_of_d=xu[:n], u_of_d=xu[n:])
+
+
+# ----------------------------------------------------------------------------- estimators
+class DisturbanceEstimator(Protocol):
+    """One period's estimation step, driven by the controller.
+
+    At ``t_k``: :meth:`update` with the measured ``x_k`` gives ``d_k`` ``(nd,)``; after the
+    decision, :meth:`propagate` with ``x_k`` and the nominal prediction ``F(x_k, u)`` of the
+    schedule applied on ``[t_k, t_k + h)`` prepares the prior of ``t_{k+1}``.
+    """
+
+    nd: int
+    gamma_d: np.ndarray
+
+    def reset(self) -> None:
+        """Forget everything (start of a run): ``d = 0``, no prior."""
+        ...
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        """The estimate ``d_k`` ``(nd,)`` after the measurement ``x_k`` ``(nx,)``."""
+        ...
+
+    def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
+        """Prepare the next prior from ``x_k`` and ``F(x_k, u)`` (both ``(nx,)``)."""
+        ...
+
+
+class AugmentedObserver:
+    """Steady-state filter on the augmented model (Kalman or placed gain), full state measured
+    (``C = I``, ``C_d = 0``).
+
+    The filter keeps its own ``x_hat``; the prior of ``t_{k+1}`` is
+    ``F(x_k, u) + Phi (x_hat_k - x_k) + Gamma_d d_k`` (``F(x_hat_k, u)`` for the linear model).
+    """
+
+    def __init__(self, phi: np.ndarray, gamma_d: np.ndarray, gain: np.ndarray) -> None:
+        self.phi = np.asarray(phi, dtype=float)
+        self.gamma_d = np.asarray(gamma_d, dtype=float)
+        self.gain = np.asarray(gain, dtype=float)
+        self.n, self.nd = self.gamma_d.shape
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (start of a run)."""
+        self.x_hat: np.ndarray | None = None
+        self.d_hat = np.zeros(self.nd)
+        self._prior: np.ndarray | None = None
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        """Measurement update with ``x_k`` ``(nx,)``; returns ``d_k`` ``(nd,)``."""
+        x = np.asarray(x, dtype=float).reshape(self.n)
+        if self._prior is None:
+            self.x_hat = x.copy()
+            return self.d_hat.copy()
+        z = self._prior + self.gain @ (x - self._prior[: self.n])
+        self.x_hat, self.d_hat = z[: self.n], z[self.n :]
+        return self.d_hat.copy()
+
+    def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
+        """Time update over the period from the nominal prediction ``F(x_k, u)`` ``(nx,)``."""
+        x = np.asarray(x, dtype=float).reshape(self.n)
+        dx = (self.x_hat - x) if self.x_hat is not None else np.zeros(self.n)
+        x_next = np.asarray(x_nominal_next, dtype=float) + self.phi @ dx + self.gamma_d @ self.d_hat
+        self._prior = np.concatenate([x_next, self.d_hat])
+
+
+class LowPassEstimator:
+    """``d_{k+1} = d_k + beta (Gamma_d^+ (x_{k+1} - F(x_k, u)) - d_k)``, ``beta = 1 - e^{-h/tau}``:
+    the period's measured mismatch through a first-order low-pass (per-period pole
+    ``e^{-h/tau}``)."""
+
+    def __init__(self, gamma_d: np.ndarray, pole: float) -> None:
+        self.gamma_d = np.asarray(gamma_d, dtype=float)
+        self.n, self.nd = self.gamma_d.shape
+        self.pinv = np.linalg.pinv(self.gamma_d)
+        self.pole = float(pole)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (start of a run)."""
+        self.d_hat = np.zeros(self.nd)
+        self._predicted: np.ndarray | None = None
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        """Filter the mismatch of the period that ends at ``x_k`` ``(nx,)``; returns ``d_k``."""
+        if self._predicted is not None:
+            raw = self.pinv @ (np.asarray(x, dtype=float).reshape(self.n) - self._predicted)
+            self.d_hat = self.d_hat + (1.0 - self.pole) * (raw - self.d_hat)
+        return self.d_hat.copy()
+
+    def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
+        """Keep ``F(x_k, u)`` ``(nx,)`` for the next period's mismatch."""
+        self._predicted = np.asarray(x_nominal_next, dtype=float).reshape(self.n).copy()
+
+
+@dataclass(frozen=True)
+class EstimatorDesign:
+    """An estimator designed for one linear model and period.
+
+    Attributes:
+        settings: The settings it was designed from.
+        b_d: ``(nx, nd)``. phi: ``(nx, nx)``. gamma_d: ``(nx, nd)``.
+        gain: The augmented filter gain ``(nx+nd, nx)`` (None for ``lowpass``).
+        poles: Per-period poles of the estimation error (``(nx+nd,)`` for the observers,
+            the ``nd`` filter poles for ``lowpass``).
+        target: The steady-state target map.
+        check: The offset-free conditions (all hold, or the design was refused).
+    """
+
+    settings: EstimatorSettings
+    b_d: np.ndarray
+    phi: np.ndarray
+    gamma_d: np.ndarray
+    gain: np.ndarray | None
+    poles: np.ndarray
+    target: TargetMap
+    check: OffsetFreeCheck
+
+    def make(self) -> DisturbanceEstimator:
+        """A fresh estimator of this design."""
+        if self.gain is None:
+            return LowPassEstimator(self.gamma_d, float(self.poles[0]))
+        return AugmentedObserver(self.phi, self.gamma_d, self.gain)
+
+
+def design(
+    a: np.ndarray,
+    b: np.ndarray,
+    q: np.ndarray,
+    r: np.ndarray,
+    period: float,
+    settings: EstimatorSettings,
+) -> EstimatorDesign:
+    """Design the estimator of ``settings`` for ``x' = A x + B u (+ B_d d)`` sampled every
+    ``period`` s, with the state measured (``C = I``, ``C_d = 0``); ``Q, R`` are the OCP's
+    weights (for the target).
+
+    Raises:
+        EstimatorError: the offset-free conditions fail, the poles are not ``n + nd`` or not
+            placeable, or the target does not exist.
+    """
+    a = np.atleast_2d(np.asarray(a, dtype=float))
+    b = np.asarray(b, dtype=float).reshape(a.shape[0], -1)
+    b_d = disturbance_matrix(b, settings)
+    n, nd = b_d.shape
+    phi, gamma_d = discretize(a, b_d, period)
+    c, c_d = np.eye(n), np.zeros((n, nd))
+    check = check_offset_free(phi, gamma_d, c, c_d)
+    target = steady_state_target(a, b, b_d, q, r)
+    phi_aug, c_aug = augmented(phi, gamma_d, c, c_d)
+    if settings.kind == "lowpass":
+        pole = math.exp(-float(period) / settings.tau)
+        gain, poles = None, np.full(nd, pole)
+    elif settings.kind == "kalman":
+        q_w = np.diag([settings.q_state] * n + [settings.q_disturbance] * nd)
+        gain = kalman_gain(phi_aug, c_aug, q_w, settings.r_measurement * np.eye(n))
+        poles = error_poles(phi_aug, c_aug, gain)
+    else:
+        if len(settings.poles) != n + nd:
+            raise EstimatorError(
+                "poles", f"{len(settings.poles)} poles", f"n + nd = {n + nd} (n = {n}, nd = {nd})"
+            )
+        try:
+            gain = placed_gain(phi_aug, c_aug, np.asarray(settings.poles))
+        except ValueError as err:
+            raise EstimatorError(
+                "poles", repr(list(settings.poles)), f"placeable poles ({err})"
+            ) from None
+        poles = error_poles(phi_aug, c_aug, gain)
+    return EstimatorDesign(settings, b_d, phi, gamma_d, gain, poles, target, check)
