@@ -1,0 +1,567 @@
+"""Formation control of ``N`` double-integrator rovers: centralised and distributed RHC.
+
+Each rover ``i`` is the flat map of a differential-drive rover, the 2D double integrator
+``x_i = [p_x, v_x, p_y, v_y]``, ``u_i = p_i''`` (m, m/s, m/s^2), sampled with a zero-order
+hold at the control period ``h`` (the input is held over each period, as the plant holds it):
+``x_i(k+1) = A x_i(k) + B u_i(k)``. Rover ``i``'s slot is ``centre + offsets[i]`` at rest, and
+its error state ``e_i = x_i - [c_x + d_ix, 0, c_y + d_iy, 0]`` obeys the same dynamics.
+
+Cost (a *virtual centre* formation; all terms times ``h``)::
+
+    J = sum_k [ sum_i e_i'Q e_i + w_rel sum_{(i,j) in E} |p_i - p_j - (d_i - d_j)|^2
+                + sum_i u_i'R u_i + collision terms ] + terminal
+
+with ``Q = diag(q_pos, q_vel, q_pos, q_vel)``, ``R = r I``, ``E`` the edges of the neighbour
+graph (:data:`GRAPHS`) and the collision term ``w_col (s - n'(p_i - p_j))^2`` for every pair
+whose *assumed* positions (the last plans) come closer than ``s = safe_distance``, ``n`` the
+unit vector between the assumed positions: a convex (quadratic) penalty linearised at the
+last plans, kept only where it is active.
+
+* :class:`CentralisedFormationRHC` solves the stacked OCP (``4 N`` states, ``2 N`` inputs) in
+  one dense condensed QP; its terminal weight is the stacked discrete Riccati solution, so
+  without collision terms its first move is the infinite-horizon LQ feedback exactly.
+* :class:`DistributedFormationRHC` follows Dunbar and Murray (Automatica 42, 2006): rover
+  ``i`` optimises its own inputs only, against its neighbours' *assumed* plans (the last ones
+  it received, shifted to now and extended with their terminal feedback), with the coupling
+  split evenly between the two ends of each edge (``w_rel / 2`` each, so the rovers' costs
+  add up to the centralised one) and a compatibility constraint
+  ``|p_i(k) - p^_i(k)|_inf <= compat`` on its deviation from its own previous plan. The
+  rovers of one degree share one Hessian, so all unconstrained solves are one batched
+  matrix product per control period; a rover with active collision terms or a violated
+  compatibility bound is solved on its own (DAQP for the compatibility box).
+* :class:`Network` carries the broadcast plans over the graph's links with a per-link
+  delay (whole control periods) and loss probability, and counts the messages.
+
+Only numpy, scipy and DAQP are used; nothing here knows a physics engine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+import scipy.linalg as sla
+
+GRAPHS = ("line", "ring", "star", "complete", "none")
+"""Neighbour graphs: ``line`` (i -- i+1), ``ring`` (line plus N-1 -- 0), ``star`` (0 -- i),
+``complete`` (every pair) and ``none`` (no coupling)."""
+
+_P = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+"""Position selector ``p = P x`` of one rover, ``(2, 4)``."""
+
+
+def neighbour_graph(kind: str, n: int) -> np.ndarray:
+    """The symmetric adjacency ``(n, n)`` bool of graph ``kind`` (:data:`GRAPHS`) on ``n``
+    rovers (no self loops)."""
+    if kind not in GRAPHS:
+        raise ValueError(f"graph must be one of {GRAPHS}, got {kind!r}")
+    a = np.zeros((n, n), dtype=bool)
+    idx = np.arange(n)
+    if kind in ("line", "ring"):
+        a[idx[:-1], idx[1:]] = True
+        if kind == "ring" and n > 2:
+            a[n - 1, 0] = True
+    elif kind == "star":
+        a[0, 1:] = True
+    elif kind == "complete":
+        a[:] = True
+    a = a | a.T
+    np.fill_diagonal(a, False)
+    return a
+
+
+def double_integrator_zoh(h: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A (4, 4), B (4, 2))`` of one rover's double integrator held over ``h`` s."""
+    a1 = np.array([[1.0, h], [0.0, 1.0]])
+    b1 = np.array([[0.5 * h * h], [h]])
+    return np.kron(np.eye(2), a1), np.kron(np.eye(2), b1)
+
+
+@dataclass(frozen=True)
+class FormationProblem:
+    """The formation OCP shared by every controller.
+
+    Attributes:
+        offsets: Slots relative to the centre, ``(N, 2)`` m.
+        centre: Formation centre (the virtual leader) ``(2,)`` m.
+        adjacency: Neighbour graph ``(N, N)`` bool, symmetric, no self loops.
+        period: Control period ``h`` in s (the sampling of the discrete model).
+        horizon: Prediction steps ``H`` (horizon ``H h`` s).
+        q_pos, q_vel: Weights on the own slot error in position (1/s^2... per m^2) and
+            velocity.
+        w_rel: Weight on each edge's relative-position error.
+        r: Input weight (per (m/s^2)^2).
+        safe_distance: Separation ``s`` in m below which the collision penalty acts (0:
+            none).
+        w_col: Collision penalty weight.
+        compat: Compatibility bound in m on a distributed rover's deviation from its own
+            previous plan (inf: none).
+    """
+
+    offsets: np.ndarray
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    adjacency: np.ndarray | None = None
+    period: float = 0.1
+    horizon: int = 20
+    q_pos: float = 1.0
+    q_vel: float = 0.5
+    w_rel: float = 1.0
+    r: float = 0.5
+    safe_distance: float = 0.0
+    w_col: float = 2000.0
+    compat: float = math.inf
+
+    def __post_init__(self) -> None:
+        off = np.array(self.offsets, dtype=float)
+        if off.ndim != 2 or off.shape[1] != 2 or off.shape[0] < 1 or not np.isfinite(off).all():
+            raise ValueError(f"offsets must be a finite (N, 2) array in m, got shape {off.shape}")
+        object.__setattr__(self, "offsets", off)
+        centre = np.array(self.centre, dtype=float).reshape(-1)
+        if centre.shape != (2,) or not np.isfinite(centre).all():
+            raise ValueError(f"centre must be a finite (x, y) in m, got {self.centre!r}")
+        object.__setattr__(self, "centre", centre)
+        n = off.shape[0]
+        adj = np.zeros((n, n), bool) if self.adjacency is None else np.array(self.adjacency)
+        if adj.shape != (n, n) or not (adj == adj.T).all() or adj.diagonal().any():
+            raise ValueError(f"adjacency must be a symmetric ({n}, {n}) bool array, no self loops")
+        object.__setattr__(self, "adjacency", adj.astype(bool))
+        if not (self.period > 0 and math.isfinite(self.period)):
+            raise ValueError(f"period must be a finite number > 0 s, got {self.period!r}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1 (steps), got {self.horizon!r}")
+        for name in ("q_pos", "q_vel", "w_rel", "safe_distance", "w_col"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.r) and self.r > 0):
+            raise ValueError(f"r must be a finite number > 0, got {self.r!r}")
+        if not self.compat > 0:
+            raise ValueError(f"compat must be > 0 m (inf: none), got {self.compat!r}")
+
+    @property
+    def n_rovers(self) -> int:
+        """``N``."""
+        return self.offsets.shape[0]
+
+    @property
+    def slots(self) -> np.ndarray:
+        """The stacked rest states of the slots ``(4 N,)``: ``[c_x + d_x, 0, c_y + d_y, 0]``."""
+        s = np.zeros((self.n_rovers, 4))
+        s[:, 0] = self.centre[0] + self.offsets[:, 0]
+        s[:, 2] = self.centre[1] + self.offsets[:, 1]
+        return s.reshape(-1)
+
+    def stage_q(self) -> np.ndarray:
+        """One rover's own state weight ``Q`` ``(4, 4)``."""
+        return np.diag([self.q_pos, self.q_vel, self.q_pos, self.q_vel])
+
+    def stacked_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """The centralised stage weights ``(Q_s (4N, 4N), R_s (2N, 2N))`` (without ``h``):
+        ``I (x) Q + w_rel L (x) P'P`` with ``L`` the graph Laplacian, and ``I (x) r I``."""
+        lap = np.diag(self.adjacency.sum(axis=1)) - self.adjacency.astype(float)
+        n = self.n_rovers
+        q = np.kron(np.eye(n), self.stage_q()) + self.w_rel * np.kron(lap, _P.T @ _P)
+        return q, self.r * np.eye(2 * n)
+
+    def stage_cost(self, x: np.ndarray, u: np.ndarray) -> float:
+        """The stage cost ``e'Q_s e + u'R_s u`` (without ``h``, no collision terms) of the
+        stacked state ``x (4N,)`` and input ``u (2N,)``."""
+        e = np.asarray(x, dtype=float) - self.slots
+        q, r = self.stacked_weights()
+        return float(e @ q @ e + u @ r @ u)
+
+
+def _condensed(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Prediction matrices: ``E = Phi e0 + Gamma U`` with ``E = [e(0); ...; e(H)]``
+    ``((H+1) nx,)`` and ``U = [u(0); ...; u(H-1)]`` ``(H nu,)``."""
+    nx, nu = b.shape
+    phi = np.zeros(((horizon + 1) * nx, nx))
+    gamma = np.zeros(((horizon + 1) * nx, horizon * nu))
+    ak = np.eye(nx)
+    powers = [ak]
+    for _ in range(horizon):
+        ak = a @ ak
+        powers.append(ak)
+    for k in range(horizon + 1):
+        phi[k * nx : (k + 1) * nx] = powers[k]
+        for m in range(k):
+            gamma[k * nx : (k + 1) * nx, m * nu : (m + 1) * nu] = powers[k - 1 - m] @ b
+    return phi, gamma
+
+
+@dataclass
+class FormationPlan:
+    """A formation plan in error coordinates.
+
+    Attributes:
+        e: Predicted errors ``(H+1, 4N)`` (``e(0)`` the measured one).
+        u: Inputs ``(H, 2N)`` in m/s^2 (``u[0]`` is applied over the period).
+        solve_time: Wall time per rover in s ``(N,)``.
+        relaxed: Rovers whose compatibility bound was infeasible and dropped ``(N,)`` bool.
+    """
+
+    e: np.ndarray
+    u: np.ndarray
+    solve_time: np.ndarray
+    relaxed: np.ndarray
+
+
+class CentralisedFormationRHC:
+    """The stacked formation OCP as one condensed QP (the reference controller).
+
+    Args:
+        problem: The :class:`FormationProblem`.
+    """
+
+    name = "centralised"
+
+    def __init__(self, problem: FormationProblem) -> None:
+        self.problem = p = problem
+        n, h, hz = p.n_rovers, p.period, p.horizon
+        a1, b1 = double_integrator_zoh(h)
+        self.a = np.kron(np.eye(n), a1)
+        self.b = np.kron(np.eye(n), b1)
+        q, r = p.stacked_weights()
+        self.q, self.r = h * q, h * r
+        self.p_terminal = sla.solve_discrete_are(self.a, self.b, self.q, self.r)
+        self.phi, self.gamma = _condensed(self.a, self.b, hz)
+        nx = 4 * n
+        qbar = sla.block_diag(*([self.q] * hz + [self.p_terminal]))
+        self._qbar = qbar
+        self._hess = self.gamma.T @ qbar @ self.gamma + np.kron(np.eye(hz), self.r)
+        self._chol = sla.cho_factor(self._hess)
+        self._gain = sla.cho_solve(self._chol, self.gamma.T @ qbar @ self.phi)  # U = -gain e0
+        self._nx = nx
+        self._last: np.ndarray | None = None  # last plan's e (H+1, 4N), shifted by one
+
+    def reset(self) -> None:
+        """Forget the last plan (a new run)."""
+        self._last = None
+
+    def solve(self, x: np.ndarray) -> FormationPlan:
+        """The plan from the stacked measured state ``x (4N,)``."""
+        p = self.problem
+        n, hz = p.n_rovers, p.horizon
+        start = time.perf_counter()
+        e0 = np.asarray(x, dtype=float) - p.slots
+        terms = self._collision_terms(e0) if p.safe_distance > 0 else None
+        if terms is None:
+            u = -self._gain @ e0
+        else:
+            g_rows, g_rhs = terms  # penalty w |G E - g|^2
+            wc = p.period * p.w_col
+            gg = g_rows @ self.gamma
+            hess = self._hess + wc * gg.T @ gg
+            grad = self.gamma.T @ self._qbar @ self.phi @ e0 + wc * gg.T @ (
+                g_rows @ self.phi @ e0 - g_rhs
+            )
+            u = -np.linalg.solve(hess, grad)
+        e = (self.phi @ e0 + self.gamma @ u).reshape(hz + 1, 4 * n)
+        self._last = _shifted(e, self.a - self.b @ self._terminal_gain())
+        elapsed = time.perf_counter() - start
+        return FormationPlan(
+            e=e,
+            u=u.reshape(hz, 2 * n),
+            solve_time=np.full(n, elapsed / n),
+            relaxed=np.zeros(n, bool),
+        )
+
+    def _terminal_gain(self) -> np.ndarray:
+        if not hasattr(self, "_k_terminal"):
+            b, r, pt = self.b, self.r, self.p_terminal
+            self._k_terminal = np.linalg.solve(r + b.T @ pt @ b, b.T @ pt @ self.a)
+        return self._k_terminal
+
+    def _collision_terms(self, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Rows ``G`` ``(m, (H+1) 4N)`` and targets ``g`` of the active collision penalties
+        ``|G E - g|^2`` linearised at the last plan (or at ``e0`` held, for the first)."""
+        p = self.problem
+        n, hz = p.n_rovers, p.horizon
+        assumed = self._last if self._last is not None else np.tile(e0, (hz + 1, 1))
+        pos = (assumed + p.slots).reshape(hz + 1, n, 4)[1:, :, [0, 2]]  # steps 1..H
+        i, j = np.triu_indices(n, 1)
+        d = pos[:, i] - pos[:, j]  # (H, pairs, 2)
+        dist = np.hypot(d[..., 0], d[..., 1])
+        ks, pairs = np.nonzero(dist < p.safe_distance)
+        if ks.size == 0:
+            return None
+        nrm = _unit(d[ks, pairs], dist[ks, pairs])  # (m, 2)
+        rows = np.zeros((ks.size, (hz + 1) * n, 4))
+        step = (ks + 1) * n
+        m = np.arange(ks.size)
+        rows[m, step + i[pairs]] = nrm @ _P
+        rows[m, step + j[pairs]] = -(nrm @ _P)
+        slot_pos = p.slots.reshape(n, 4)[:, [0, 2]]
+        rel = slot_pos[i[pairs]] - slot_pos[j[pairs]]
+        rhs = p.safe_distance - np.einsum("ma,ma->m", nrm, rel)
+        return rows.reshape(ks.size, -1), rhs
+
+
+def _unit(d: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Rows of ``d (m, 2)`` divided by ``dist (m,)``; a fixed ``(1, 0)`` where they coincide."""
+    out = np.tile([1.0, 0.0], (d.shape[0], 1))
+    ok = dist > 1e-9
+    out[ok] = d[ok] / dist[ok, None]
+    return out
+
+
+def _shifted(e: np.ndarray, a_cl: np.ndarray) -> np.ndarray:
+    """A plan ``(H+1, nx)`` advanced one step: rows ``1..H`` then ``a_cl`` times the last."""
+    return np.vstack([e[1:], (a_cl @ e[-1])[None, :]])
+
+
+@dataclass(frozen=True)
+class Link:
+    """One directed link's communication: ``delay`` whole control periods beyond the next
+    one (0: a plan broadcast at period ``k`` is used at ``k + 1``) and a loss probability."""
+
+    delay: int = 0
+    loss: float = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"link delay must be an integer >= 0 (periods), got {self.delay!r}")
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError(f"link loss must be a probability in [0, 1), got {self.loss!r}")
+
+
+class Network:
+    """The broadcast of plans over the neighbour graph's links.
+
+    Args:
+        adjacency: ``(N, N)`` bool; a message goes from ``j`` to every ``i`` with
+            ``adjacency[i, j]``.
+        links: Per directed link ``(receiver, sender) -> Link``; missing links get
+            ``default``.
+        default: The :class:`Link` of the links not in ``links``.
+        rng: Draws the losses.
+    """
+
+    def __init__(
+        self,
+        adjacency: np.ndarray,
+        links: dict[tuple[int, int], Link] | None = None,
+        default: Link = Link(),
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        self.adjacency = np.asarray(adjacency, bool)
+        n = self.adjacency.shape[0]
+        self.delay = np.full((n, n), default.delay)
+        self.loss = np.full((n, n), default.loss)
+        for (i, j), link in (links or {}).items():
+            if not self.adjacency[i, j]:
+                raise ValueError(f"link ({i}, {j}) is not an edge of the neighbour graph")
+            self.delay[i, j], self.loss[i, j] = link.delay, link.loss
+        self.rng = np.random.default_rng(0) if rng is None else rng
+        self.reset()
+
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """No message in flight, counters to zero."""
+        if rng is not None:
+            self.rng = rng
+        self._in_flight: list[tuple[int, int, int, int, np.ndarray]] = []
+        self.sent = 0
+        self.lost = 0
+
+    def broadcast(self, period: int, plans: np.ndarray) -> None:
+        """Every rover ``j`` sends its plan ``plans[j]`` (``(H+1, 4)``) made at ``period`` to
+        its neighbours."""
+        recv, send = np.nonzero(self.adjacency)
+        drop = self.rng.random(recv.size) < self.loss[recv, send]
+        self.sent += recv.size
+        self.lost += int(drop.sum())
+        for i, j, lost in zip(recv.tolist(), send.tolist(), drop.tolist(), strict=True):
+            if not lost:
+                arrive = period + 1 + int(self.delay[i, j])
+                self._in_flight.append((arrive, i, j, period, plans[j]))
+
+    def deliver(self, period: int) -> list[tuple[int, int, int, np.ndarray]]:
+        """The messages arriving by ``period``: ``(receiver, sender, sent period, plan)``."""
+        due = [m for m in self._in_flight if m[0] <= period]
+        self._in_flight = [m for m in self._in_flight if m[0] > period]
+        return [(i, j, s, plan) for _, i, j, s, plan in due]
+
+
+class DistributedFormationRHC:
+    """Distributed RHC after Dunbar and Murray: one OCP per rover, neighbours' assumed plans.
+
+    Args:
+        problem: The :class:`FormationProblem`.
+        network: The :class:`Network` carrying the plans (None: delay 0, no loss).
+    """
+
+    name = "distributed"
+
+    def __init__(self, problem: FormationProblem, network: Network | None = None) -> None:
+        self.problem = p = problem
+        n, h, hz = p.n_rovers, p.period, p.horizon
+        self.network = Network(p.adjacency) if network is None else network
+        self.a, self.b = a, b = double_integrator_zoh(h)
+        self.phi, self.gamma = phi, gamma = _condensed(a, b, hz)
+        self.degree = deg = p.adjacency.sum(axis=1)
+        ptp = _P.T @ _P
+        q_own = p.stage_q()
+        r = h * p.r * np.eye(2)
+        rbar = np.kron(np.eye(hz), r)
+        self.k_terminal = np.zeros((n, 2, 4))
+        # per distinct degree: the Hessian, its factor and the two gains of the batched solve
+        gain_e0 = np.zeros((n, 2 * hz, 4))
+        gain_nb = np.zeros((n, 2 * hz, (hz + 1) * 4))
+        self._factor: dict[int, tuple] = {}
+        self._qbar: dict[int, np.ndarray] = {}
+        self._wbar = np.kron(np.eye(hz + 1), h * 0.5 * p.w_rel * ptp)
+        self._wbar[-4:, -4:] = 0.0  # the terminal step carries the terminal weight only
+        for d in np.unique(deg).tolist():
+            qi = h * (q_own + 0.5 * p.w_rel * d * ptp)
+            pt = sla.solve_discrete_are(a, b, qi, r)
+            qbar = sla.block_diag(*([qi] * hz + [pt]))
+            hess = gamma.T @ qbar @ gamma + rbar
+            chol = sla.cho_factor(hess)
+            self._factor[d] = (hess, chol)
+            self._qbar[d] = qbar
+            k_t = np.linalg.solve(r + b.T @ pt @ b, b.T @ pt @ a)
+            rovers = deg == d
+            self.k_terminal[rovers] = k_t
+            gain_e0[rovers] = sla.cho_solve(chol, gamma.T @ qbar @ phi)
+            gain_nb[rovers] = sla.cho_solve(chol, gamma.T @ self._wbar)
+        self._gain_e0, self._gain_nb = gain_e0, gain_nb
+        self._a_cl = a[None, :, :] - np.einsum("ij,njk->nik", b, self.k_terminal)
+        self.reset()
+
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """A new run: no plans yet, the network emptied (``rng`` draws its losses)."""
+        self.network.reset(rng)
+        self._period = 0
+        self._own: np.ndarray | None = None  # (N, H+1, 4): own last plans, shifted to now
+        self._assumed: np.ndarray | None = None  # (N, N, H+1, 4): i's view of j's plan
+        self._sent = np.full((self.problem.n_rovers,) * 2, -1)  # period of the plan held
+
+    def _extend(self, plans: np.ndarray, rovers: np.ndarray, steps: int) -> np.ndarray:
+        """Plans ``(m, H+1, 4)`` of ``rovers`` advanced ``steps`` periods (rows dropped at the
+        front, the terminal feedback continuing the last state)."""
+        out = plans
+        for _ in range(steps):
+            tail = np.einsum("mij,mj->mi", self._a_cl[rovers], out[:, -1])
+            out = np.concatenate([out[:, 1:], tail[:, None, :]], axis=1)
+        return out
+
+    def solve(self, x: np.ndarray) -> FormationPlan:
+        """All rovers' plans from the stacked measured state ``x (4N,)``, then the broadcast."""
+        p = self.problem
+        n, hz = p.n_rovers, p.horizon
+        e0 = (np.asarray(x, dtype=float) - p.slots).reshape(n, 4)
+        if self._assumed is None:  # period 0: every rover's initial state under its feedback
+            held = np.zeros((n, hz + 1, 4))
+            held[:, 0] = e0
+            for k in range(hz):
+                held[:, k + 1] = np.einsum("nij,nj->ni", self._a_cl, held[:, k])
+            self._assumed = np.broadcast_to(held, (n, n, hz + 1, 4)).copy()
+        else:  # every assumed plan one period on: drop a row, extend with the feedback
+            tail = np.einsum("jab,ijb->ija", self._a_cl, self._assumed[:, :, -1])
+            self._assumed = np.concatenate([self._assumed[:, :, 1:], tail[:, :, None]], axis=2)
+        for i, j, sent, plan in self.network.deliver(self._period):
+            if sent > self._sent[i, j]:  # a newer plan (delays may reorder messages)
+                age = self._period - sent
+                self._assumed[i, j] = self._extend(plan[None], np.array([j]), age)[0]
+                self._sent[i, j] = sent
+        start = time.perf_counter()
+        nb_sum = np.einsum("ij,ijkl->ikl", p.adjacency.astype(float), self._assumed)
+        u = -np.einsum("nab,nb->na", self._gain_e0, e0) + np.einsum(
+            "nab,nb->na", self._gain_nb, nb_sum.reshape(n, -1)
+        )
+        batch = (time.perf_counter() - start) / n
+        solve_time = np.full(n, batch)
+        relaxed = np.zeros(n, bool)
+        e = self.phi[None] @ e0[:, :, None] + self.gamma[None] @ u[:, :, None]
+        e = e.reshape(n, hz + 1, 4)
+        special = self._special_rovers(e)
+        for i in special:
+            t_i = time.perf_counter()
+            u[i], relaxed[i] = self._solve_one(i, e0[i], nb_sum[i], e[i])
+            e[i] = (self.phi @ e0[i] + self.gamma @ u[i]).reshape(hz + 1, 4)
+            solve_time[i] += time.perf_counter() - t_i
+        self._own = self._extend(e, np.arange(n), 1)
+        self.network.broadcast(self._period, e)
+        self._period += 1
+        return FormationPlan(
+            e=e.transpose(1, 0, 2).reshape(hz + 1, 4 * n),
+            u=u.reshape(n, hz, 2).transpose(1, 0, 2).reshape(hz, 2 * n),
+            solve_time=solve_time,
+            relaxed=relaxed,
+        )
+
+    def _special_rovers(self, e: np.ndarray) -> list[int]:
+        """Rovers whose batched plan ``e (N, H+1, 4)`` has an active collision term or leaves
+        the compatibility box (they are solved on their own)."""
+        p = self.problem
+        out = set()
+        if p.safe_distance > 0:
+            out |= {i for i in range(p.n_rovers) if self._collision_rows(i, e[i]) is not None}
+        if self._own is not None and math.isfinite(p.compat):
+            dev = np.abs((e[:, 1:] - self._own[:, 1:])[:, :, [0, 2]]).max(axis=(1, 2))
+            out |= set(np.flatnonzero(dev > p.compat).tolist())
+        return sorted(out)
+
+    def _collision_rows(self, i: int, e_i: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Rover ``i``'s active collision penalties ``|G E_i - g|^2`` against every rover's
+        assumed plan (``G`` ``(m, (H+1) 4)``), linearised at its own last plan (or ``e_i``)."""
+        p = self.problem
+        n, hz, s = p.n_rovers, p.horizon, p.safe_distance
+        slots = p.slots.reshape(n, 4)
+        own = self._own[i] if self._own is not None else e_i
+        mine = (own + slots[i])[:, [0, 2]]
+        others = (self._assumed[i] + slots[:, None, :])[:, :, [0, 2]]  # (N, H+1, 2)
+        others[~self.network.adjacency[i]] = np.inf  # rover i knows the plans it receives
+        d = mine[None, 1:] - others[:, 1:]
+        dist = np.hypot(d[..., 0], d[..., 1])  # (N, H)
+        js, ks = np.nonzero(dist < s)
+        if js.size == 0:
+            return None
+        rows = np.zeros((js.size, (hz + 1) * 4))
+        rhs = np.zeros(js.size)
+        for m, (j, k) in enumerate(zip(js.tolist(), (ks + 1).tolist(), strict=True)):
+            nrm = d[j, k - 1] / dist[j, k - 1] if dist[j, k - 1] > 1e-9 else np.array([1.0, 0.0])
+            rows[m, 4 * k : 4 * k + 4] = nrm @ _P
+            rhs[m] = s + nrm @ others[j, k] - nrm @ slots[i, [0, 2]]
+        return rows, rhs
+
+    def _solve_one(
+        self, i: int, e0: np.ndarray, nb_sum: np.ndarray, batched: np.ndarray
+    ) -> tuple[np.ndarray, bool]:
+        """Rover ``i``'s OCP with its collision terms and compatibility box (DAQP); the box
+        is dropped (``relaxed``) when the QP with it is infeasible.
+
+        Args:
+            i: Rover.
+            e0: Its error state ``(4,)``.
+            nb_sum: Sum of its neighbours' assumed plans ``(H+1, 4)``.
+            batched: Its plan from the batched (unconstrained) solve ``(H+1, 4)``.
+        """
+        p = self.problem
+        d = int(self.degree[i])
+        hess, _ = self._factor[d]
+        phi, gamma = self.phi, self.gamma
+        grad = gamma.T @ (self._qbar[d] @ phi @ e0 - self._wbar @ nb_sum.reshape(-1))
+        terms = self._collision_rows(i, batched) if p.safe_distance > 0 else None
+        if terms is not None:
+            rows, rhs = terms
+            wc = 0.5 * p.period * p.w_col
+            gg = rows @ gamma
+            hess = hess + wc * gg.T @ gg
+            grad = grad + wc * gg.T @ (rows @ phi @ e0 - rhs)
+        if self._own is None or not math.isfinite(p.compat):
+            return -np.linalg.solve(hess, grad), False
+        sel = np.zeros((2 * p.horizon, (p.horizon + 1) * 4))
+        for k in range(1, p.horizon + 1):
+            sel[2 * (k - 1) : 2 * k, 4 * k : 4 * k + 4] = _P
+        a_in = sel @ gamma
+        centre = self._own[i, 1:][:, [0, 2]].reshape(-1) - sel @ phi @ e0
+        upper, lower = centre + p.compat, centre - p.compat
+        sense = np.zeros(upper.size, dtype=np.int32)
+        u, _, flag, _ = daqp.solve(hess, grad, a_in, upper, lower, sense)
+        if flag == 1:
+            return np.asarray(u, dtype=float), False
+        return -np.linalg.solve(hess, grad), True
