@@ -109,6 +109,7 @@ def describe_setup(scenario: Scenario) -> list[str]:
     """Plain-text lines on the resolved nominal model and the terminal ingredients it gives.
 
     The model line names where it comes from, its states, inputs and whether it is linear;
+    the scenario is built as a run builds it (:func:`build_setup`: the same checks and errors);
     with ``ocp.terminal = "lyapunov"`` the lines give ``K`` ``(nu, nx)``, ``kappa`` (1/s, with
     ``kappa_max``), ``P`` ``(nx, nx)`` and ``alpha`` (with the input box's level and the
     method) as :func:`build_ocp` computes them (what ``rhc-harness show`` prints).
@@ -126,16 +127,11 @@ def describe_setup(scenario: Scenario) -> list[str]:
         f"{model.nu} inputs ({', '.join(model.input_names)}), "
         f"{'linear' if model.is_linear else 'nonlinear'}"
     ]
-    if scenario.ocp.terminal != "lyapunov":
+    ing = build_setup(scenario).terminal  # what a run builds: the same checks, the same errors
+    if ing is None:
         kind = scenario.ocp.terminal
         lines.append(f"terminal ingredients: not computed (ocp.terminal = {kind!r})")
         return lines
-    try:
-        _, ingredients = build_ocp(scenario, model)
-    except ValueError as err:
-        lines.append(f"terminal ingredients: not computed: {err}")
-        return lines
-    ing = ingredients
     lines.append("terminal ingredients (rhc.terminal, quasi-infinite horizon):")
     lines += _matrix_lines(f"K ({model.nu} x {model.nx})", np.asarray(ing.K))
     lines.append(f"  kappa = {ing.kappa:.6g} 1/s (kappa_max = {ing.kappa_max:.6g} 1/s)")
@@ -164,7 +160,15 @@ def build_setup(scenario: Scenario) -> Setup:
     try:
         ocp, ingredients = build_ocp(scenario, model)
     except ValueError as err:
-        raise ScenarioError(f"{scenario.source}: ocp: rejected for this model: {err}") from None
+        hint = (
+            "; ocp.terminal = 'none' (or 'explicit' with P and alpha) skips the quasi-infinite "
+            "terminal ingredients"
+            if scenario.ocp.terminal == "lyapunov"
+            else ""
+        )
+        raise ScenarioError(
+            f"{scenario.source}: ocp: rejected for this model: {err}{hint}"
+        ) from None
     try:
         solver = make_solver(scenario.solver.name, ocp, scenario.solver.settings)
     except ValueError as err:

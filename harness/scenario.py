@@ -52,6 +52,7 @@ from harness.typed_toml import (
     build_dataclass,
     check_choice,
     check_keys,
+    closest,
     coerce,
     coerce_array,
     describe,
@@ -416,7 +417,7 @@ class Scenario:
             data["run"]["seeds"] = [seed]
         if duration is not None:
             data["run"]["duration"] = duration
-        return parse_scenario(data, source=f"{self.source} (overridden)")
+        return parse_scenario(data, source=self.source)
 
 
 # --------------------------------------------------------------------------------------
@@ -424,8 +425,18 @@ class Scenario:
 # --------------------------------------------------------------------------------------
 
 
-def _choice(kind: str, path: str, known: Sequence[str], what: str) -> None:
-    check_choice(kind, path, known, what)
+PLUGIN_HINT = "; a plugin's name? pass its module with --plugin MODULE (or install its package)"
+"""Appended to an unknown model, plant, disturbance or mode name: plugins are loaded on request."""
+
+
+def _choice(kind: str, path: str, known: Sequence[str], what: str, plugin: bool = False) -> None:
+    """:func:`check_choice`; ``plugin``: a plugin could provide the name (say how to load it)."""
+    try:
+        check_choice(kind, path, known, what)
+    except FieldError as err:
+        if plugin and closest(str(kind), known) is None:
+            raise FieldError(err.path, err.message + PLUGIN_HINT) from None
+        raise
 
 
 def _plugin_call(path: str, fn: Any, *args: Any) -> Any:
@@ -471,7 +482,8 @@ def _plant_params_type(kind: str, path: str) -> type | None:
 
     if kind not in plants.PLANTS and _plugin_factory("plants", kind, path) is not None:
         return None
-    _choice(kind, path, sorted({*plants.PLANTS, *_plugin_names("plants")}), "plant kind")
+    known_plants = sorted({*plants.PLANTS, *_plugin_names("plants")})
+    _choice(kind, path, known_plants, "plant kind", plugin=True)
     return plants.params_type(kind)
 
 
@@ -487,7 +499,8 @@ def _disturbance_params_type(kind: str, path: str) -> type | None:
     known = disturbances.DISTURBANCES
     if kind not in known and _plugin_factory("disturbances", kind, path) is not None:
         return None
-    _choice(kind, path, sorted({*known, *_plugin_names("disturbances")}), "disturbance kind")
+    known_kinds = sorted({*known, *_plugin_names("disturbances")})
+    _choice(kind, path, known_kinds, "disturbance kind", plugin=True)
     return known[kind][0]
 
 
@@ -570,7 +583,8 @@ def _parse_model(data: Mapping[str, Any]) -> tuple[ModelSpec, Any]:
     name = _string(table, "name", "model", "a nominal model name (or factory = 'module:function')")
     ctor = MODELS.get(name) or _plugin_factory("models", name, "model.name")
     if ctor is None:
-        _choice(name, "model.name", sorted({*MODELS, *_plugin_names("models")}), "nominal model")
+        known_models = sorted({*MODELS, *_plugin_names("models")})
+        _choice(name, "model.name", known_models, "nominal model", plugin=True)
     raw = {k: v for k, v in table.items() if k != "name"}
     params = _model_params(ctor, raw, "model")
     return ModelSpec(name=name, params=params), _build_model(ctor, params, name)
@@ -778,7 +792,7 @@ def check_modes(value: Any, path: str) -> tuple[str, ...]:
     for i, mode in enumerate(value):
         if mode not in ctl.ALL_MODES:  # an installed controller plugin joins harness.controllers
             _plugin_factory("controllers", mode, f"{path}[{i}]")
-        _choice(mode, f"{path}[{i}]", list(known_modes()), "controller mode")
+        _choice(mode, f"{path}[{i}]", list(known_modes()), "controller mode", plugin=True)
     if len(set(value)) != len(value):
         raise FieldError(path, f"found duplicates in {value}; expected each once")
     return tuple(value)

@@ -479,3 +479,48 @@ def test_the_cartpole_example_gives_scipys_riccati_terminal_weight(
         assert not np.allclose(with_friction, model.rhs(x, u))
         frictionless = module._accelerations(np, x, u[0], 1.0, 0.1, 0.5, 0.0, 0.0)
         np.testing.assert_allclose(model.rhs(x, u)[2:], frictionless, rtol=1e-12)
+
+
+def test_show_refuses_what_run_refuses_with_the_same_line_and_a_hint(tmp_path: Path) -> None:
+    """A model whose linearisation is not stabilisable: ``show`` fails as ``run`` does."""
+    module = tmp_path / "stuck_models.py"
+    module.write_text(
+        textwrap.dedent(
+            """
+            import casadi as ca
+            from rhc.models import NominalModel
+
+            def stuck():
+                x = ca.SX.sym("x", 2)
+                u = ca.SX.sym("u", 1)
+                # x1' = x1 is unstable and no input reaches it: no stabilising Riccati solution
+                f = ca.Function("s", [x, u], [ca.vertcat(x[0] + 0.1 * x[0] ** 3, u[0])])
+                return NominalModel("stuck", f, ("a", "b"), ("u",))
+            """
+        )
+    )
+    text = (
+        _text("ode", "x", "constant")
+        .replace('[model]\nname = "x"', '[model]\nfactory = "stuck_models:stuck"')
+        .replace("amp = 0.2", "value = [0.0, 0.0]")
+        .replace('name = "lq_exact"', 'name = "transcription"')
+    )
+    (tmp_path / "stuck_v1.toml").write_text(text)
+    lines = {}
+    for command in ("show", "run"):
+        res = subprocess.run(
+            [sys.executable, "-m", "harness", command, "stuck_v1.toml", "--plugin", str(module)],
+            cwd=tmp_path,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
+            capture_output=True,
+            text=True,
+            timeout=SUBPROCESS_TIMEOUT,
+        )
+        assert res.returncode == 2, (command, res.stdout, res.stderr)
+        err = [line for line in res.stderr.splitlines() if "error" in line]
+        assert len(err) == 1 and "Traceback" not in res.stderr, res.stderr
+        lines[command] = err[0]
+    assert lines["show"] == lines["run"]
+    assert "stuck_v1.toml: ocp: rejected for this model:" in lines["show"]
+    assert "(overridden)" not in lines["run"]
+    assert "ocp.terminal = 'none' (or 'explicit' with P and alpha)" in lines["show"]
