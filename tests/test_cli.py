@@ -277,3 +277,17 @@ def test_parse_override_reads_toml_values_and_bare_words():
     assert parse_override("controller.delay_source=true") == ("controller.delay_source", True)
     with pytest.raises(ScenarioError, match="expected a TOML value"):
         parse_override("run.x0=[1, 2")
+
+
+def test_an_unknown_name_that_is_no_typo_says_how_to_load_a_plugin(capsys):
+    from harness import cli
+
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "plant.kind=pendulum_true"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown plant kind 'pendulum_true'" in err and "--plugin MODULE" in err
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "model.name=my_arm"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown nominal model 'my_arm'" in err and "--plugin MODULE" in err
+    assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "plant.kind=od"]) == 2
+    err = capsys.readouterr().err
+    assert "did you mean 'ode'?" in err and "--plugin" not in err  # a typo, not a plugin
