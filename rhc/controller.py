@@ -561,7 +561,9 @@ class PredictAheadController(_DeferredController):
                 corr = extremal.correct(pending.data, x - pending.x_pred, self.period)
                 info["correction_time"] = time.perf_counter() - start
                 info["du_max"] = corr.du_max
-                if self.settings.correction_enabled:
+                if not math.isfinite(corr.du_max):  # e.g. a sweep that overflowed
+                    reason = "correction not finite, nominal input applied"
+                elif self.settings.correction_enabled:
                     schedule = CorrectedInput(corr)
 
         start = time.perf_counter()

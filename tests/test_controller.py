@@ -185,6 +185,26 @@ def test_correction_switched_off_is_exactly_unmodified(lq_solver):
     assert all(d.info["du_max"] > 0 for d in dc[1:])  # the correction was computed, not applied
 
 
+def test_a_non_finite_correction_applies_the_nominal_plan_with_a_reason(monkeypatch, lq_solver):
+    """A correction that overflowed (non-finite du) is not applied: unmodified's input, a reason."""
+    from rhc import extremal
+
+    g = np.array([0.1, 0.3, -0.2, 0.2])
+    _, _, uu = _simulate(make_controller(_settings("unmodified"), lq_solver), X0, 4, g)
+    real = extremal.correct
+
+    def overflowed(data, dx0, period):
+        corr = real(data, dx0, period)
+        monkeypatch.setattr(type(corr), "du_max", property(lambda self: float("nan")))
+        return corr
+
+    monkeypatch.setattr(extremal, "correct", overflowed)
+    _, dc, uc = _simulate(make_controller(_settings("corrected"), lq_solver), X0, 4, g)
+    assert np.array_equal(uc, uu)  # bitwise the nominal schedule
+    assert [d.fallback for d in dc[1:]] == ["correction not finite, nominal input applied"] * 3
+    assert np.all(np.isfinite(uc))
+
+
 class _ScriptedSolver:
     """Wraps a solver; chosen calls sleep (to overrun h) or fail."""
 
