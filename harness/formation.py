@@ -54,7 +54,7 @@ SHAPES = ("square", "wedge", "swap", "grid", "line")
 """Formation shapes: ``square`` (a ring of ``N`` on a square's perimeter; 4: its corners),
 ``wedge`` (a V behind a tip rover), ``swap`` (start on a circle, each slot the antipode of the
 start), ``grid`` (a square grid), ``line`` (side by side along y)."""
-STARTS = ("scattered", "circle")
+STARTS = ("scattered", "circle", "shifted")
 
 
 class FormationScenarioError(ValueError):
@@ -82,14 +82,15 @@ class FormationSpec:
     and for the collision penalty."""
     start: str = "scattered"
     """Start layout: ``scattered`` (uniform in a disc of ``start_radius`` at least
-    ``start_separation`` apart, from the run seed) or ``circle`` (evenly on a circle of
-    ``start_radius``, jittered by ``start_jitter`` from the seed)."""
+    ``start_separation`` apart, from the run seed), ``circle`` (evenly on a circle of
+    ``start_radius``) or ``shifted`` (the slots moved by ``start_radius`` along x); the last
+    two jittered by ``start_jitter`` per axis from the seed."""
     start_radius: float = 3.0
     """Radius in m of the start disc or circle."""
     start_separation: float = 1.2
     """Smallest distance in m between two scattered starts."""
     start_jitter: float = 0.0
-    """Half width in m of the uniform jitter of circle starts (per axis)."""
+    """Half width in m of the uniform jitter of circle and shifted starts (per axis)."""
     period: float = 0.1
     """Control period in s."""
     horizon: int = 20
@@ -190,8 +191,10 @@ class FormationSpec:
     def starts(self, rng: np.random.Generator) -> np.ndarray:
         """Start positions ``(N, 2)`` m (drawn from ``rng``)."""
         n, c = self.n_rovers, np.array(self.centre, dtype=float)
-        if self.start == "circle":
+        if self.start in ("circle", "shifted"):
             jitter = rng.uniform(-self.start_jitter, self.start_jitter, (n, 2))
+            if self.start == "shifted":
+                return c + self.offsets() + [self.start_radius, 0.0] + jitter
             return c + _circle(n, self.start_radius) + jitter
         pts: list[np.ndarray] = []
         for _ in range(10000 * n):
@@ -528,3 +531,101 @@ def compare_formation(
 ) -> dict[str, FormationLog]:
     """Every mode of ``scenario`` (or ``modes``) on ``seed``, each on a fresh plant."""
     return {m: run_formation(scenario, m, seed) for m in (modes or scenario.run.modes)}
+
+
+def scaling_scenario(n_rovers: int, duration: float) -> FormationScenario:
+    """The scaling benchmark's formation: ``N`` rovers on a 1.5 m grid driving 2 m along -x
+    into the same grid, line cost and communication graphs (each rover talks to two), no
+    collision penalty (the rovers move in parallel), nominal rovers (no draws)."""
+    return parse_formation(
+        {
+            "name": f"formation_scaling_{n_rovers}_v1",
+            "formation": {
+                "n_rovers": n_rovers,
+                "shape": "grid",
+                "spacing": 1.5,
+                "graph": "line",
+                "comm_graph": "line",
+                "start": "shifted",
+                "start_radius": 2.0,
+            },
+            "plant": {"dt": 0.002},
+            "run": {"duration": duration, "seeds": [0], "modes": ["distributed"]},
+        },
+        f"scaling benchmark N = {n_rovers}",
+    )
+
+
+def scaling_rows(
+    ns: Sequence[int], duration: float, mode: str = "distributed"
+) -> list[dict[str, float]]:
+    """Closed-loop real-time factor and cost per physics step for each ``N`` in ``ns``.
+
+    Each row: ``n_rovers``, ``rtf`` (simulated / wall time of the loop), ``us_per_physics_step``
+    (wall time per physics step, controller included), ``us_per_rover_step`` (that / N),
+    ``solve_ms_per_period`` (all rovers' controller time per period) and
+    ``mj_step_us`` (a bare ``mj_step`` of the same world, the physics floor). ``N = 1`` is
+    run as two rovers' worth of nothing: the single rover plant is not a formation, so the
+    row is the one-rover MuJoCo plant under the same per-rover LQ (centralised on one rover).
+    """
+    import mujoco
+
+    rows = []
+    for n in ns:
+        if n == 1:
+            rows.append(_single_rover_row(duration))
+            continue
+        sc = scaling_scenario(n, duration)
+        plant = build_formation_plant(sc, 0)
+        log = run_formation(sc, mode, 0, plant)
+        steps = (len(log.t) - 1) * int(round(sc.formation.period / plant.dt))
+        t0 = time.perf_counter()
+        for _ in range(500):
+            mujoco.mj_step(plant.model, plant.data)
+        bare = (time.perf_counter() - t0) / 500
+        rows.append(
+            {
+                "n_rovers": float(n),
+                "rtf": float(log.t[-1] / log.wall_time),
+                "us_per_physics_step": log.wall_time / steps * 1e6,
+                "us_per_rover_step": log.wall_time / steps / n * 1e6,
+                "solve_ms_per_period": float(log.solve_time.sum(axis=1).mean() * 1e3),
+                "mj_step_us": bare * 1e6,
+                "final_error_max": formation_metrics(log)["final_error_max"],
+            }
+        )
+    return rows
+
+
+def _single_rover_row(duration: float) -> dict[str, float]:
+    """The ``N = 1`` row: the one-rover plant driven 2 m by the same per-rover LQ."""
+    import mujoco
+
+    from harness.plants import mujoco_rover
+    from rhc.models import double_integrator_2d
+
+    plant = mujoco_rover.build(mujoco_rover.Params(), double_integrator_2d())
+    problem = FormationProblem(offsets=np.zeros((1, 2)))
+    ctrl = CentralisedFormationRHC(problem)
+    plant.reset(np.array([-2.0, 0.0, 0.0, 0.0]), np.random.default_rng(0))
+    steps = int(round(problem.period / plant.dt))
+    periods = int(round(duration / problem.period))
+    x = plant.measure()
+    start = time.perf_counter()
+    for _ in range(periods):
+        u = np.clip(ctrl.solve(x).u[0], -2.0, 2.0)
+        x = plant.advance(ConstantInput(u), steps).x[-1]
+    wall = time.perf_counter() - start
+    t0 = time.perf_counter()
+    for _ in range(500):
+        mujoco.mj_step(plant.model, plant.data)
+    bare = (time.perf_counter() - t0) / 500
+    return {
+        "n_rovers": 1.0,
+        "rtf": periods * problem.period / wall,
+        "us_per_physics_step": wall / (periods * steps) * 1e6,
+        "us_per_rover_step": wall / (periods * steps) * 1e6,
+        "solve_ms_per_period": math.nan,
+        "mj_step_us": bare * 1e6,
+        "final_error_max": float(np.hypot(x[0], x[2])),
+    }

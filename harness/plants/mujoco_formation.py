@@ -40,7 +40,6 @@ Per-step channels in :attr:`PlantSegment.extra` (``N`` rovers):
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
@@ -406,57 +405,80 @@ def _descends(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
 
 
 class _FailureRules:
-    """The single rover's failure rules for ``N`` rovers at once (timers per rover)."""
+    """The single rover's failure rules (flip, wheels spinning in place, chassis spin) for
+    ``N`` rovers, evaluated on a whole segment's states at once.
+
+    The timers count physics steps (a duration ``D`` is exceeded after more than
+    ``D / dt`` consecutive steps above the threshold, to 1e-9 of a step); they carry over
+    from one segment to the next.
+    """
 
     def __init__(self, params: Params, names: list[str]) -> None:
         self.params, self.names = params, names
         self._cos_max_tilt = math.cos(params.max_tilt)
+        self._slip_steps = params.slip_duration / params.dt + 1e-9
+        self._spin_steps = params.spin_duration / params.dt + 1e-9
         self.reset()
 
     def reset(self) -> None:
         """Timers to zero."""
         n = len(self.names)
-        self.slip_time = np.zeros((2, n))  # s above slip_speed (right, left)
-        self.spin_time = np.zeros(n)  # s above spin_rate
+        self.slip_count = np.zeros((2, n), dtype=np.int64)  # steps above slip_speed
+        self.spin_count = np.zeros(n, dtype=np.int64)  # steps above spin_rate
 
-    def check(
-        self,
-        t: float,
-        elapsed: bool,
-        tilt_cos: np.ndarray,
-        slip: np.ndarray,
-        w: np.ndarray,
-    ) -> PlantFailure | None:
-        """The first failing rover's failure at the state read at ``t`` s, or None.
+    def first_failure(
+        self, t: np.ndarray, tilt_cos: np.ndarray, slip: np.ndarray, w: np.ndarray
+    ) -> tuple[int, PlantFailure | None]:
+        """The first state of a segment at which a rule fires, and its failure.
 
         Args:
-            t: Time of the state in s.
-            elapsed: Whether one physics step passed since the last check.
-            tilt_cos: ``(N,)`` cosines of the chassis tilts; slip: ``(2, N)`` wheel slip
-                (right, left) in m/s; w: ``(N,)`` yaw rates in rad/s.
+            t: State times ``(k,)`` in s; row 0 ended the previous segment (its timers are
+                counted already).
+            tilt_cos: ``(k, N)`` cosines of the chassis tilts; slip: ``(k, 2, N)`` wheel slip
+                (right, left) in m/s; w: ``(k, N)`` yaw rates in rad/s.
+
+        Returns:
+            ``(k, None)`` when no rule fires (the timers then advanced over the segment), else
+            the row and the failure naming the first failing rover (timers left as they were:
+            a failed plant is reset before it runs again).
         """
-        p = self.params
-        if elapsed:
-            self.slip_time = (self.slip_time + p.dt) * (np.abs(slip) > p.slip_speed)
-            self.spin_time = (self.spin_time + p.dt) * (np.abs(w) > p.spin_rate)
-        if (
-            tilt_cos.min() >= self._cos_max_tilt
-            and self.slip_time.max() <= p.slip_duration
-            and self.spin_time.max() <= p.spin_duration
-        ):
-            return None
+        p, k = self.params, t.size
+        slip_run = _runs(np.abs(slip[1:]) > p.slip_speed, self.slip_count)
+        spin_run = _runs(np.abs(w[1:]) > p.spin_rate, self.spin_count)
         flipped = tilt_cos < self._cos_max_tilt
-        slipping = (self.slip_time > p.slip_duration).any(axis=0)
-        spinning = self.spin_time > p.spin_duration
-        k = int(np.flatnonzero(flipped | slipping | spinning)[0])
-        if flipped[k]:
-            tilt = math.acos(max(-1.0, min(1.0, float(tilt_cos[k]))))
+        slipping = np.zeros((k, len(self.names)), dtype=bool)
+        spinning = np.zeros_like(slipping)
+        slipping[1:] = (slip_run > self._slip_steps).any(axis=1)
+        slipping[0] = (self.slip_count > self._slip_steps).any(axis=0)
+        spinning[1:] = spin_run > self._spin_steps
+        spinning[0] = self.spin_count > self._spin_steps
+        bad = flipped | slipping | spinning
+        if not bad.any():
+            if k > 1:
+                self.slip_count, self.spin_count = slip_run[-1], spin_run[-1]
+            return k, None
+        row = int(np.flatnonzero(bad.any(axis=1))[0])
+        rover = int(np.flatnonzero(bad[row])[0])
+        if flipped[row, rover]:
+            tilt = math.acos(max(-1.0, min(1.0, float(tilt_cos[row, rover]))))
             cause = _flip_cause(tilt, p.max_tilt)
-        elif slipping[k]:
-            cause = _slip_cause(float(np.abs(slip[:, k]).max()), p)
+        elif slipping[row, rover]:
+            cause = _slip_cause(float(np.abs(slip[row, :, rover]).max()), p)
         else:
-            cause = _spin_cause(float(w[k]), p)
-        return PlantFailure(t, f"{self.names[k]}: {cause}")
+            cause = _spin_cause(float(w[row, rover]), p)
+        return row, PlantFailure(float(t[row]), f"{self.names[rover]}: {cause}")
+
+
+def _runs(above: np.ndarray, carry: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of True ending at each row of ``above`` ``(m, ...)`` (0 where
+    False), a run at the start continuing ``carry`` (the count before row 0)."""
+    m = above.shape[0]
+    if m == 0:
+        return np.zeros((0, *carry.shape), dtype=np.int64)
+    idx = np.arange(m).reshape((m,) + (1,) * carry.ndim)
+    last_false = np.maximum.accumulate(np.where(above, -1, idx), axis=0)
+    run = idx - last_false
+    return np.where(last_false < 0, run + carry, run) * above
 
 
 class MujocoFormationPlant:
@@ -493,6 +515,7 @@ class MujocoFormationPlant:
         )
         self._m_eff = np.array([k.m_eff for k in c])
         self._rules = _FailureRules(params, self.physics.names)
+        self._off_diag = ~np.eye(n, dtype=bool)
         self.collisions: list[tuple[float, int, int]] = []
         self._time = 0.0
         self.failure: PlantFailure | None = None
@@ -617,87 +640,155 @@ class MujocoFormationPlant:
 
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
         """Run ``n_steps`` physics steps applying ``schedule(tau)`` ``(2 N,)`` (held over each
-        step), all rovers in each ``mj_step``; see the contract in :mod:`harness.plants.base`."""
+        step), all rovers in each ``mj_step``; see the contract in :mod:`harness.plants.base`.
+
+        A physics step does only what the next input needs (one gather of the sensor values,
+        the heading and speed, the vectorised input map, the motor commands) and what cannot
+        wait (MuJoCo's warnings, the contact test); the failure rules and the logged channels
+        are evaluated on the whole segment's gathered rows afterwards. A failure found there
+        ends the segment at the state where its rule fired (the steps MuJoCo ran after it are
+        discarded: the failure sticks, so they are never seen).
+        """
         n = check_n_steps(n_steps)
         if self.failure is not None:
             return self._stopped(self.failure)
-        physics, rules, dt, nr = self.physics, self._rules, self.dt, self.n_rovers
+        physics, dt, nr = self.physics, self.dt, self.n_rovers
         mass, inertia, la = self._mass, self._inertia, self._la
         half_r, track, gear = self._half_r, self._half_track, self._gear_nominal
         disturbance = self.disturbance
         t0 = self._time
         u_all = sample_schedule(schedule, n, dt, self.nu)
-        t: list[float] = []
+        n_good = n
+        if u_all is not None:
+            bad_u = np.flatnonzero(~np.isfinite(u_all).all(axis=1))
+            n_good = int(bad_u[0]) if bad_u.size else n
+        sd, gather, x_idx = physics._sd, physics._gather, physics._x_idx
+        qvel, wheel_dofs, qpos, qpos_idx = (
+            physics._qvel,
+            physics._wheel_dofs,
+            physics._qpos,
+            physics._qpos_idx,
+        )
+        warned, step, reach2 = physics.warned, physics.step, 2.0 * physics.reach
+        rows: list[np.ndarray] = []
         xs: list[np.ndarray] = []
+        wheel_rates: list[np.ndarray] = []
+        poses: list[np.ndarray] = []
         us: list[np.ndarray] = []
-        nodes: dict[str, list] = {key: [] for key in _NODE_CHANNELS}
         torque: list[np.ndarray] = []
+        contacts: list[float] = []
         fext = np.zeros((n, 2 * nr))
         failure = None
         physics.step1()
         for i in range(n + 1):
             ti = t0 + i * dt
-            if physics.warned():
+            if warned():
                 failure = PlantFailure(ti, physics.warning_cause())
                 break
-            if not physics.finite():
-                failure = PlantFailure(ti, "non-finite rover state")
-                break
-            x, th, v, w, tilt_cos, slip = physics.sense()
-            sep = _min_separation(x[0::4], x[2::4])
-            t.append(ti)
+            g, x = sd[gather], sd[x_idx]
+            rows.append(g)
             xs.append(x)
-            nodes["qpos"].append(physics.qpos_all())
-            nodes["heading"].append(th)
-            nodes["yaw_rate"].append(w)
-            nodes["wheel_slip"].append(slip.T.ravel())
-            nodes["min_separation"].append(sep)
-            nodes["rover_contacts"].append(self._note_contacts(ti, sep))
-            failure = rules.check(ti, i > 0, tilt_cos, slip, w)
-            if failure is not None or i == n:
+            wheel_rates.append(qvel[wheel_dofs])
+            poses.append(qpos[qpos_idx])
+            z = x[0::4] + 1j * x[2::4]
+            sep = float(np.abs(z[:, None] - z[None, :]).min(initial=np.inf, where=self._off_diag))
+            contacts.append(0.0 if sep > reach2 else float(self._note_contacts(ti, sep)))
+            if i == n:
                 break
-            u = input_at(schedule, i * dt, self.nu) if u_all is None else u_all[i]
-            if not np.all(np.isfinite(u)):
+            if i >= n_good:
+                u = u_all[i]
                 failure = PlantFailure(ti, f"input not finite at t = {ti:.6g} s: u = {u.tolist()}")
                 break
-            us.append(np.array(u, dtype=float))
+            if u_all is None:
+                u = input_at(schedule, i * dt, self.nu)
+                if not np.isfinite(u).all():
+                    failure = PlantFailure(
+                        ti, f"input not finite at t = {ti:.6g} s: u = {u.tolist()}"
+                    )
+                    break
+            else:
+                u = u_all[i]
+            us.append(u)
+            th = np.arctan2(g[3], g[2])
+            c, s_ = np.cos(th), np.sin(th)
+            v, w = c * g[0] + s_ * g[1], g[4]
             force, tq = _input_to_wrench(np, u[0::2], u[1::2], th, v, w, mass, inertia, la)
             if disturbance is not None:
                 for k in range(nr):
-                    g = np.asarray(disturbance(ti, x[4 * k : 4 * k + 4], u[2 * k : 2 * k + 2]))
-                    g = g.reshape(4)
-                    fext[i, 2 * k : 2 * k + 2] = self._m_eff[k] * g[1], self._m_eff[k] * g[3]
-                    physics.push(k, self._m_eff[k] * g[1], self._m_eff[k] * g[3])
-            cmd_r = half_r * (force + tq / track) / gear
-            cmd_l = half_r * (force - tq / track) / gear
-            torque.append(physics.step(cmd_r, cmd_l).reshape(-1))
-        k = len(t)
+                    gk = np.asarray(disturbance(ti, x[4 * k : 4 * k + 4], u[2 * k : 2 * k + 2]))
+                    gk = gk.reshape(4)
+                    fx, fy = self._m_eff[k] * gk[1], self._m_eff[k] * gk[3]
+                    fext[i, 2 * k : 2 * k + 2] = fx, fy
+                    physics.push(k, fx, fy)
+            tq_b = tq / track
+            torque.append(step(half_r * (force + tq_b) / gear, half_r * (force - tq_b) / gear))
+        return self._segment(t0, rows, xs, wheel_rates, poses, us, torque, contacts, fext, failure)
+
+    def _segment(
+        self,
+        t0: float,
+        rows: list[np.ndarray],
+        xs: list[np.ndarray],
+        wheel_rates: list[np.ndarray],
+        poses: list[np.ndarray],
+        us: list[np.ndarray],
+        torque: list[np.ndarray],
+        contacts: list[float],
+        fext: np.ndarray,
+        failure: PlantFailure | None,
+    ) -> PlantSegment:
+        """The segment from the gathered per-state rows: the non-finite check, the failure
+        rules, the channels; the plant's state set to the last good row."""
+        dt, nr = self.dt, self.n_rovers
+        k = len(xs)
+        t = t0 + np.arange(k) * dt
+        if k:
+            g = np.array(rows)  # (k, 10, N)
+            x_arr = np.array(xs)
+            qv = np.array(wheel_rates)  # (k, 2, N)
+            finite = np.isfinite(x_arr).all(axis=1) & np.isfinite(g).all(axis=(1, 2))
+            finite &= np.isfinite(qv).all(axis=(1, 2))
+            if not finite.all():
+                k = int(np.flatnonzero(~finite)[0])
+                failure = PlantFailure(float(t0 + k * dt), "non-finite rover state")
+                g, x_arr, qv, t = g[:k], x_arr[:k], qv[:k], t[:k]
         if k == 0:
             self.failure = failure
             return self._stopped(failure)
+        th = np.arctan2(g[:, 3], g[:, 2])
+        c, s = np.cos(th), np.sin(th)
+        slip = qv * self.physics.radius - (c[:, None] * g[:, 6:8] + s[:, None] * g[:, 8:10])
+        row, rule = self._rules.first_failure(t, g[:, 5], slip, g[:, 4])
+        if rule is not None:
+            k, failure = row + 1, rule
+            x_arr, g, th, slip, t = x_arr[:k], g[:k], th[:k], slip[:k], t[:k]
+            self.collisions = [c_ for c_ in self.collisions if c_[0] <= t[-1]]
         m = k - 1
-        x_arr = np.array(xs).reshape(k, self.nx)
         u_arr = np.array(us[:m], dtype=float).reshape(m, self.nu)
-        vel = np.column_stack((x_arr[:, 1::4], x_arr[:, 3::4]))  # (k, 2N): all vx, then all vy
-        accel_split = np.diff(vel, axis=0) / dt
-        accel = np.empty((m, 2 * nr))
-        accel[:, 0::2], accel[:, 1::2] = accel_split[:, :nr], accel_split[:, nr:]
+        vel = np.empty((k, 2 * nr))
+        vel[:, 0::2], vel[:, 1::2] = x_arr[:, 1::4], x_arr[:, 3::4]
+        accel = np.diff(vel, axis=0) / dt
+        pos = x_arr[:, 0::4] + 1j * x_arr[:, 2::4]
+        sep = np.abs(pos[:, :, None] - pos[:, None, :]).min(
+            axis=(1, 2), initial=np.inf, where=self._off_diag
+        )
         extra = {
             "accel": accel,
             "g": accel - u_arr,
             "wheel_torque": np.array(torque[:m], dtype=float).reshape(m, 2 * nr),
             "external_force": fext[:m].copy(),
+            "qpos": np.array(poses[:k], dtype=float),
+            "heading": th,
+            "yaw_rate": g[:, 4].copy(),
+            "wheel_slip": slip.transpose(0, 2, 1).reshape(k, 2 * nr),
+            "min_separation": sep,
+            "rover_contacts": np.array(contacts[:k], dtype=float),
         }
-        for key, rows in nodes.items():
-            extra[key] = np.array(rows[:k], dtype=float)
-        extra["rover_contacts"] = extra["rover_contacts"].reshape(k)
-        self._time = t[-1]
+        self._time = float(t[-1])
         self.failure = failure
         self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
         self._x = x_arr[-1].copy()
-        return PlantSegment(
-            t=np.array(t, dtype=float), x=x_arr, u=u_arr, extra=extra, failure=failure
-        )
+        return PlantSegment(t=t, x=x_arr, u=u_arr, extra=extra, failure=failure)
 
     def _stopped(self, failure: PlantFailure | None) -> PlantSegment:
         nr = self.n_rovers
@@ -706,16 +797,11 @@ class MujocoFormationPlant:
 
 
 def _min_separation(px: np.ndarray, py: np.ndarray) -> float:
-    """The smallest distance in m between two of the points ``(px[k], py[k])``."""
-    i, j = _pairs(px.size)
-    dx, dy = px[i] - px[j], py[i] - py[j]
-    return math.sqrt(float((dx * dx + dy * dy).min()))
-
-
-@functools.cache
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The index pairs ``i < j`` of ``n`` points."""
-    return np.triu_indices(n, 1)
+    """The smallest distance in m between two of the points ``(px[k], py[k])`` (as complex
+    numbers, the same arithmetic as the per-step test in ``advance``)."""
+    z = px + 1j * py
+    off = ~np.eye(z.size, dtype=bool)
+    return float(np.abs(z[:, None] - z[None, :]).min(initial=np.inf, where=off))
 
 
 def build(
