@@ -17,7 +17,7 @@ import numpy as np
 
 from harness.plants import build_plant
 from harness.plants.base import Disturbance, Plant
-from harness.scenario import Scenario, ScenarioError
+from harness.scenario import OCPSpec, Scenario, ScenarioError
 from rhc.controller import Controller
 from rhc.models import MODELS, NominalModel, make_model
 from rhc.ocp import OCP
@@ -101,8 +101,33 @@ def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | No
         u_lb=spec.u_lb,
         u_ub=spec.u_ub,
         terminal_alpha=alpha,
+        **_nonlinear_parts(spec, model),
     )
     return ocp, ingredients
+
+
+def _nonlinear_parts(spec: OCPSpec, model: NominalModel) -> dict:
+    """``G``, ``g`` of ``[ocp.wheels]`` and the ``reference`` of ``[ocp.reference]`` (the
+    lemniscate with the model's ``M``, ``J``); empty when the file has neither."""
+    out: dict = {}
+    if spec.wheels is not None:
+        from rhc.ocp import differential_drive_rows
+
+        w = spec.wheels
+        out["G"], out["g"] = differential_drive_rows(
+            w.radius, w.half_track, w.torque_limit, w.speed_limit
+        )
+    if spec.reference is not None:
+        from rhc.references import lemniscate
+
+        ref = spec.reference
+        mass, inertia = model.params.get("M"), model.params.get("J")
+        if mass is None or inertia is None:
+            raise ValueError(
+                f"[ocp.reference] needs a model with params M and J, not {model.name!r}"
+            )
+        out["reference"] = lemniscate(ref.half_width, ref.period, mass, inertia, ref.center)
+    return out
 
 
 def describe_setup(scenario: Scenario) -> list[str]:

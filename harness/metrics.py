@@ -521,3 +521,55 @@ def window_costs(t: Any, x: Any, u: Any, Q: Any, R: Any, window: float) -> np.nd
 def as_json_ready(metrics: Mapping[str, float]) -> dict[str, float | None]:
     """Metrics with non-finite values replaced by None (strict JSON has no NaN / Infinity)."""
     return {k: (float(v) if math.isfinite(float(v)) else None) for k, v in metrics.items()}
+
+
+def tracking_metrics(
+    t: Any,
+    x: Any,
+    u: Any,
+    reference: Any,
+    Q: Any,  # noqa: N803 - matrix name from the thesis
+    R: Any,  # noqa: N803
+    wheel_torque: Any = None,
+    torque_limit: float | None = None,
+) -> dict[str, float]:
+    """Metrics of a dynamic-unicycle run against its reference (``rhc.ocp.Reference``, or
+    None for the origin): ``x (N+1, 5)`` ``[x, y, th, v, w]`` on ``t (N+1,)``, ``u (N, 2)``.
+
+    Returns:
+        ``tracking_rms`` (m, RMS over time of ``|p - p_r|``), ``lateral_max`` (m, largest
+        ``|-sin th_r (x - x_r) + cos th_r (y - y_r)|``), ``final_position_error`` (m) and
+        ``final_heading_error`` (rad, wrapped to ``[-pi, pi]``) at the last sample,
+        ``tracking_cost`` (``int (x - x_r)'Q(x - x_r) + (u - u_r)'R(u - u_r) dt``) and, with
+        ``wheel_torque (N, 2)`` and ``torque_limit`` (N m), ``torque_saturation_time`` (s with
+        a wheel within 0.1 % of the limit).
+    """
+    t, x = _grid(t, x)
+    n = len(t)
+    u = _inputs(u, n - 1, 2)
+    if reference is None:
+        xr, ur = np.zeros_like(x), np.zeros((n, u.shape[1]))
+    else:
+        pairs = [reference.at(ti) for ti in t]
+        xr = np.array([p[0] for p in pairs])
+        ur = np.array([p[1] for p in pairs])
+    e = x - xr
+    pos = np.hypot(e[:, 0], e[:, 1])
+    lat = -np.sin(xr[:, 2]) * e[:, 0] + np.cos(xr[:, 2]) * e[:, 1]
+    q, r = np.asarray(Q, dtype=float), np.asarray(R, dtype=float)
+    eu = u - ur[:-1]
+    stage = np.einsum("ij,jk,ik->i", e, q, e)
+    stage_u = np.einsum("ij,jk,ik->i", eu, r, eu)
+    dt = np.diff(t)
+    out = {
+        "tracking_rms": float(np.sqrt(_trapz(pos**2, t) / (t[-1] - t[0]))),
+        "lateral_max": float(np.max(np.abs(lat))),
+        "final_position_error": float(pos[-1]),
+        "final_heading_error": float(abs((e[-1, 2] + np.pi) % (2 * np.pi) - np.pi)),
+        "tracking_cost": float(_trapz(stage, t) + np.sum(stage_u * dt)),
+    }
+    if wheel_torque is not None and torque_limit is not None:
+        tq = np.abs(np.asarray(wheel_torque, dtype=float)).reshape(-1, 2)
+        sat = np.max(tq, axis=1) >= (1 - 1e-3) * float(torque_limit)
+        out["torque_saturation_time"] = float(np.sum(dt[: len(sat)][sat]))
+    return out

@@ -156,6 +156,43 @@ class ModelSpec:
 
 
 @dataclass(frozen=True)
+class WheelSpec:
+    """``[ocp.wheels]``: ``|tau_r|, |tau_l| <= torque_limit`` and optionally
+    ``|omega_r|, |omega_l| <= speed_limit`` through the wheel geometry (dynamic unicycle).
+
+    Attributes:
+        radius: Wheel radius in m. half_track: Half the wheel distance in m.
+        torque_limit: Wheel torque limit in N m. speed_limit: Wheel speed limit in rad/s or
+            None.
+    """
+
+    radius: float
+    half_track: float
+    torque_limit: float
+    speed_limit: float | None = None
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    """``[ocp.reference]``: ``kind = "lemniscate"`` (:func:`rhc.references.lemniscate`, with
+    the nominal model's ``M`` and ``J``).
+
+    Attributes:
+        kind: ``"lemniscate"``. half_width: ``a`` in m. period: One loop in s.
+        center: Centre ``(x, y)`` in m.
+    """
+
+    kind: str
+    half_width: float
+    period: float
+    center: tuple[float, float] = (0.0, 0.0)
+
+
+REFERENCE_KINDS = ("lemniscate",)
+"""Kinds of ``[ocp.reference]``."""
+
+
+@dataclass(frozen=True)
 class OCPSpec:
     """The optimal control problem, as stored in the file.
 
@@ -170,6 +207,10 @@ class OCPSpec:
         terminal_set: Impose ``x(T)'Px <= alpha``.
         u_min: Lower input bound ``(nu,)`` or None (unbounded).
         u_max: Upper input bound ``(nu,)`` or None (unbounded).
+        wheels: ``[ocp.wheels]``, the differential drive's wheel limits as linear rows
+            (:func:`rhc.ocp.differential_drive_rows`), or None.
+        reference: ``[ocp.reference]``, a time-varying reference (:mod:`rhc.references`), or
+            None (regulation to the origin).
     """
 
     horizon: float
@@ -182,6 +223,8 @@ class OCPSpec:
     terminal_set: bool = False
     u_min: tuple[float, ...] | None = None
     u_max: tuple[float, ...] | None = None
+    wheels: WheelSpec | None = None
+    reference: ReferenceSpec | None = None
 
     @property
     def Q_array(self) -> np.ndarray:  # noqa: N802 - matrix name from the thesis
@@ -698,7 +741,52 @@ _OCP_KEYS = (
     "terminal_set",
     "u_min",
     "u_max",
+    "wheels",
+    "reference",
 )
+
+
+def _parse_wheels(value: Any) -> WheelSpec:
+    if not isinstance(value, dict):
+        raise FieldError("ocp.wheels", f"found {describe(value)}; expected a table")
+    check_keys(value, "ocp.wheels", ("radius", "half_track", "torque_limit", "speed_limit"))
+    got = {
+        key: _number(
+            require(value, key, "ocp.wheels", "a number > 0"), f"ocp.wheels.{key}", positive=True
+        )
+        for key in ("radius", "half_track", "torque_limit")
+    }
+    speed = value.get("speed_limit")
+    if speed is not None:
+        speed = _number(speed, "ocp.wheels.speed_limit", positive=True)
+    return WheelSpec(**got, speed_limit=speed)
+
+
+def _parse_reference(value: Any) -> ReferenceSpec:
+    if not isinstance(value, dict):
+        raise FieldError("ocp.reference", f"found {describe(value)}; expected a table")
+    check_keys(value, "ocp.reference", ("kind", "half_width", "period", "center"))
+    kind = _string(value, "kind", "ocp.reference", "a reference kind, e.g. 'lemniscate'")
+    if kind not in REFERENCE_KINDS:
+        raise FieldError(
+            "ocp.reference.kind",
+            f"found {describe(kind)}; expected one of {', '.join(REFERENCE_KINDS)}",
+        )
+    half_width = _number(
+        require(value, "half_width", "ocp.reference", "a size in m"),
+        "ocp.reference.half_width",
+        positive=True,
+    )
+    period = _number(
+        require(value, "period", "ocp.reference", "a time in s"),
+        "ocp.reference.period",
+        positive=True,
+    )
+    center = value.get("center", [0.0, 0.0])
+    arr = coerce_array(center, "ocp.reference.center", None)
+    if arr.shape != (2,):
+        raise FieldError("ocp.reference.center", f"found shape {arr.shape}; expected [x, y] in m")
+    return ReferenceSpec(kind, half_width, period, (float(arr[0]), float(arr[1])))
 
 
 def _parse_ocp(data: Mapping[str, Any], nx: int, nu: int) -> OCPSpec:
@@ -763,6 +851,8 @@ def _parse_ocp(data: Mapping[str, Any], nx: int, nu: int) -> OCPSpec:
         terminal_set=terminal_set,
         u_min=u_min,
         u_max=u_max,
+        wheels=_parse_wheels(table["wheels"]) if "wheels" in table else None,
+        reference=_parse_reference(table["reference"]) if "reference" in table else None,
     )
 
 

@@ -108,7 +108,9 @@ MODES = ("ideal", "delayed", "unmodified", "corrected")
 OBSERVER_MODES = tuple(f"{m}+observer" for m in MODES)
 """Each mode with disturbance estimation in its target and prediction (:mod:`rhc.offset_free`);
 their decisions report ``estimation_time`` and ``g_hat_<state>`` beside :data:`INFO_KEYS`."""
-ALL_MODES = MODES + OBSERVER_MODES
+NMPC_MODES = ("rti", "advanced_step")
+"""Nonlinear-MPC modes (real-time iteration, advanced-step NMPC), :mod:`rhc.nmpc_modes`."""
+ALL_MODES = MODES + OBSERVER_MODES + NMPC_MODES
 """Every mode :func:`make_controller` builds."""
 DELAY_SOURCES = ("simulated", "measured")
 """Where the computation delay comes from."""
@@ -434,10 +436,15 @@ class _BaseController:
         self._applied = None
         self._last_plan = None
 
-    def _solve(self, x0: np.ndarray) -> tuple[Plan, float]:
+    def _solve(self, x0: np.ndarray, t0: float = 0.0) -> tuple[Plan, float]:
+        """Solve from ``x0``; ``t0`` (s) is the plan's absolute start, given to the solver only
+        when the OCP has a time-varying reference."""
         warm = self._last_plan if self.settings.warm_start else None
         start = time.perf_counter()
-        plan = self.solver.solve(np.asarray(x0, dtype=float), warm_start=warm)
+        if self.solver.ocp.reference is None:
+            plan = self.solver.solve(np.asarray(x0, dtype=float), warm_start=warm)
+        else:
+            plan = self.solver.solve(np.asarray(x0, dtype=float), warm_start=warm, t0=t0)
         elapsed = time.perf_counter() - start
         if plan.success:
             self._last_plan = plan
@@ -470,7 +477,7 @@ class IdealController(_BaseController):
 
     def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
         """Solve from the measured ``x (nx,)`` and apply ``u*(0..h)``."""
-        plan, elapsed = self._solve(x)
+        plan, elapsed = self._solve(x, t)
         if plan.success:
             self._applied = _Applied(plan, t)
             return ControlDecision(
@@ -526,7 +533,7 @@ class DelayedController(_DeferredController):
             else:
                 self._applied = _Applied(pending.plan, t - self.period)
                 schedule = PlanInput(pending.plan, self.period)
-        plan, elapsed = self._solve(x)
+        plan, elapsed = self._solve(x, t)
         self._pending = _Pending(plan, None, None, self._missed(elapsed))
         return ControlDecision(schedule, plan.status.value, elapsed, reason, missed, _nan_info())
 
@@ -570,7 +577,7 @@ class PredictAheadController(_DeferredController):
         x_pred = self.predictor(x, schedule)
         info["prediction_time"] = time.perf_counter() - start
 
-        plan, elapsed = self._solve(x_pred)
+        plan, elapsed = self._solve(x_pred, t + self.period)
         busy = elapsed
         data, sweep_error = None, None
         if self.hamiltonian is not None and plan.success:  # set exactly when correcting
@@ -617,6 +624,12 @@ def make_controller(
         from rhc.offset_free import make_offset_free
 
         return make_offset_free(settings, solver, estimator)  # type: ignore[arg-type]
+    if settings.mode in NMPC_MODES:
+        from rhc.nmpc_modes import AdvancedStepController, RTIController
+
+        if settings.mode == "rti":
+            return RTIController(settings, solver)
+        return AdvancedStepController(settings, solver)
     if settings.mode == "ideal":
         return IdealController(settings, solver)
     if settings.mode == "delayed":

@@ -10,7 +10,13 @@ and its constructor; :func:`make_solver` builds one from an :class:`~rhc.ocp.OCP
 * ``"lq_exact"`` — Riccati oracle for the unconstrained linear problem,
   :class:`~rhc.solvers.lq_exact.FiniteHorizonLQ`;
 * ``"tpbvp_shooting"`` / ``"tpbvp_collocation"`` — indirect (Pontryagin) methods for
-  unconstrained-input problems, :mod:`rhc.solvers.tpbvp`.
+  unconstrained-input problems, :mod:`rhc.solvers.tpbvp`;
+* ``"nmpc"`` / ``"advanced_step"`` — IPOPT on the multiple-shooting NLP warm-started from the
+  shifted plan, and advanced-step NMPC (KKT sensitivity), :mod:`rhc.solvers.nmpc`;
+* ``"rti"`` — real-time iteration (one SQP step, condensed QP, DAQP), :mod:`rhc.solvers.rti`.
+
+Only the last three honour an OCP's linear constraints ``G [x; u] <= g`` and time-varying
+reference; :func:`make_solver` refuses them for the others with one line.
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ from rhc.solvers.bspline_flat import (
     BSplineFlatSolver,
 )
 from rhc.solvers.lq_exact import LQ_MAX_GRID, FiniteHorizonLQ, LQExactSettings
+from rhc.solvers.nmpc import AdvancedStepNMPC, NMPCSettings, NMPCSolver
+from rhc.solvers.rti import RTISettings, RTISolver
 from rhc.solvers.settings import SettingsError
 from rhc.solvers.tpbvp import (
     TPBVP_MAX_GRID,
@@ -48,6 +56,9 @@ SOLVERS: dict[str, tuple[type, type]] = {
     "lq_exact": (LQExactSettings, FiniteHorizonLQ),
     "tpbvp_shooting": (ShootingSettings, ShootingTPBVPSolver),
     "tpbvp_collocation": (CollocationSettings, CollocationTPBVPSolver),
+    "nmpc": (NMPCSettings, NMPCSolver),
+    "advanced_step": (NMPCSettings, AdvancedStepNMPC),
+    "rti": (RTISettings, RTISolver),
 }
 """Solver name -> (settings dataclass, solver class ``cls(ocp, settings)``).
 
@@ -91,6 +102,17 @@ def make_solver(name: str, ocp: OCP, settings: Any = None) -> OCPSolver:
             f"settings for solver {name!r} must be {cls.__name__}, a mapping or None, "
             f"got {type(settings).__name__}"
         )
+    for what, present, attr in (
+        (
+            "linear constraints G [x; u] <= g",
+            ocp.has_linear_constraints,
+            "honours_linear_constraints",
+        ),
+        ("a time-varying reference", ocp.reference is not None, "honours_reference"),
+    ):
+        if present and not getattr(ctor, attr, False):
+            able = sorted(n for n, (_, c) in SOLVERS.items() if getattr(c, attr, False))
+            raise ValueError(f"solver {name!r} cannot honour {what}; use one of {', '.join(able)}")
     return ctor(ocp, settings)
 
 
@@ -101,6 +123,11 @@ __all__ = [
     "SOLVERS",
     "TPBVP_MAX_GRID",
     "TRANSCRIPTION_MAX_INTERVALS",
+    "AdvancedStepNMPC",
+    "NMPCSettings",
+    "NMPCSolver",
+    "RTISettings",
+    "RTISolver",
     "BSplineFlatSettings",
     "BSplineFlatSolver",
     "CollocationSettings",

@@ -84,6 +84,8 @@ class _Prepared:
     cost_lin: float
     hw: np.ndarray  # full projected Hessian (n_w, n_w)
     gw: np.ndarray  # full gradient (n_w,)
+    hc: np.ndarray  # condensed Hessian (N nu, N nu)
+    a_c: np.ndarray  # condensed linear rows (m, N nu)
     model: daqp.Model
     time: float
 
@@ -256,10 +258,28 @@ class RTISolver:
             cost_lin,
             hw,
             gw,
+            hc,
+            a_c,
             model,
             0.0,
         )
         self._prepared.time = time.perf_counter() - start
+
+    def condensed_qp(
+        self, x0: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The feedback QP of the last :meth:`prepare` at ``x0 (nx,)``, for other QP solvers:
+        ``min 0.5 du'H du + f'du`` s.t. ``lower <= A du <= upper`` with ``A = [I; A_c]``
+        (the input box first, ``+-BIG`` for no bound). Raises RuntimeError: nothing prepared."""
+        prep = self._prepared
+        if prep is None:
+            raise RuntimeError("rti.condensed_qp needs a prepare first")
+        d0 = np.asarray(x0, dtype=float).reshape(-1) - prep.x_lin[0]
+        upper = prep.bu.copy()
+        if prep.b0.size:
+            upper[self._n_du :] = prep.b0 - prep.e @ d0
+        a_full = np.vstack([np.eye(self._n_du), prep.a_c])
+        return prep.hc.copy(), prep.gc0 + prep.gc @ d0, a_full, prep.bl.copy(), upper
 
     # ------------------------------------------------------------------ feedback
     def feedback(self, x0: np.ndarray) -> Plan:

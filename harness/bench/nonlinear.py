@@ -1,0 +1,186 @@
+"""Bench section ``nonlinear``: the rover's own nonlinear problem (``rover_unicycle_pose_v1``).
+
+Rows (all measured side by side in one process, the timed calls interleaved state by state):
+
+* full IPOPT solve (``"nmpc"``, warm-started from the shifted plan) vs one RTI period
+  (preparation + feedback) on the same NLP, and the feedback phase alone; targets: RTI at
+  least 20x faster, feedback median <= 100 us;
+* the feedback QP handed to DAQP (the RTI's choice), OSQP and qpOASES -- the measurement the
+  choice of DAQP rests on;
+* the on-line part of ``corrected`` (:func:`rhc.extremal.correct`) and of ``advanced_step``
+  (the sensitivity update) vs the full NMPC solve; target <= 10 %;
+* the closed loop with ``rti`` on the MuJoCo rover: real-time factor (simulated / wall time,
+  no rendering); target >= 20x.
+
+States: the nodes of an ideal NMPC closed loop on the nominal model from the scenario's
+``x0`` (so every warm start is the shifted plan of the previous period, as in the loop).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import osqp
+import scipy.sparse as spm
+
+from harness.bench.results import Results, summarize_samples
+
+SCENARIO = "rover_unicycle_pose_v1"
+TARGET_RTI_SPEEDUP = 20.0
+TARGET_FEEDBACK_S = 100e-6
+TARGET_ONLINE_SHARE = 0.10
+TARGET_RTI_REALTIME = 20.0
+
+
+def _loop_states(setup: Any, n: int) -> list[np.ndarray]:
+    """``n`` period-start states of an ideal NMPC closed loop on the nominal model."""
+    from rhc.controller import NominalPredictor
+
+    h = setup.scenario.controller.period
+    step = NominalPredictor(setup.model.f, h, 75)
+    x, plan, out = np.array(setup.scenario.run.x0, dtype=float), None, []
+    for _ in range(n):
+        out.append(x)
+        plan = setup.solver.solve(x, warm_start=plan)
+        x = step(x, lambda tau, p=plan: p.u_at(tau))
+    return out
+
+
+def _osqp_solver(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, up: np.ndarray):
+    prob = osqp.OSQP()
+    prob.setup(
+        spm.csc_matrix(np.triu(h)),
+        f,
+        spm.csc_matrix(a),
+        lo,
+        up,
+        verbose=False,
+        eps_abs=1e-8,
+        eps_rel=1e-8,
+        polishing=True,
+    )
+    return prob
+
+
+def bench_nonlinear(cfg: Any, res: Results) -> None:
+    """The rows of this section into ``res`` (``cfg.n_ipopt`` states, 8 to 30)."""
+    from harness.experiment import build_setup, run_mode
+    from harness.scenario import load_scenario
+    from rhc import extremal
+    from rhc.solvers.nmpc import AdvancedStepNMPC
+    from rhc.solvers.rti import RTISettings, RTISolver
+
+    sec = "nonlinear"
+    scenario = load_scenario(SCENARIO)
+    setup = build_setup(scenario)
+    ocp, h = setup.ocp, scenario.controller.period
+    n_states = min(30, max(8, int(cfg.n_ipopt)))  # quick: 8 states
+    states = _loop_states(setup, n_states + 1)
+    nmpc = setup.solver
+    rti = RTISolver(ocp, RTISettings(n_intervals=20, rk4_substeps=4, warm_start_shift=h))
+    asn = AdvancedStepNMPC(ocp, setup.solver.settings)
+    ham = extremal.Hamiltonian(ocp)
+    sweep = extremal.SweepSettings(max_step=scenario.controller.sweep_max_step)
+    qp_opts = {"printLevel": "none", "error_on_fail": False}
+    t_ipopt, t_prep, t_fb, t_daqp, t_osqp, t_qpoases, t_corr, t_as = ([] for _ in range(8))
+    prev = nmpc.solve(states[0])
+    prev_rti = prev
+    qpoases = None
+    rng = np.random.default_rng(0)
+    for x in states[1:]:
+        start = time.perf_counter()
+        plan = nmpc.solve(x, warm_start=prev)
+        t_ipopt.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        rti.prepare(prev_rti, x_guess=x)
+        t_prep.append(time.perf_counter() - start)
+        fb = rti.feedback(x)
+        t_fb.append(fb.solve_time)
+        # the same feedback QP by three solvers
+        hq, fq, aq, lo, up = rti.condensed_qp(x)
+        m_daqp = rti._prepared.model  # the workspace the feedback used (set up in prepare)
+        start = time.perf_counter()
+        m_daqp.update(f=fq, bupper=up, blower=lo)
+        m_daqp.solve()
+        t_daqp.append(time.perf_counter() - start)
+        prob = _osqp_solver(hq, fq, aq, lo, up)
+        start = time.perf_counter()
+        prob.update(q=fq, l=lo, u=up)
+        prob.solve()
+        t_osqp.append(time.perf_counter() - start)
+        if qpoases is None:
+            qpoases = ca.conic(
+                "rti_qp",
+                "qpoases",
+                {"h": ca.Sparsity.dense(*hq.shape), "a": ca.Sparsity.dense(*aq.shape)},
+                qp_opts,
+            )
+        start = time.perf_counter()
+        qpoases(h=hq, g=fq, a=aq, lba=lo, uba=up)
+        t_qpoases.append(time.perf_counter() - start)
+        # the correcting modes' on-line parts against this period's plan
+        if plan.success:
+            dx0 = rng.normal(0.0, 0.02, size=5)
+            try:
+                data = extremal.prepare(plan, ham, sweep)
+            except RuntimeError:
+                data = None
+            if data is not None:
+                start = time.perf_counter()
+                extremal.correct(data, dx0, h)
+                t_corr.append(time.perf_counter() - start)
+            if asn.prepare(x, prev).success:
+                t_as.append(asn.update(x + dx0).solve_time)
+            prev = plan
+        prev_rti = fb if fb.success else prev_rti
+    ipopt_s = summarize_samples(t_ipopt)
+    per_period = summarize_samples(np.add(t_prep, t_fb))
+    fb_s = summarize_samples(t_fb)
+    res.add(sec, "full NMPC solve (IPOPT, shifted warm start)", ipopt_s)
+    speedup = ipopt_s.median / per_period.median
+    res.add(
+        sec,
+        "RTI per period (preparation + feedback)",
+        per_period,
+        speedup_vs_ipopt=speedup,
+        target_met=bool(speedup >= TARGET_RTI_SPEEDUP),
+    )
+    res.add(sec, "RTI preparation phase", summarize_samples(t_prep))
+    res.add(
+        sec,
+        "RTI feedback phase",
+        fb_s,
+        target_met=bool(fb_s.median <= TARGET_FEEDBACK_S),
+    )
+    daqp_s = summarize_samples(t_daqp)
+    for label, samples in (("DAQP", t_daqp), ("OSQP", t_osqp), ("qpOASES", t_qpoases)):
+        s = summarize_samples(samples)
+        res.add(sec, f"feedback QP by {label}", s, ratio_to_daqp=s.median / daqp_s.median)
+    for label, samples in (
+        ("corrected: extremal.correct", t_corr),
+        ("advanced_step: sensitivity update", t_as),
+    ):
+        s = summarize_samples(samples)
+        share = s.median / ipopt_s.median
+        res.add(
+            sec,
+            f"{label} (on-line part)",
+            s,
+            ratio_to_nmpc=share,
+            target_met=bool(share <= TARGET_ONLINE_SHARE),
+        )
+    start = time.perf_counter()
+    log = run_mode(setup, "rti", scenario.seed)
+    wall = time.perf_counter() - start
+    rtf = scenario.run.duration / wall
+    res.add(
+        sec,
+        "closed loop rti on the MuJoCo rover (9 s, no rendering)",
+        None,
+        wall_s=wall,
+        realtime_factor=rtf,
+        target_met=bool(rtf >= TARGET_RTI_REALTIME and log.failure is None),
+    )
