@@ -63,7 +63,7 @@ from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.plan import Plan
 
-SECTIONS = ("solvers", "correction", "closed_loop", "video", "sweep")
+SECTIONS = ("solvers", "correction", "closed_loop", "video", "sweep", "formation")
 """Benchmark sections, in the order they run."""
 
 THESIS_X0 = (5.0, -1.0, -6.0, 0.0)
@@ -758,5 +758,10 @@ def run_bench(cfg: BenchConfig, progress: Callable[[str], None] | None = None) -
     if "sweep" in cfg.sections:
         say("sweep: runs per second vs workers")
         bench_sweep(cfg, res)
+    if "formation" in cfg.sections:
+        from harness.bench.formation import bench_formation
+
+        say("formation: N-rover distributed RHC closed loop, N = 1 .. 32")
+        bench_formation(cfg, res)
     evaluate_targets(res)
     return res
