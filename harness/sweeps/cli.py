@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.artifacts import OutputError, error_cause
+from harness.progress import Progress
 from harness.scenario import ScenarioError, parse_override
 from harness.sweeps.run import run_sweep
 from harness.sweeps.spec import SweepError, load_sweep
@@ -72,8 +73,6 @@ def _error(message: str) -> None:
 
 def sweep_main(args: argparse.Namespace) -> int:
     """Entry point of ``rhc-harness sweep``; returns the process exit code."""
-    from tqdm import tqdm
-
     if args.workers < 0:
         _error(f"--workers must be 0 (in this process) or more, got {args.workers}")
         return 2
@@ -86,19 +85,13 @@ def sweep_main(args: argparse.Namespace) -> int:
         _error(str(err))
         return 2
     out = Path(args.out) if args.out else Path("runs") / "sweeps" / spec.name
-    bars: list[Any] = []  # drawn from the first finished run (after the folder checks)
-
-    def close_bar() -> None:
-        for bar in bars:
-            bar.close()
+    report = Progress(spec.name, "runs")  # drawn from the first finished run
+    close_bar = report.close
 
     def progress(record: Mapping[str, Any], finished: int, total: int) -> None:
-        if not bars:
-            bars.append(tqdm(total=total, unit="run"))
-        bar = bars[0]
-        bar.n = finished
-        bar.set_postfix_str(f"{record['mode']} seed {record['seed']}: {record['status']}")
-        bar.refresh()
+        params = ", ".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in record["params"].items())
+        cell = f"{params}, " if params else ""
+        report(finished, total, f"{cell}{record['mode']} seed {record['seed']}: {record['status']}")
 
     try:
         result = run_sweep(
