@@ -18,7 +18,13 @@ from harness.bench import baselines, results
 from harness.bench import cli as bench_cli
 from harness.bench import suite as bench
 from harness.bench.baselines import IpoptKnotBaseline, exact_cost, knot_cost_matrix
-from harness.bench.results import SAME_OPTIMUM_RTOL, Results, summarize_samples, time_calls
+from harness.bench.results import (
+    SAME_OPTIMUM_RTOL,
+    Results,
+    evaluate_targets,
+    summarize_samples,
+    time_calls,
+)
 from harness.bench.suite import BenchConfig, thesis_problem
 from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
@@ -406,7 +412,7 @@ def test_a_bench_run_emits_every_row_a_target_is_formed_from() -> None:
     assert not missing, f"target rows the benchmark no longer emits: {missing}"
     for section, prefix in TARGET_ROW_PREFIXES.values():
         assert any(s == section and name.startswith(prefix) for s, name in emitted), prefix
-    n_targets = 2 + 1 + 2 + 3 + 2 + len(TARGET_ROW_PREFIXES)
+    n_targets = 2 + 1 + 2 + 2 + 3 + 2 + len(TARGET_ROW_PREFIXES)
     assert len(res.targets) == n_targets, [t["name"] for t in res.targets]
 
 
@@ -431,3 +437,83 @@ def test_bench_without_python_control_marks_its_baselines_not_measured(monkeypat
     assert "flat QP vs IPOPT same problem (speed-up)" in names
     assert not any("python-control" in n for n in names)
     assert "not measured" in results.format_results(res)
+
+
+def test_python_control_mpc_step_is_the_discrete_lq_feedback_inside_the_box() -> None:
+    """Independent truth: with the box inactive, the first input of the discrete-time problem
+    (zero-order hold dt; python-control sums the stage cost dt (x'Qx + u'Ru) on all N + 1
+    time points, the last input being 0 at the optimum, plus x_N'P x_N) is -K_0 x from the
+    backward Riccati recursion over the N = T / dt steps from S_N = P + dt Q."""
+    import scipy.linalg as sla
+
+    from harness.bench import suite
+
+    prob = suite.thesis_problem()
+    ocp, dt = prob.constrained, suite.MPC_STEP_DT
+    step = suite.python_control_mpc(ocp, dt)
+    a, b = double_integrator_2d().linearize_origin()
+    n, m = a.shape[0], b.shape[1]
+    big = sla.expm(np.block([[a, b], [np.zeros((m, n + m))]]) * dt)
+    ad, bd = big[:n, :n], big[:n, n:]
+    q, r = dt * np.asarray(ocp.Q), dt * np.asarray(ocp.R)
+    s_k = np.asarray(ocp.P) + q
+    for _ in range(round(ocp.horizon / dt)):
+        k = np.linalg.solve(r + bd.T @ s_k @ bd, bd.T @ s_k @ ad)
+        s_k = q + ad.T @ s_k @ (ad - bd @ k)
+    x = np.array([0.2, -0.1, 0.15, 0.05])  # small: |u| well inside the box
+    want = -k @ x
+    assert np.all(np.abs(want) < 0.5)
+    np.testing.assert_allclose(step(x), want, atol=2e-4)  # SLSQP at its default tolerance
+    far = step(np.array(suite.THESIS_X0))
+    assert np.all(np.abs(far) <= 1.0 + 1e-9) and np.max(np.abs(far)) > 0.999  # on the box
+
+
+def test_mpc_step_rows_without_their_packages_are_marked_not_measured(monkeypatch) -> None:
+    import importlib.util
+
+    from harness.bench import suite
+
+    real = importlib.util.find_spec
+    gone = {"control", "do_mpc"}
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name in gone else real(name, *a)
+    )
+    res = Results()
+    suite._bench_mpc_steps(BenchConfig(), res, suite.thesis_problem(), [], None, [], {}, None)
+    names = [row["name"] for row in res.rows["solvers"]]
+    assert names == [name for rows in suite.MPC_STEP_ROWS.values() for name in rows]
+    for row in res.rows["solvers"]:
+        assert "median_s" not in row and row["error"].startswith("not measured: ")
+    assert (
+        'pip install -e ".[dompc]"' in res.row("solvers", suite.MPC_STEP_ROWS["do_mpc"][0])["error"]
+    )
+
+
+def test_the_sweep_section_compares_every_executor_with_in_process() -> None:
+    from harness.bench import suite
+
+    cfg = BenchConfig(sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, dask=False)
+    res = Results()
+    suite.bench_sweep(cfg, res)
+    rows = {row["name"]: row for row in res.rows["sweep"]}
+    want = [
+        f"{problem}: {label}"
+        for problem in suite.SWEEP_PROBLEMS
+        for label in suite.SWEEP_EXECUTORS[:4]
+    ]
+    assert list(rows) == want
+    for name, row in rows.items():
+        assert row["differing_runs"] == 0 and row["failed"] == 0, name
+        assert row["runs"] == (3 if name.startswith("ode") else 2)
+        assert row["runs_per_s"] == pytest.approx(row["runs"] / row["median_s"], rel=1e-12)
+    pool = rows["ode: local pool, 2 workers (started)"]
+    assert pool["startup_s"] > 0 and pool["cpu_s_busiest_worker"] > 0
+    base = rows["ode: in process (workers = 0)"]["median_s"]
+    assert pool["speedup"] == pytest.approx(base / pool["median_s"], rel=1e-12)
+    assert pool["pool_overhead_ms_per_run"] == pytest.approx(
+        (2 * pool["median_s"] - base) / 3 * 1e3, rel=1e-9
+    )
+    evaluate_targets(res)
+    names = [t["name"] for t in res.targets]
+    assert "ode sweep: 2 workers vs in process (started pool)" in names
+    assert "rover sweep: runs differing from in process (all executors)" in names

@@ -232,13 +232,13 @@ modes = ["corrected"]
 
 
 def test_killed_worker_loses_nothing_and_resume_completes(tmp_path: Path):
-    spec = _spec()
+    spec = _spec(SWEEP.replace("seeds = 3", "seeds = 10"))  # 40 runs in batches of 3
     out = tmp_path / "killed"
     before: dict[str, dict] = {}
 
     def kill_one_worker(record, finished, total):
         before[record["run_id"]] = record
-        if len(before) == 2:
+        if len(before) == 1:
             os.kill(record["worker_pid"], signal.SIGKILL)
 
     first = sw.run_sweep(spec, out, workers=2, progress=kill_one_worker)
@@ -250,8 +250,8 @@ def test_killed_worker_loses_nothing_and_resume_completes(tmp_path: Path):
         assert json.loads((out / "runs" / f"{rid}.json").read_text()) == rec
     second = sw.run_sweep(spec, out, workers=2, resume=True)
     assert second.complete and second.skipped == len(on_disk)
-    assert second.finished == 12 - len(on_disk)
-    assert len(list((out / "runs").glob("*.json"))) == 12
+    assert second.finished == 40 - len(on_disk)
+    assert len(list((out / "runs").glob("*.json"))) == 40
     for rid, rec in before.items():
         assert second.records[rid] == rec  # kept as it was, not recomputed
 
@@ -422,3 +422,104 @@ def test_local_workers_get_single_threaded_math_libraries(monkeypatch):
         assert os.environ["MKL_NUM_THREADS"] == "3"
     assert not {"OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"} & set(os.environ)  # restored
     assert os.environ["MKL_NUM_THREADS"] == "3"
+
+
+def test_batches_keep_a_setup_together_and_bound_their_size():
+    extra = """
+[sweep]
+seeds = 10
+modes = ["unmodified"]
+[sweep.grid]
+"ocp.horizon" = [2.0, 3.0]
+"disturbance.0.amp" = [0.2, 0.6]
+"""
+    tasks = _spec(extra).tasks()  # 2 horizons (setups) x 2 amps x 10 seeds = 40 runs
+    assert len({sw.setup_key(t) for t in tasks}) == 2
+    for workers, size in ((1, 5), (2, 3), (8, 1), (0, 5)):
+        cut = sw.batches(tasks, workers)
+        # ceil(40 / (workers * 8)) runs per batch, at most BATCH_RUNS, per setup group
+        assert max(len(b) for b in cut) == size
+        assert all(len({sw.setup_key(t) for t in b}) == 1 for b in cut)  # one setup each
+        assert sorted(t.run_id for b in cut for t in b) == sorted(t.run_id for t in tasks)
+    assert sw.batches([], 2) == []
+    assert max(len(b) for b in sw.batches(tasks * 20, 1)) == sw.BATCH_RUNS
+
+
+def test_a_scenario_is_parsed_once_per_point_and_keeps_each_runs_source():
+    tasks = _spec().tasks()  # 2 points x 3 seeds x 2 modes: 2 distinct scenario dicts
+    cache: dict = {}
+    parsed = [sw._parsed(t, cache) for t in tasks]
+    assert len({id(s.run) for s, _ in parsed}) == 2  # one parse per point
+    assert [s.source for s, _ in parsed] == [f"sweep run {t.run_id}" for t in tasks]
+    for (scenario, keys), task in zip(parsed, tasks, strict=True):
+        assert keys == (sweep_spec.digest(task.scenario), sw.setup_key(task))
+        assert scenario.disturbances[0].params.amp == task.params["disturbance.0.amp"]
+    bad = sweep_spec.RunTask("bad1", {**tasks[0].scenario, "run": {"x0": [1.0]}}, {}, 0, "ideal")
+    for _ in range(2):  # a failing parse is not kept: each run names itself
+        with pytest.raises(Exception, match="sweep run bad1"):
+            sw._parsed(bad, cache)
+
+
+def test_workers_write_the_records_and_the_parent_only_collects(tmp_path: Path, monkeypatch):
+    spec = _spec()
+    inline = sw.run_sweep(spec, tmp_path / "inline", workers=0)
+    written: list[str] = []
+    real = sw.write_json_atomic
+
+    def parent_write(path, obj):
+        written.append(Path(path).parent.name)
+        real(path, obj)
+
+    monkeypatch.setattr(sw, "write_json_atomic", parent_write)
+    local = sw.run_sweep(spec, tmp_path / "local", workers=2)
+    assert local.complete and written == ["local"]  # the manifest; no record in runs/
+    assert os.getpid() not in {r["worker_pid"] for r in local.records.values()}
+    assert records.differing_runs(inline.records, local.records) == []
+    for rid, rec in local.records.items():  # on disk as returned
+        assert json.loads((tmp_path / "local" / "runs" / f"{rid}.json").read_text()) == rec
+
+
+def test_a_batch_writes_only_into_the_folder_of_its_own_sweep(tmp_path: Path):
+    spec = _spec()
+    out = tmp_path / "s"
+    (out / "runs").mkdir(parents=True)
+    (out / "manifest.json").write_text(json.dumps({"session": "abc"}))
+    tasks = spec.tasks()[:2]
+    other = sw.execute_batch(tasks, str(out), None, "another-sweep")
+    assert [written for _, written in other] == [False, False]  # a stale or foreign folder
+    assert list((out / "runs").iterdir()) == []
+    mine = sw.execute_batch(tasks, str(out), None, "abc")
+    assert [written for _, written in mine] == [True, True]
+    for rec, _ in mine:
+        assert json.loads((out / "runs" / f"{rec['run_id']}.json").read_text()) == rec
+    assert [r["run_id"] for r, _ in mine] == [t.run_id for t in tasks]
+
+
+def test_a_started_local_pool_serves_several_sweeps_with_identical_results(tmp_path: Path):
+    spec = _spec()
+    inline = sw.run_sweep(spec, tmp_path / "inline", workers=0)
+    other = _spec(SWEEP.replace("[0.2, 0.6]", "[0.4]"))
+    with sw.LocalPool(2) as pool:
+        assert len(pool.pids) == 2 and os.getpid() not in pool.pids
+        first = sw.run_sweep(spec, tmp_path / "a", scheduler=pool)
+        second = sw.run_sweep(other, tmp_path / "b", scheduler=pool)
+        assert {r["worker_pid"] for r in first.records.values()} <= set(pool.pids)
+        assert {r["worker_pid"] for r in second.records.values()} <= set(pool.pids)
+    assert first.complete and second.complete and second.total == 6
+    assert records.differing_runs(inline.records, first.records) == []
+    with pytest.raises(ValueError, match="LocalPool needs an int >= 1"):
+        sw.LocalPool(0)
+
+
+def test_wall_clock_metrics_are_told_from_simulated_ones():
+    for name in ("wall_time", "real_time_factor", "solve_time_median", "sweep_time_max",
+                 "correction_time_mean", "prediction_time_p95"):  # fmt: skip
+        assert records.is_wall_clock_metric(name), name
+    for name in ("time_to_ball", "final_error", "deadline_misses", "t_end", "integrated_cost"):
+        assert not records.is_wall_clock_metric(name), name
+    a = {"r1": {"status": "ok", "metrics": {"final_error": 1.0, "wall_time": 2.0}}}
+    b = {"r1": {"status": "ok", "metrics": {"final_error": 1.0, "wall_time": 9.0}}}
+    assert records.differing_runs(a, b) == []
+    b["r1"]["metrics"]["final_error"] = 1.0 + 2**-52
+    assert records.differing_runs(a, b) == ["r1"]
+    assert records.differing_runs(a, {}) == ["r1"]

@@ -165,6 +165,8 @@ TARGET_ROWS: dict[str, tuple[str, str]] = {
         "solvers",
         "python-control flatsys.solve_flat_optimal, same B-spline basis (box)",
     ),
+    "dompc": ("solvers", "do-mpc MPC.make_step, N=50 collocation (box, closed-loop warm)"),
+    "control_mpc": ("solvers", "python-control create_mpc_iosystem step, 10 steps of 0.5 s (box)"),
     "correct_free": ("correction", "extremal.correct on-line part (no box, unconstrained)"),
     "correct_box": ("correction", "extremal.correct on-line part (box, active_set)"),
 }
@@ -223,6 +225,19 @@ def evaluate_targets(res: Results) -> None:
             SAME_OPTIMUM_RTOL,
             "<=",
         )
+    for key, label, limit in (
+        ("dompc", "do-mpc make_step (closed-loop warm)", 50.0),
+        ("control_mpc", "python-control MPC step", 1000.0),
+    ):
+        step = res.row(*TARGET_ROWS[key])
+        if qp_warm and step and "median_s" in step:
+            res.target(
+                f"flat QP warm vs {label} (speed-up)",
+                step["median_s"] / qp_warm["median_s"],
+                limit,
+                ">=",
+                "x",
+            )
     if qp:
         res.target("constrained solve median (cold)", qp["median_s"] * 1e6, 50.0, "<=", "us")
     if qp_warm:
@@ -246,6 +261,53 @@ def evaluate_targets(res: Results) -> None:
                     ">=",
                     "x",
                 )
+    _sweep_targets(res)
+
+
+SWEEP_TARGETS = {"speedup": 1.8, "dask_vs_local": 0.9, "overhead_ms": 5.0}
+"""Sweep targets: 2 workers' speed-up against in process, Dask's runs/s against the started
+local pool's, and the pool's overhead per run (ms)."""
+
+
+def _sweep_targets(res: Results) -> None:
+    """Per sweep problem (rows ``"<problem>: <executor>"`` of ``harness.bench.suite``)."""
+    rows = {r["name"]: r for r in res.rows.get("sweep", []) if "runs_per_s" in r}
+    for problem in ("ode", "rover"):
+        cold = rows.get(f"{problem}: local, 2 workers")
+        pool = rows.get(f"{problem}: local pool, 2 workers (started)")
+        dask = rows.get(f"{problem}: dask LocalCluster, 2 workers (started)")
+        for label, row in (("spawned in the sweep", cold), ("started pool", pool)):
+            if row is not None:
+                res.target(
+                    f"{problem} sweep: 2 workers vs in process ({label})",
+                    row["speedup"],
+                    SWEEP_TARGETS["speedup"],
+                    ">=",
+                    "x",
+                )
+        if pool is not None:
+            res.target(
+                f"{problem} sweep: pool overhead per run (started pool)",
+                pool["pool_overhead_ms_per_run"],
+                SWEEP_TARGETS["overhead_ms"],
+                "<=",
+                "ms",
+            )
+        if pool is not None and dask is not None:
+            res.target(
+                f"{problem} sweep: dask / started local pool runs per s",
+                dask["runs_per_s"] / pool["runs_per_s"],
+                SWEEP_TARGETS["dask_vs_local"],
+                ">=",
+            )
+        measured = [r for n, r in rows.items() if n.startswith(f"{problem}: ")]
+        if len(measured) > 1:
+            res.target(
+                f"{problem} sweep: runs differing from in process (all executors)",
+                float(sum(r["differing_runs"] for r in measured)),
+                0.0,
+                "<=",
+            )
 
 
 def _fmt_time(s: float) -> str:

@@ -19,7 +19,9 @@ library versions printed alongside:
 * ``closed_loop`` -- real-time factor (simulated s / wall s) of the ODE, MuJoCo and pymunk plants,
   the bare MuJoCo step rate, and the same loop followed by video (render + encode the replay);
 * ``video`` -- frames per second of rendering and of H.264 encoding at 640x480;
-* ``sweep`` -- runs per second with 1 and 2 local workers and on a local Dask cluster.
+* ``sweep`` -- runs per second of an ODE and a MuJoCo rover sweep in process, on 1 and 2 local
+  workers, on a started local pool and on a started local Dask cluster of 2, with the results
+  compared run by run.
 
 Each figure is a median with p10/p90 over the samples; targets are ratios or medians measured in
 the same run and print ``PASS`` / ``MISS``. Timings are wall-clock (``time.perf_counter``) and
@@ -34,6 +36,7 @@ import importlib.util
 import io
 import logging
 import math
+import os
 import pstats
 import tempfile
 import time
@@ -79,6 +82,7 @@ ROVER_X0 = (1.0, 0.0, -0.8, 0.0)
 OPTIONAL_PACKAGES: dict[str, tuple[str, str]] = {
     "control": ("python-control", "bench"),
     "distributed": ("dask.distributed", "distributed"),
+    "do_mpc": ("do-mpc", "dompc"),
 }
 """Import name -> (package, extra of this project that installs it) of the optional baselines."""
 
@@ -87,6 +91,20 @@ PYTHON_CONTROL_ROWS = (
     "python-control optimal.solve_optimal_trajectory (box)",
 )
 """The python-control baseline rows of the ``solvers`` section."""
+MPC_STEP_ROWS = {
+    "do_mpc": (
+        "do-mpc MPC.make_step, N=50 collocation (box, cold)",
+        "do-mpc MPC.make_step, N=50 collocation (box, closed-loop warm)",
+    ),
+    "control": ("python-control create_mpc_iosystem step, 10 steps of 0.5 s (box)",),
+}
+"""The controller-step baseline rows (what a user of do-mpc or python-control would call once
+per control period), by the package they need."""
+DOMPC_STATES = 10
+"""At most this many states are solved by each do-mpc row (a cold step takes about a second)."""
+MPC_STEP_DT = 0.5
+"""Sampling time in s of python-control's discrete-time MPC (the knot spacing of ``T = 5`` s
+with ``N = 10`` spline intervals)."""
 
 
 def missing_baselines() -> dict[str, str]:
@@ -115,8 +133,10 @@ class BenchConfig:
         n_python_control: States solved by each python-control baseline (seconds per solve).
         loop_duration: Simulated length in s of each closed-loop real-time-factor run.
         video_duration: Simulated length in s rendered into the video benchmark.
-        sweep_runs: Runs per sweep throughput measurement.
+        sweep_runs: Runs of the ODE sweep throughput measurement.
+        rover_sweep_runs: Runs of the MuJoCo rover sweep throughput measurement.
         sweep_duration: Simulated length in s of each sweep run.
+        sweep_repeats: Interleaved rounds over the sweep executors (rows give their median).
         dask: Also measure a local Dask cluster.
         seed: Seed of every random draw of the benchmark.
         sections: Which of :data:`SECTIONS` to run.
@@ -130,22 +150,31 @@ class BenchConfig:
     n_python_control: int = 3
     loop_duration: float = 10.0
     video_duration: float = 2.0
-    sweep_runs: int = 8
+    sweep_runs: int = 200
+    rover_sweep_runs: int = 60
     sweep_duration: float = 2.0
+    sweep_repeats: int = 1
     dask: bool = True
     seed: int = 0
     sections: tuple[str, ...] = SECTIONS
     profile: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("n_states", "n_closed_loop", "repeats", "n_ipopt", "n_python_control"):
+        for name in (
+            "n_states",
+            "n_closed_loop",
+            "repeats",
+            "n_ipopt",
+            "n_python_control",
+            "sweep_repeats",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"BenchConfig.{name} must be an int >= 1, got {v!r}")
-        if isinstance(self.sweep_runs, bool) or not isinstance(self.sweep_runs, int):
-            raise ValueError(f"BenchConfig.sweep_runs must be an int >= 2, got {self.sweep_runs!r}")
-        if self.sweep_runs < 2:
-            raise ValueError(f"BenchConfig.sweep_runs must be an int >= 2, got {self.sweep_runs!r}")
+        for name in ("sweep_runs", "rover_sweep_runs"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 2:
+                raise ValueError(f"BenchConfig.{name} must be an int >= 2, got {v!r}")
         for name in ("loop_duration", "video_duration", "sweep_duration"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -165,7 +194,8 @@ class BenchConfig:
             "n_python_control": 1,
             "loop_duration": 2.0,
             "video_duration": 0.5,
-            "sweep_runs": 4,
+            "sweep_runs": 40,
+            "rover_sweep_runs": 12,
             "sweep_duration": 1.0,
             "dask": False,
         }
@@ -365,6 +395,7 @@ def bench_solvers(cfg: BenchConfig, res: Results, rng: np.random.Generator) -> N
             res.add(sec, name, None, error=missing)
     else:
         _bench_python_control(cfg, res, prob, box_states, daqp_plans, reference)
+    _bench_mpc_steps(cfg, res, prob, box_states, daqp_solver, daqp_plans, reference, rng)
 
     if cfg.profile:
         res.profiles["bspline_flat QP daqp (box)"] = _profile(
@@ -419,6 +450,102 @@ def _bench_python_control(
         median_rel_cost_vs_qp=float(np.median(rels)),
         parametrisation="same inputs (linear on knots), trapezoidal cost on the knots",
     )
+
+
+def _bench_mpc_steps(
+    cfg: BenchConfig,
+    res: Results,
+    prob: ThesisProblem,
+    box_states: Sequence[np.ndarray],
+    daqp_solver: Any,
+    daqp_plans: Sequence[Plan],
+    reference: dict[int, float],
+    rng: np.random.Generator,
+) -> None:
+    """do-mpc's ``make_step`` and python-control's MPC I/O system on the thesis problem (rows
+    :data:`MPC_STEP_ROWS`; a missing package: its rows say so)."""
+    sec = "solvers"
+    missing = missing_baselines()
+    for module, rows in MPC_STEP_ROWS.items():
+        if module in missing:
+            for name in rows:
+                res.add(sec, name, None, error=missing[module])
+    n = min(cfg.n_ipopt, DOMPC_STATES)
+    if "do_mpc" not in missing:
+        from harness.controllers.dompc import DompcSettings, DompcSolver
+
+        cold = DompcSolver(prob.constrained, DompcSettings(t_step=0.1, warm_start=False))
+        samples, rels, ok = [], [], 0
+        for i, x0 in enumerate(box_states[:n]):
+            plan = cold.solve(x0)
+            samples.append(plan.solve_time)
+            ok += plan.success
+            rels.append((_plan_cost(prob.constrained, x0, plan) - reference[i]) / reference[i])
+        res.add(
+            sec,
+            MPC_STEP_ROWS["do_mpc"][0],
+            summarize_samples(samples),
+            success=f"{ok}/{len(samples)}",
+            median_rel_cost_vs_qp=float(np.median(rels)),
+            parametrisation="different (piecewise-constant u on 50 intervals, Radau degree 3, "
+            "exact cost quadrature)",
+        )
+        warm = DompcSolver(prob.constrained, DompcSettings(t_step=0.1, warm_start=True))
+        samples, prev = [], None
+        for x0 in closed_loop_states(daqp_solver, THESIS_X0, n, 0.1, rng):
+            plan = warm.solve(x0, prev)
+            samples.append(plan.solve_time)
+            prev = plan if plan.success else prev
+        res.add(sec, MPC_STEP_ROWS["do_mpc"][1], summarize_samples(samples))
+    if "control" not in missing:
+        step = python_control_mpc(prob.constrained, MPC_STEP_DT)
+        samples, du = [], []
+        for i, x0 in enumerate(box_states[: cfg.n_python_control]):
+            start = time.perf_counter()
+            u0 = step(x0)
+            samples.append(time.perf_counter() - start)
+            du.append(float(np.max(np.abs(u0 - daqp_plans[i].u[0]))))
+        res.add(
+            sec,
+            MPC_STEP_ROWS["control"][0],
+            summarize_samples(samples),
+            max_abs_u0_vs_qp=max(du),
+            parametrisation="different (discrete time, u held 0.5 s, cost summed on the steps)",
+        )
+
+
+def python_control_mpc(ocp: OCP, dt: float) -> Callable[[np.ndarray], np.ndarray]:
+    """One step of ``control.optimal.create_mpc_iosystem`` on ``ocp``'s model discretised with
+    a zero-order hold of ``dt`` s: ``step(x) -> u`` ``(nu,)``, the controller's output for the
+    measured state ``x`` ``(nx,)`` (one optimisation over ``T / dt`` held inputs, cost
+    ``sum dt (x'Qx + u'Ru) + x(T)'Px``, the input box on every step)."""
+    import warnings
+
+    import control
+    import control.optimal as opt
+
+    from harness.bench.baselines import _linear_model
+
+    a, b = _linear_model(ocp)
+    sys_d = control.c2d(control.ss(a, b, np.eye(a.shape[0]), 0), dt)
+    timepts = np.arange(round(ocp.horizon / dt) + 1) * dt
+    mpc = opt.create_mpc_iosystem(
+        sys_d,
+        timepts,
+        opt.quadratic_cost(sys_d, dt * np.asarray(ocp.Q), dt * np.asarray(ocp.R)),
+        trajectory_constraints=[
+            opt.input_range_constraint(sys_d, ocp.lower_bound(), ocp.upper_bound())
+        ],
+        terminal_cost=opt.quadratic_cost(sys_d, np.asarray(ocp.P), None),
+    )
+    guess = np.zeros(mpc.nstates)
+
+    def step(x: np.ndarray) -> np.ndarray:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return np.asarray(mpc.output(0.0, guess, np.asarray(x, dtype=float))).reshape(-1)
+
+    return step
 
 
 # ------------------------------------------------------------------------------ correction
@@ -608,6 +735,7 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> No
         except Exception as exc:  # no GL backend: reported, the rest goes on
             res.add("closed_loop", label, None, error=f"{type(exc).__name__}: {exc}")
             return
+    out = outs[1]
     sim = float(vlog.t[-1] - vlog.t[0])
     res.add(
         "closed_loop",
@@ -618,17 +746,19 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> No
         loop_s=vlog.wall_time,
         video_s=out.total_s,
     )
-    for what, seconds in (
-        ("render (pose, mj_forward, draw)", out.render_s),
-        ("render + encode", out.total_s),
-    ):
-        res.add(
-            "video",
-            f"{what} 640x480, {kind} replay",
-            None,
-            fps=out.n_frames / seconds,
-            frames=out.n_frames,
-        )
+    for procs, o in outs.items():
+        for what, seconds in (
+            ("render (pose, mj_forward, draw)", o.render_s),
+            ("render + encode", o.total_s),
+        ):
+            res.add(
+                "video",
+                f"{what} 640x480, {kind} replay, {procs} render process{'es' if procs > 1 else ''}",
+                None,
+                fps=o.n_frames / seconds,
+                frames=o.n_frames,
+                render_procs=o.render_procs,
+            )
 
 
 def bench_encode(cfg: BenchConfig, res: Results, n_frames: int = 60) -> None:
@@ -658,83 +788,177 @@ def bench_encode(cfg: BenchConfig, res: Results, n_frames: int = 60) -> None:
 
 
 # ------------------------------------------------------------------------------ sweep
-def _sweep_spec(cfg: BenchConfig) -> Any:
+SWEEP_EXECUTORS = (
+    "in process (workers = 0)",
+    "local, 1 worker",
+    "local, 2 workers",
+    "local pool, 2 workers (started)",
+    "dask LocalCluster, 2 workers (started)",
+)
+"""The executors of each sweep problem, measured in this order (rows ``"<problem>: <executor>"``).
+
+``local`` spawns its workers inside the timed sweep (as ``rhc-harness sweep --workers N``
+does); a started :class:`harness.sweeps.run.LocalPool` and a Dask cluster are long-lived, so
+their start-up (spawn and imports) is timed apart as ``startup_s``."""
+SWEEP_WORKERS = (0, 1, 2, 2, 2)
+"""Worker processes of each of :data:`SWEEP_EXECUTORS`."""
+_STARTED = SWEEP_EXECUTORS[3:]
+SWEEP_PROBLEMS = ("ode", "rover")
+"""``ode``: the ch. 3 scenario; ``rover``: the bench's MuJoCo rover problem (mode ``ideal``)."""
+
+
+def _sweep_spec(cfg: BenchConfig, problem: str = "ode") -> Any:
+    """The sweep of ``problem`` (:data:`SWEEP_PROBLEMS`): ``sweep_runs`` / ``rover_sweep_runs``
+    seeds of ``sweep_duration`` s runs in mode ``ideal``."""
     from harness.scenario import load_scenario
-    from harness.sweeps.run import parse_sweep
+    from harness.sweeps.spec import parse_sweep
 
-    data = load_scenario("thesis_ch3_bounded_perturbation_v1").resolved()
-    data["run"]["duration"] = cfg.sweep_duration
-    data["sweep"] = {"name": "bench_sweep", "seeds": cfg.sweep_runs, "modes": ["ideal"]}
-    return parse_sweep(data, source="bench sweep")
+    if problem == "ode":
+        data = load_scenario("thesis_ch3_bounded_perturbation_v1").resolved()
+        data["run"]["duration"] = cfg.sweep_duration
+        runs = cfg.sweep_runs
+    else:
+        data = rover_scenario("mujoco_rover", cfg.sweep_duration, "ideal").resolved()
+        runs = cfg.rover_sweep_runs
+    data["controller"]["modes"] = ["ideal"]
+    data["sweep"] = {"name": f"bench_sweep_{problem}", "seeds": runs, "modes": ["ideal"]}
+    return parse_sweep(data, source=f"bench {problem} sweep")
 
 
-def _record_sweep(res: Results, cfg: BenchConfig, label: str, spec: Any, **kwargs: Any) -> None:
-    from harness.sweeps.run import run_sweep
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used (``/proc/<pid>/stat``; nan
+    where there is none)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
+
+def _timed_sweep(
+    spec: Any, pids: Sequence[int] = (), **kwargs: Any
+) -> tuple[Any, float, float, float]:
+    """One sweep into a temporary folder, every setup built inside it (caches cleared).
+
+    Returns the result and the CPU seconds during the sweep of this process, of the busiest
+    and of all of the worker processes ``pids`` (nan when no pids are given)."""
+    from harness.sweeps.run import clear_setup_cache, run_sweep
+
+    clear_setup_cache()
+    before = [process_cpu_s(pid) for pid in pids]
+    cpu = time.process_time()
     with tempfile.TemporaryDirectory() as tmp:
         out = run_sweep(spec, Path(tmp) / "sweep", **kwargs)
-    res.add(
-        "sweep",
-        label,
-        None,
-        runs_per_s=out.throughput,
-        runs=out.finished,
-        failed=out.failed,
-        wall_s=out.wall_time,
-        simulated_s_per_run=cfg.sweep_duration,
-    )
+    cpu = time.process_time() - cpu
+    after = [process_cpu_s(pid) for pid in pids]
+    used = [b - a for a, b in zip(before, after, strict=True)]
+    return out, cpu, max(used, default=math.nan), sum(used) if used else math.nan
+
+
+def _worker_pids(executor: Any) -> list[int]:
+    """Worker process ids of a started LocalPool or (client, cluster) pair."""
+    if isinstance(executor, tuple):
+        return sorted(int(pid) for pid in executor[0].run(os.getpid).values())
+    return executor.pids
+
+
+def _started_executors(cfg: BenchConfig) -> dict[str, tuple[Any, float]]:
+    """The long-lived executors (label -> (executor, start-up s)); a Dask cluster that is not
+    installed or does not start is a row error, not a crash."""
+    from harness.sweeps.run import LocalPool
+
+    start = time.perf_counter()
+    out: dict[str, tuple[Any, float]] = {
+        SWEEP_EXECUTORS[3]: (LocalPool(2), time.perf_counter() - start)
+    }
+    if cfg.dask and missing_baselines().get("distributed") is None:
+        from distributed import Client, LocalCluster
+
+        start = time.perf_counter()
+        cluster = LocalCluster(
+            n_workers=2,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",
+            silence_logs=logging.ERROR,
+        )
+        client = Client(cluster)
+        client.run(importlib.import_module, "harness.sweeps.run")  # what a started pool has
+        out[SWEEP_EXECUTORS[4]] = ((client, cluster), time.perf_counter() - start)
+    return out
+
+
+def _close_executors(started: dict[str, tuple[Any, float]]) -> None:
+    for executor, _ in started.values():
+        if isinstance(executor, tuple):
+            executor[0].close()
+            executor[1].close()
+        else:
+            executor.close()
 
 
 def bench_sweep(cfg: BenchConfig, res: Results) -> None:
-    """Runs per second: in process, 1 and 2 local workers, a local Dask cluster of 1 and 2.
+    """Runs per second of a ``sweep_runs``-run ODE sweep and a ``rover_sweep_runs``-run MuJoCo
+    rover sweep on every executor of :data:`SWEEP_EXECUTORS`, ``sweep_repeats`` interleaved
+    rounds (rows: medians and spread of the rounds).
 
-    Worker start-up (spawned interpreters importing CasADi, MuJoCo, ...) is part of the figure,
-    as it is part of every sweep.
+    Per row: ``speedup`` against in process, ``pool_overhead_ms_per_run`` (the workers' time,
+    wall x workers, minus the in-process wall, per run: start-up, transfers, idle tails) and
+    ``differing_runs`` (runs whose status or simulation metrics differ from the in-process
+    records; 0 when the results are identical).
     """
-    spec = _sweep_spec(cfg)
-    _record_sweep(res, cfg, "in process (workers = 0)", spec, workers=0)
-    for n in (1, 2):
-        _record_sweep(res, cfg, f"local, {n} worker{'s' if n > 1 else ''}", spec, workers=n)
-    if not cfg.dask:
-        return
-    missing = missing_baselines().get("distributed")
-    if missing is not None:
-        res.add("sweep", "dask LocalCluster", None, error=missing)
-        return
-    from distributed import Client, LocalCluster
+    from harness.sweeps.records import differing_runs
 
     logger = logging.getLogger("distributed")
     level = logger.level
     logger.setLevel(logging.ERROR)  # the scheduler's INFO lines would drown the report
+    specs = {problem: _sweep_spec(cfg, problem) for problem in SWEEP_PROBLEMS}
+    walls: dict[tuple[str, str], list[float]] = {}
+    cpus: dict[tuple[str, str], list[tuple[float, ...]]] = {}
+    first: dict[tuple[str, str], Any] = {}
+    errors: dict[str, str] = {}
     try:
         for n in (1, 2):
             _dask_sweep(res, cfg, spec, n, LocalCluster, Client)
     finally:
         logger.setLevel(level)
-
-
-def _dask_sweep(
-    res: Results, cfg: BenchConfig, spec: Any, n: int, local_cluster: Any, client_cls: Any
-) -> None:
-    """One Dask measurement; the cluster's start-up is timed apart (a cluster is long-lived)."""
-    label = f"dask LocalCluster, {n} worker{'s' if n > 1 else ''}"
-    start = time.perf_counter()
-    try:
-        with (
-            local_cluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",
-                silence_logs=logging.ERROR,
-            ) as cluster,
-            client_cls(cluster) as client,
-        ):
-            startup = time.perf_counter() - start
-            _record_sweep(res, cfg, label, spec, scheduler=client)
-            res.rows["sweep"][-1]["cluster_startup_s"] = startup
-    except Exception as exc:  # a cluster that does not start is a result, not a crash
-        res.add("sweep", label, None, error=f"{type(exc).__name__}: {exc}")
+    for problem, spec in specs.items():
+        n_runs = len(spec.tasks())
+        base_key = (problem, SWEEP_EXECUTORS[0])
+        base = float(np.median(walls[base_key]))
+        for i, label in enumerate(SWEEP_EXECUTORS):
+            name = f"{problem}: {label}"
+            if (problem, label) not in walls:
+                if label in errors:
+                    res.add("sweep", name, None, error=errors[label])
+                continue
+            stats = summarize_samples(walls[(problem, label)])
+            n_workers = SWEEP_WORKERS[i]
+            out = first[(problem, label)]
+            extra: dict[str, Any] = {
+                "runs_per_s": n_runs / stats.median,
+                "runs": n_runs,
+                "failed": out.failed,
+                "simulated_s_per_run": cfg.sweep_duration,
+                "differing_runs": len(differing_runs(first[base_key].records, out.records)),
+            }
+            if n_workers:
+                extra["speedup"] = base / stats.median
+                extra["pool_overhead_ms_per_run"] = (stats.median * n_workers - base) / n_runs * 1e3
+            cpu, worker_cpu, workers_cpu = np.median(np.array(cpus[(problem, label)]), axis=0)
+            base_cpu = float(np.median([c[0] for c in cpus[base_key]]))
+            extra["cpu_s_this_process"] = float(cpu)
+            if math.isfinite(worker_cpu):
+                # Load-independent figures: the busiest worker's CPU bounds the wall time on
+                # idle cores, and the CPU beyond the in-process run's is the pool's cost.
+                extra["cpu_s_busiest_worker"] = float(worker_cpu)
+                extra["idle_core_speedup_bound"] = base_cpu / max(float(worker_cpu), float(cpu))
+                extra["cpu_overhead_ms_per_run"] = (
+                    (float(workers_cpu) + float(cpu) - base_cpu) / n_runs * 1e3
+                )
+            if label in started:
+                extra["startup_s"] = started[label][1]
+            res.add("sweep", name, stats, **extra)
 
 
 # ------------------------------------------------------------------------------ running
@@ -758,6 +982,11 @@ def run_bench(cfg: BenchConfig, progress: Callable[[str], None] | None = None) -
     if "sweep" in cfg.sections:
         say("sweep: runs per second vs workers")
         bench_sweep(cfg, res)
+    if "nonlinear" in cfg.sections:
+        from harness.bench.nonlinear import bench_nonlinear
+
+        say("nonlinear: unicycle NMPC, RTI, advanced step on the MuJoCo rover")
+        bench_nonlinear(cfg, res)
     if "formation" in cfg.sections:
         from harness.bench.formation import bench_formation
 

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,36 @@ controller exception)."""
 
 RECORD_FORMAT = 1
 """Version of the on-disk record layout (``manifest.json`` and ``runs/*.json``)."""
+
+
+WALL_CLOCK_METRICS = ("real_time_factor", "wall_time")
+"""Record metrics measured on the wall clock besides the ``*_time_{max,mean,median,p95}``
+figures (solve, prediction, correction and sweep times): they differ between any two runs."""
+_WALL_CLOCK = re.compile(r".+_time_(max|mean|median|p95)")
+
+
+def is_wall_clock_metric(name: str) -> bool:
+    """Whether the record metric ``name`` is a wall-clock figure (not a function of the
+    simulation alone); ``time_to_ball`` is simulated time and is not one."""
+    return name in WALL_CLOCK_METRICS or _WALL_CLOCK.fullmatch(name) is not None
+
+
+def simulation_metrics(record: Mapping[str, Any]) -> dict[str, Any]:
+    """A record's metrics without the wall-clock ones: equal for the same run on any executor."""
+    return {k: v for k, v in record.get("metrics", {}).items() if not is_wall_clock_metric(k)}
+
+
+def differing_runs(
+    a: Mapping[str, Mapping[str, Any]], b: Mapping[str, Mapping[str, Any]]
+) -> list[str]:
+    """Run ids whose status or :func:`simulation_metrics` differ between two sets of records
+    (by run id), or that only one of them has."""
+    out = sorted(set(a) ^ set(b))
+    for rid in sorted(set(a) & set(b)):
+        ra, rb = a[rid], b[rid]
+        if ra.get("status") != rb.get("status") or simulation_metrics(ra) != simulation_metrics(rb):
+            out.append(rid)
+    return out
 
 
 def _temp_for(path: Path) -> Path:

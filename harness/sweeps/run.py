@@ -6,11 +6,17 @@ This module runs the tasks: in this process, on local worker processes or on a d
 and resumes an interrupted sweep.
 
 Every run (one parameter point, one seed, one mode) has a stable id derived from those three.
-Its result is written atomically to ``<out>/runs/<id>.json`` the moment it arrives, so an
-interrupted sweep (Ctrl-C, a killed worker, a lost cluster) keeps everything finished and
+Its result is written atomically to ``<out>/runs/<id>.json`` the moment it is finished, by the
+process that ran it (the parent writes only for dask workers that do not see the folder), so
+an interrupted sweep (Ctrl-C, a killed worker, a lost cluster) keeps everything finished and
 ``resume=True`` runs only what is missing. A run that raises, or whose plant or controller
 fails, is recorded with ``status`` ``"error"`` / ``"failed"`` and its cause; the sweep goes on.
 At the end ``<out>/summary.csv`` has one row per run.
+
+Workers get batches of runs (:func:`batches`: runs of one setup together, at most
+:data:`BATCH_RUNS`); a batch restores the plugin state once, parses each distinct scenario once
+and sets up each (model, OCP, solver) once per worker (:func:`cached_setup`), and the parent
+only collects the records. :class:`LocalPool` keeps started local workers for several sweeps.
 
 Output safety: the folder is checked before any run starts (not a file, not under a file, not
 a non-empty folder of something else, writable); temporaries of a killed process are removed;
@@ -26,6 +32,7 @@ import contextlib
 import json
 import math
 import os
+import secrets
 import signal
 import socket
 import threading
@@ -100,13 +107,16 @@ _RADIUS_CACHE: dict[str, float] = {}
 """Certificate radius per resolved scenario, kept per worker process (seeds share it)."""
 
 
-def _certificate_radius(scenario: Any) -> float:
-    """The chapter-3 radius ``r`` of ``B_r`` when the scenario has ``[robustness]``, else nan."""
+def _certificate_radius(scenario: Any, keys: tuple[str, str] | None = None) -> float:
+    """The chapter-3 radius ``r`` of ``B_r`` when the scenario has ``[robustness]``, else nan.
+
+    ``keys``: the scenario's and its setup's digests when the caller has them (else computed).
+    """
     if scenario.robustness is None:
         return math.nan
-    key = digest(scenario.resolved())
+    key = digest(scenario.resolved()) if keys is None else keys[0]
     if key not in _RADIUS_CACHE:
-        cert = robustness_certificate(cached_setup(scenario))
+        cert = robustness_certificate(cached_setup(scenario, None if keys is None else keys[1]))
         _RADIUS_CACHE[key] = math.nan if cert is None else float(cert.r)
     return _RADIUS_CACHE[key]
 
@@ -134,7 +144,7 @@ def history_free(scenario: Any) -> bool:
     return name in ("lq_exact", "transcription")
 
 
-def cached_setup(scenario: Any) -> Any:
+def cached_setup(scenario: Any, key: str | None = None) -> Any:
     """``harness.experiment.build_setup(scenario)``, built once per worker thread and setup.
 
     The key is the digest of the resolved scenario's ``model``, ``ocp`` and ``solver``
@@ -143,11 +153,13 @@ def cached_setup(scenario: Any) -> Any:
     costate maps take 0.1-0.5 s; a 2 s run about 0.05 s). The returned setup carries
     ``scenario`` itself. Solvers that are not :func:`history_free` are built fresh.
     Per thread, because a solver's workspace is not safe to share between threads.
+    ``key``: that digest when the caller has it (:func:`setup_key` of the task).
     """
     if not history_free(scenario):
         return build_setup(scenario)
-    resolved = scenario.resolved()
-    key = digest({name: resolved[name] for name in _SETUP_SECTIONS})
+    if key is None:
+        resolved = scenario.resolved()
+        key = digest({name: resolved[name] for name in _SETUP_SECTIONS})
     cache: OrderedDict[str, Any] | None = getattr(_SETUPS, "cache", None)
     if cache is None:
         cache = _SETUPS.cache = OrderedDict()
@@ -176,6 +188,53 @@ def execute_run(
     policy of ``docs/architecture.md``; ``cause`` says why) or ``"error"``
     (an exception; ``cause`` is its message, ``traceback`` the last frames).
     """
+    return _run_record(task, out_dir, {}, _restore(plugin_state))
+
+
+def _parsed(task: RunTask, cache: dict[Any, Any]) -> tuple[Any, tuple[str, str]]:
+    """``parse_scenario(task.scenario)`` parsed once per distinct scenario in ``cache``, and
+    the digests of the scenario and of its setup (:func:`setup_key`).
+
+    The seeds and modes of one parameter point share their resolved scenario (one object,
+    also after pickling a batch), and parsing (validation, registry look-ups) costs about as
+    much as a short run. Only successful parses are kept, so each failing run reports its own
+    ``sweep run <id>`` source; a kept scenario is handed out with the task's source.
+    """
+    source = f"sweep run {task.run_id}"
+    same = cache.get(id(task.scenario))  # (the dict itself, its entry): kept alive here
+    if same is not None and same[0] is task.scenario:
+        entry = same[1]
+    else:
+        key = digest(task.scenario)
+        entry = cache.get(key)
+        if entry is None:
+            scenario = parse_scenario(task.scenario, source=source)
+            entry = cache[key] = (scenario, (key, setup_key(task)))
+        cache[id(task.scenario)] = (task.scenario, entry)
+    scenario, keys = entry
+    if scenario.source != source:
+        scenario = replace(scenario, source=source)
+    return scenario, keys
+
+
+def _restore(plugin_state: PluginState | None) -> Exception | None:
+    """Allow and register in this process what the parent did (:func:`harness.plugins.restore`);
+    the exception when that fails (each run then records it as its error)."""
+    try:
+        plugins.restore(plugin_state)
+    except Exception as exc:
+        return exc
+    return None
+
+
+def _run_record(
+    task: RunTask,
+    out_dir: str | None,
+    parsed: dict[str, Any],
+    setup_error: Exception | None = None,
+) -> dict[str, Any]:
+    """:func:`execute_run` after the plugin restore (``setup_error``: how it failed), parsing
+    through the cache ``parsed`` (:func:`_parsed`)."""
     started = time.perf_counter()
     record: dict[str, Any] = {
         "format": RECORD_FORMAT,
@@ -191,11 +250,12 @@ def execute_run(
         "worker_pid": os.getpid(),
     }
     try:
-        plugins.restore(plugin_state)  # a worker allows and registers what the parent did
-        scenario = parse_scenario(task.scenario, source=f"sweep run {task.run_id}")
-        log = run_mode(cached_setup(scenario), task.mode, task.seed)
+        if setup_error is not None:
+            raise setup_error
+        scenario, keys = _parsed(task, parsed)
+        log = run_mode(cached_setup(scenario, keys[1]), task.mode, task.seed)
         metrics = core_metrics(log, scenario.controller.period)
-        radius = _certificate_radius(scenario)
+        radius = _certificate_radius(scenario, keys)
         try:
             q, r = scenario.ocp.Q_array, scenario.ocp.R_array
             extra = summarize(log, q, r, r=None if math.isnan(radius) else radius)
@@ -231,6 +291,92 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
 
 
+Done = tuple[dict[str, Any], bool]
+"""What running one task gives back: its record, and whether it is already on disk."""
+
+
+def iter_batch(
+    tasks: Sequence[RunTask],
+    out_dir: str | None,
+    plugin_state: PluginState | None = None,
+    write: bool = True,
+) -> Iterator[Done]:
+    """Run ``tasks`` in order in this process, yielding ``(record, written)`` after each.
+
+    The plugin state is restored once, each distinct scenario parsed once (:func:`_parsed`)
+    and each (model, OCP, solver) set up once (:func:`cached_setup`). With ``write`` (and an
+    ``out_dir``) each record is written atomically to ``<out_dir>/runs/<id>.json`` before it is
+    yielded, so the caller only collects; an :class:`~harness.artifacts.OutputError` (disk
+    full) stops the batch with the records before it on disk.
+    """
+    setup_error = _restore(plugin_state)
+    parsed: dict[str, Any] = {}
+    runs = None if out_dir is None or not write else Path(out_dir) / "runs"
+    for task in tasks:
+        record = _run_record(task, out_dir, parsed, setup_error)
+        if runs is not None:
+            write_json_atomic(runs / f"{record['run_id']}.json", record)
+        yield record, runs is not None
+
+
+def execute_batch(
+    tasks: Sequence[RunTask],
+    out_dir: str | None,
+    plugin_state: PluginState | None = None,
+    session: str | None = None,
+) -> list[Done]:
+    """A worker's task: :func:`iter_batch` over ``tasks``, as a list.
+
+    The records are written here when this process sees the sweep folder of this very call
+    (``session`` is :func:`run_sweep`'s token in ``manifest.json``: always true for local
+    workers, and for dask workers sharing the folder); otherwise they come back unwritten and
+    the parent writes them (a cluster on other machines).
+    """
+    write = out_dir is not None and (session is None or _sees_session(Path(out_dir), session))
+    return list(iter_batch(tasks, out_dir, plugin_state, write))
+
+
+def _sees_session(out_dir: Path, session: str) -> bool:
+    """Whether ``out_dir/manifest.json`` here is the one the parent wrote with ``session``."""
+    try:
+        manifest = json.loads((out_dir / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("session") == session
+
+
+BATCH_RUNS = 8
+"""Most runs per task handed to a worker: each task pays one round trip and one plugin
+restore, so batches amortise them, and stay short enough to balance the workers."""
+BATCHES_PER_WORKER = 8
+"""A sweep is cut into at least this many batches per worker (when it has enough runs), so
+the last batches do not leave a worker idle for long."""
+
+
+def setup_key(task: RunTask) -> str:
+    """Digest of the task's ``model``, ``ocp`` and ``solver`` sections (:func:`cached_setup`)."""
+    return digest({name: task.scenario.get(name) for name in _SETUP_SECTIONS})
+
+
+def batches(tasks: Sequence[RunTask], workers: int) -> list[list[RunTask]]:
+    """``tasks`` cut into batches for ``workers`` workers.
+
+    Tasks that share a setup (:func:`setup_key`) are kept together (stable order within), so a
+    worker builds few setups; a batch has at most :data:`BATCH_RUNS` runs, and there are at
+    least :data:`BATCHES_PER_WORKER` per worker when the sweep is long enough.
+    """
+    if not tasks:
+        return []
+    size = max(1, min(BATCH_RUNS, math.ceil(len(tasks) / (max(workers, 1) * BATCHES_PER_WORKER))))
+    groups: dict[str, list[RunTask]] = {}
+    for task in tasks:
+        groups.setdefault(setup_key(task), []).append(task)
+    out: list[list[RunTask]] = []
+    for group in groups.values():
+        out.extend(group[i : i + size] for i in range(0, len(group), size))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # storage
 # --------------------------------------------------------------------------------------------
@@ -257,7 +403,7 @@ def _check_out(out_dir: Path) -> None:
         raise OutputError(f"cannot write sweep folder {out_dir}: {error_cause(err)}") from None
 
 
-def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool) -> None:
+def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool, session: str) -> None:
     _check_out(out_dir)
     clean_stale_temps(out_dir)
     manifest = out_dir / "manifest.json"
@@ -287,6 +433,7 @@ def _prepare_folder(spec: SweepSpec, out_dir: Path, resume: bool) -> None:
             "seeds": list(spec.seeds),
             "modes": list(spec.modes),
             "points": [canonical(dict(p)) for p in spec.points],
+            "session": session,
         },
     )
 
@@ -338,16 +485,20 @@ PARENT_POLL_S = 0.5
 """How often (s) a local worker checks that the process that started it is still alive."""
 
 
-def _worker_init(parent_pid: int) -> None:
+def _worker_init(parent_pid: int, started: Any = None) -> None:
     """Pool worker initializer: Ctrl-C is the parent's to handle (it cancels and exits), and
     the worker exits by itself once its parent is gone (killed with ``kill -9``, say), so no
     worker outlives the sweep (the pool's queues then lose their last writer, and
-    multiprocessing's resource tracker exits too)."""
+    multiprocessing's resource tracker exits too). Unpickling this function has imported the
+    sweep's modules; ``started`` (a barrier of :class:`LocalPool`) is passed once they are."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     watcher = threading.Thread(
         target=_exit_when_orphaned, args=(parent_pid,), name="rhc-parent-watch", daemon=True
     )
     watcher.start()
+    if started is not None:
+        with contextlib.suppress(threading.BrokenBarrierError):
+            started.wait(timeout=POOL_START_TIMEOUT_S)
 
 
 def _exit_when_orphaned(parent_pid: int) -> None:
@@ -403,41 +554,122 @@ def _worker_plugins(spec: SweepSpec) -> PluginState | None:
     return None if state.empty else state
 
 
-def _iter_local(
-    tasks: Sequence[RunTask], workers: int, out_dir: str, state: PluginState | None
-) -> Any:
+POOL_START_TIMEOUT_S = 120.0
+"""How long (s) a :class:`LocalPool` waits for all its workers to start."""
+
+
+def _spawn_pool(workers: int, started: Any = None) -> cf.ProcessPoolExecutor:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+    return cf.ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_worker_init,
+        initargs=(os.getpid(), started),
     )
+
+
+class LocalPool:
+    """Local worker processes kept for several sweeps: pass it as ``scheduler``.
+
+    ``with LocalPool(2) as pool: run_sweep(a, out_a, scheduler=pool); run_sweep(b, ...)``.
+    The workers are started (spawned, every one of them with the sweep's modules imported)
+    when the pool is made, so no sweep pays that start-up (about 1 s of CPU per worker); they
+    keep their setups (:func:`cached_setup`) between sweeps. They have the same guarantees as
+    a sweep's own workers: single-threaded math libraries, Ctrl-C left to this process, and
+    they exit when it dies. An interrupted sweep cancels its own pending batches only.
+    """
+
+    def __init__(self, workers: int) -> None:
+        import multiprocessing as mp
+
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"LocalPool needs an int >= 1 of workers, got {workers!r}")
+        self.workers = workers
+        started = mp.get_context("spawn").Barrier(workers)
+        self._executor = _spawn_pool(workers, started)
+        with single_threaded_children():
+            pings = [self._executor.submit(os.getpid) for _ in range(workers)]
+        cf.wait(pings, timeout=POOL_START_TIMEOUT_S)
+
+    @property
+    def pids(self) -> list[int]:
+        """Process ids of the live workers."""
+        processes = getattr(self._executor, "_processes", None) or {}
+        return sorted(int(pid) for pid in processes)
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future[Any]:
+        """``fn(*args)`` on a worker."""
+        return self._executor.submit(fn, *args)
+
+    def close(self) -> None:
+        """Stop the workers (running batches finish, pending ones are dropped)."""
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> LocalPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _iter_local(
+    tasks: Sequence[RunTask],
+    workers: int | LocalPool,
+    out_dir: str,
+    state: PluginState | None,
+) -> Iterator[Done]:
+    """Batches (:func:`batches`) on ``workers`` spawned processes (or on a started
+    :class:`LocalPool`), which write the records."""
+    own = not isinstance(workers, LocalPool)
+    pool: Any = _spawn_pool(workers) if isinstance(workers, int) else workers
+    n = workers if isinstance(workers, int) else workers.workers
+    futures: list[cf.Future[Any]] = []
     try:
         with single_threaded_children():  # spawn-context workers start during submit
-            futures = {pool.submit(execute_run, task, out_dir, state): task for task in tasks}
+            futures = [
+                pool.submit(execute_batch, batch, out_dir, state) for batch in batches(tasks, n)
+            ]
         for fut in cf.as_completed(futures):
-            yield fut.result()
+            yield from fut.result()
     finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+        if own:
+            pool.shutdown(wait=False, cancel_futures=True)
+        else:
+            for fut in futures:
+                fut.cancel()
 
 
 def _iter_dask(
-    tasks: Sequence[RunTask], scheduler: Any, out_dir: str, state: PluginState | None
-) -> Any:
+    tasks: Sequence[RunTask],
+    scheduler: Any,
+    out_dir: str,
+    state: PluginState | None,
+    session: str,
+) -> Iterator[Done]:
+    """Batches on a dask cluster; workers that see the sweep folder write the records."""
     from distributed import Client, as_completed
 
     own = not isinstance(scheduler, Client)
     client = Client(scheduler) if own else scheduler
     try:
+        n_workers = max(1, len(client.scheduler_info().get("workers", {})))
         futures = [
             client.submit(
-                execute_run, task, out_dir, state, key=f"rhc-run-{task.run_id}", pure=False
+                execute_batch,
+                batch,
+                out_dir,
+                state,
+                session,
+                key=f"rhc-batch-{session}-{batch[0].run_id}-{len(batch)}",
+                pure=False,
             )
-            for task in tasks
+            for batch in batches(tasks, n_workers)
         ]
         try:
             for fut in as_completed(futures):
-                yield fut.result()
+                yield from fut.result()
         finally:
             client.cancel([f for f in futures if not f.done()])
     finally:
@@ -460,8 +692,9 @@ def run_sweep(
         out_dir: Sweep folder (created). An existing sweep folder is refused unless ``resume``.
         workers: Local worker processes (spawned, so safe with MuJoCo and threads); ignored
             with a scheduler. ``workers = 0`` runs in this process (for debugging).
-        scheduler: None for local processes; a dask ``distributed.Client``, or the address of a
-            dask scheduler (``"tcp://host:8786"``) whose workers can import this project.
+        scheduler: None for local processes; a started :class:`LocalPool`; a dask
+            ``distributed.Client``, or the address of a dask scheduler (``"tcp://host:8786"``)
+            whose workers can import this project.
         resume: Continue a sweep in ``out_dir``: finished runs are skipped, never repeated.
         progress: Called as ``progress(record, finished, total)`` after each record is written.
 
@@ -483,7 +716,8 @@ def run_sweep(
         raise ValueError(f"workers must be an int >= 0, got {workers!r}")
     started = time.perf_counter()
     out = Path(out_dir)
-    _prepare_folder(spec, out, resume)
+    session = secrets.token_hex(8)
+    _prepare_folder(spec, out, resume, session)
     tasks = spec.tasks()
     ids = [t.run_id for t in tasks]
     if len(set(ids)) != len(ids):
@@ -493,17 +727,21 @@ def run_sweep(
     skipped = len(tasks) - len(todo)
     finished = 0
     interruption = ""
+    stream: Iterator[Done]
     if not todo:
-        stream: Any = iter(())
+        stream = iter(())
+    elif isinstance(scheduler, LocalPool):
+        stream = _iter_local(todo, scheduler, str(out), _worker_plugins(spec))
     elif scheduler is not None:
-        stream = _iter_dask(todo, scheduler, str(out), _worker_plugins(spec))
+        stream = _iter_dask(todo, scheduler, str(out), _worker_plugins(spec), session)
     elif workers == 0:
-        stream = (execute_run(t, str(out)) for t in todo)
+        stream = iter_batch(todo, str(out))
     else:
         stream = _iter_local(todo, min(workers, len(todo)), str(out), _worker_plugins(spec))
     try:
-        for record in stream:
-            write_json_atomic(out / "runs" / f"{record['run_id']}.json", record)
+        for record, written in stream:
+            if not written:  # a dask worker without the sweep folder
+                write_json_atomic(out / "runs" / f"{record['run_id']}.json", record)
             finished += 1
             if progress is not None:
                 progress(record, skipped + finished, len(tasks))
