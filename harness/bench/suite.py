@@ -66,7 +66,7 @@ from rhc.models import double_integrator_2d
 from rhc.ocp import OCP
 from rhc.plan import Plan
 
-SECTIONS = ("solvers", "correction", "closed_loop", "video", "sweep", "formation")
+SECTIONS = ("solvers", "correction", "closed_loop", "video", "sweep", "nonlinear", "formation")
 """Benchmark sections, in the order they run."""
 
 THESIS_X0 = (5.0, -1.0, -6.0, 0.0)
