@@ -513,3 +513,38 @@ def test_progress_draws_a_tqdm_bar_on_a_tty():
     progress.close()
     text = stream.getvalue()
     assert "\r" in text and "30/30" in text and "frame" in text
+
+
+def test_skybox_is_skipped_only_where_the_floor_fills_the_view(backend):
+    from harness.video.compose import _Composer, floor_fills_view, tracks_of
+    from harness.video.scenes import RoverSceneBuilder
+
+    def rover_log(start, end):  # the rover's qpos: free joint (7) and two wheel angles
+        log = straight_log(start, end)
+        log.extra["qpos"] = np.column_stack([log.extra["qpos"], np.zeros((log.t.size, 2))])
+        return log
+
+    builder = RoverSceneBuilder()  # the project's arena: an 8 m x 8 m floor and a skybox
+    small = {"corrected": rover_log((-1.0, -1.0), (1.0, 0.5))}
+    view = _Composer(tracks_of(small, builder), builder, VideoSettings(fps=FPS, size=PANE))
+    try:
+        assert view.renderer.skybox is False  # the framed 3 m x 2.5 m lies inside the floor
+        skipped = [view.frame(at) for at in (0.0, 1.0, 1.9)]
+        view.renderer.skybox = True
+        drawn = [view.frame(at) for at in (0.0, 1.0, 1.9)]
+        for a, b in zip(skipped, drawn, strict=True):
+            assert np.array_equal(a, b)  # not drawing it changes no pixel
+        # looking beyond the floor's edge (x = 4 m) the skybox shows, so it is drawn
+        cam = framing_camera(view.model, np.array([[3.0, 0.0], [5.0, 1.0]]), 4 / 3)
+        assert not floor_fills_view(view.model, cam, 4 / 3)
+        assert floor_fills_view(
+            view.model, framing_camera(view.model, np.zeros((1, 2)), 4 / 3), 4 / 3
+        )
+    finally:
+        view.close()
+    wide = {"corrected": rover_log((-3.5, 0.0), (3.5, 0.0))}  # 8.2 m wide view
+    view = _Composer(tracks_of(wide, builder), builder, VideoSettings(fps=FPS, size=PANE))
+    try:
+        assert view.renderer.skybox is True
+    finally:
+        view.close()

@@ -298,6 +298,40 @@ def framing_camera(
     return cam
 
 
+def floor_fills_view(model: mujoco.MjModel, camera: mujoco.MjvCamera, aspect: float) -> bool:
+    """Whether an opaque ground plane fills the whole view of an overhead camera.
+
+    True only for a free camera looking straight down (elevation -90 deg, as
+    :func:`framing_camera` makes) on a point of an untilted, opaque world plane at the
+    look-at height whose extent covers the ground rectangle the image shows (with 2 % to
+    spare). Then every pixel's ray ends on the floor and nothing behind it (the skybox)
+    can show.
+
+    Args:
+        model: The scene's model (its planes and ``vis.global_.fovy``).
+        camera: The camera.
+        aspect: Image width / height.
+    """
+    if camera.type != mujoco.mjtCamera.mjCAMERA_FREE or float(camera.elevation) != -90.0:
+        return False
+    half_h = 1.02 * float(camera.distance) * math.tan(math.radians(model.vis.global_.fovy) / 2)
+    half_w = half_h * aspect
+    lx, ly, lz = (float(v) for v in camera.lookat)
+    for g in range(model.ngeom):
+        if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE or model.geom_bodyid[g] != 0:
+            continue
+        mat = int(model.geom_matid[g])
+        opaque = model.geom_rgba[g][3] >= 1.0 and (mat < 0 or model.mat_rgba[mat][3] >= 1.0)
+        flat = np.array_equal(model.geom_quat[g], [1.0, 0.0, 0.0, 0.0])
+        if not (opaque and flat and float(model.geom_pos[g][2]) == lz):
+            continue
+        sx, sy = (float(v) for v in model.geom_size[g][:2])  # 0: infinite
+        px, py = (float(v) for v in model.geom_pos[g][:2])
+        if (sx == 0 or abs(lx - px) + half_w <= sx) and (sy == 0 or abs(ly - py) + half_h <= sy):
+            return True
+    return False
+
+
 def _named_camera(model: mujoco.MjModel, name: str) -> mujoco.MjvCamera:
     cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
     if cam_id < 0:
@@ -676,6 +710,8 @@ class _Composer:
             shadows=settings.shadows,
             reflections=settings.reflections,
         )
+        # the floor hides the skybox in the whole view: skip drawing it (same pixels, less work)
+        self.renderer.skybox = not floor_fills_view(self.model, self.camera, w / h)
         self.panes = 1 if overlay else len(self.tracks)
         self._geom_root = self.model.body_rootid[self.model.geom_bodyid]
         self._trail_world: list[tuple[np.ndarray, np.ndarray]] | None = None
