@@ -105,7 +105,8 @@ class FormationSpec:
     compat: float = math.inf
     """Compatibility bound in m of the distributed rovers (inf: none)."""
     u_max: float = 2.0
-    """Clip of each applied input component in m/s^2."""
+    """Input box of each component in m/s^2: in the controllers' QPs (a plan leaving it is
+    solved again with the box) and a clip of the applied input."""
 
     def __post_init__(self) -> None:
         n = self.n_rovers
@@ -186,6 +187,7 @@ class FormationSpec:
             safe_distance=self.safe_distance,
             w_col=self.w_col,
             compat=self.compat,
+            u_max=self.u_max,
         )
 
     def starts(self, rng: np.random.Generator) -> np.ndarray:
@@ -629,3 +631,71 @@ def _single_rover_row(duration: float) -> dict[str, float]:
         "mj_step_us": bare * 1e6,
         "final_error_max": float(np.hypot(x[0], x[2])),
     }
+
+
+SUMMARY_KEYS = (
+    "cost",
+    "formation_error",
+    "final_error_max",
+    "min_separation",
+    "collisions",
+    "failed",
+    "solve_time_mean",
+    "messages",
+    "real_time_factor",
+)
+"""The metrics of :func:`summarize` (mean over seeds; ``min_separation`` also its minimum,
+``collisions`` and ``failed`` also the number of seeds with one)."""
+
+
+def summarize(scenario: FormationScenario, seeds: Sequence[int]) -> dict[str, dict[str, Any]]:
+    """Every mode of ``scenario`` on every seed: per mode the means of :data:`SUMMARY_KEYS`,
+    the worst ``min_separation``, the seeds with a collision or a failure, and the
+    distributed modes' cost relative to ``centralised`` on the same seeds (mean and max)."""
+    per: dict[str, list[dict[str, float]]] = {m: [] for m in scenario.run.modes}
+    for seed in seeds:
+        for mode, log in compare_formation(scenario, seed).items():
+            per[mode].append(formation_metrics(log))
+    out: dict[str, dict[str, Any]] = {}
+    for mode, rows in per.items():
+        summary: dict[str, Any] = {k: float(np.mean([r[k] for r in rows])) for k in SUMMARY_KEYS}
+        summary["min_separation_worst"] = float(min(r["min_separation"] for r in rows))
+        summary["seeds_with_collision"] = [
+            s for s, r in zip(seeds, rows, strict=True) if r["collisions"] > 0
+        ]
+        summary["seeds_failed"] = [s for s, r in zip(seeds, rows, strict=True) if r["failed"]]
+        if "centralised" in per and mode != "centralised":
+            ratio = [r["cost"] / c["cost"] for r, c in zip(rows, per["centralised"], strict=True)]
+            summary["cost_vs_centralised_mean"] = float(np.mean(ratio))
+            summary["cost_vs_centralised_max"] = float(np.max(ratio))
+        out[mode] = summary
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m harness.formation NAME [--seeds N]``: :func:`summarize` over seeds
+    ``0..N-1`` (default: the scenario's seeds), printed as JSON."""
+    import argparse
+    import json
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m harness.formation")
+    parser.add_argument("scenario", help="formation scenario name or .toml path")
+    parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1")
+    args = parser.parse_args(argv)
+    try:
+        scenario = load_formation(args.scenario)
+    except FormationScenarioError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    seeds = list(range(args.seeds)) if args.seeds else list(scenario.run.seeds)
+    print(
+        json.dumps(
+            {"scenario": scenario.name, "seeds": len(seeds), **summarize(scenario, seeds)}, indent=1
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

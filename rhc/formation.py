@@ -99,6 +99,8 @@ class FormationProblem:
         w_col: Collision penalty weight.
         compat: Compatibility bound in m on a distributed rover's deviation from its own
             previous plan (inf: none).
+        u_max: Input box ``|u_i| <= u_max`` per component in m/s^2 (inf: none); a plan
+            whose unconstrained optimum leaves it is solved again with the box (DAQP).
     """
 
     offsets: np.ndarray
@@ -113,6 +115,7 @@ class FormationProblem:
     safe_distance: float = 0.0
     w_col: float = 2000.0
     compat: float = math.inf
+    u_max: float = math.inf
 
     def __post_init__(self) -> None:
         off = np.array(self.offsets, dtype=float)
@@ -140,6 +143,8 @@ class FormationProblem:
             raise ValueError(f"r must be a finite number > 0, got {self.r!r}")
         if not self.compat > 0:
             raise ValueError(f"compat must be > 0 m (inf: none), got {self.compat!r}")
+        if not self.u_max > 0:
+            raise ValueError(f"u_max must be > 0 m/s^2 (inf: none), got {self.u_max!r}")
 
     @property
     def n_rovers(self) -> int:
@@ -259,6 +264,11 @@ class CentralisedFormationRHC:
                 g_rows @ self.phi @ e0 - g_rhs
             )
             u = -np.linalg.solve(hess, grad)
+        if np.abs(u).max() > p.u_max:
+            if terms is None:
+                hess = self._hess
+                grad = self.gamma.T @ self._qbar @ self.phi @ e0
+            u = _box_qp(hess, grad, p.u_max, u)
         e = (self.phi @ e0 + self.gamma @ u).reshape(hz + 1, 4 * n)
         self._last = _shifted(e, self.a - self.b @ self._terminal_gain())
         elapsed = time.perf_counter() - start
@@ -298,6 +308,27 @@ class CentralisedFormationRHC:
         rel = slot_pos[i[pairs]] - slot_pos[j[pairs]]
         rhs = p.safe_distance - np.einsum("ma,ma->m", nrm, rel)
         return rows.reshape(ks.size, -1), rhs
+
+
+def _box_qp(
+    hess: np.ndarray,
+    grad: np.ndarray,
+    u_max: float,
+    fallback: np.ndarray,
+    rows: np.ndarray | None = None,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
+) -> np.ndarray:
+    """``argmin 0.5 U'HU + grad'U`` s.t. ``|U| <= u_max`` and ``lower <= rows U <= upper``
+    (DAQP); ``fallback`` clipped to the box when DAQP reports no solution."""
+    nv = grad.size
+    a = np.zeros((0, nv)) if rows is None else rows
+    up = np.concatenate([np.full(nv, u_max), [] if upper is None else upper])
+    lo = np.concatenate([np.full(nv, -u_max), [] if lower is None else lower])
+    u, _, flag, _ = daqp.solve(hess, grad, a, up, lo, np.zeros(up.size, dtype=np.int32))
+    if flag == 1:
+        return np.asarray(u, dtype=float)
+    return np.clip(fallback, -u_max, u_max)
 
 
 def _unit(d: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -477,7 +508,7 @@ class DistributedFormationRHC:
         relaxed = np.zeros(n, bool)
         e = self.phi[None] @ e0[:, :, None] + self.gamma[None] @ u[:, :, None]
         e = e.reshape(n, hz + 1, 4)
-        special = self._special_rovers(e)
+        special = self._special_rovers(e, u)
         for i in special:
             t_i = time.perf_counter()
             u[i], relaxed[i] = self._solve_one(i, e0[i], nb_sum[i], e[i])
@@ -493,11 +524,13 @@ class DistributedFormationRHC:
             relaxed=relaxed,
         )
 
-    def _special_rovers(self, e: np.ndarray) -> list[int]:
-        """Rovers whose batched plan ``e (N, H+1, 4)`` has an active collision term or leaves
-        the compatibility box (they are solved on their own)."""
+    def _special_rovers(self, e: np.ndarray, u: np.ndarray) -> list[int]:
+        """Rovers whose batched plan ``e (N, H+1, 4)``, ``u (N, 2H)`` has an active collision
+        term or leaves the compatibility or input box (they are solved on their own)."""
         p = self.problem
         out = set()
+        if math.isfinite(p.u_max):
+            out |= set(np.flatnonzero(np.abs(u).max(axis=1) > p.u_max).tolist())
         if p.safe_distance > 0:
             out |= {i for i in range(p.n_rovers) if self._collision_rows(i, e[i]) is not None}
         if self._own is not None and math.isfinite(p.compat):
@@ -552,16 +585,24 @@ class DistributedFormationRHC:
             gg = rows @ gamma
             hess = hess + wc * gg.T @ gg
             grad = grad + wc * gg.T @ (rows @ phi @ e0 - rhs)
+        free = -np.linalg.solve(hess, grad)
         if self._own is None or not math.isfinite(p.compat):
-            return -np.linalg.solve(hess, grad), False
+            if np.abs(free).max() <= p.u_max:
+                return free, False
+            return _box_qp(hess, grad, p.u_max, free), False
         sel = np.zeros((2 * p.horizon, (p.horizon + 1) * 4))
         for k in range(1, p.horizon + 1):
             sel[2 * (k - 1) : 2 * k, 4 * k : 4 * k + 4] = _P
         a_in = sel @ gamma
         centre = self._own[i, 1:][:, [0, 2]].reshape(-1) - sel @ phi @ e0
         upper, lower = centre + p.compat, centre - p.compat
-        sense = np.zeros(upper.size, dtype=np.int32)
-        u, _, flag, _ = daqp.solve(hess, grad, a_in, upper, lower, sense)
+        if math.isfinite(p.u_max):
+            nv = grad.size
+            up = np.concatenate([np.full(nv, p.u_max), upper])
+            lo = np.concatenate([np.full(nv, -p.u_max), lower])
+        else:
+            up, lo = upper, lower
+        u, _, flag, _ = daqp.solve(hess, grad, a_in, up, lo, np.zeros(up.size, dtype=np.int32))
         if flag == 1:
             return np.asarray(u, dtype=float), False
-        return -np.linalg.solve(hess, grad), True
+        return _box_qp(hess, grad, p.u_max, free) if math.isfinite(p.u_max) else free, True
