@@ -137,6 +137,40 @@ def discretize(a: np.ndarray, b_d: np.ndarray, h: float) -> tuple[np.ndarray, np
     return e[:n, :n], e[:n, n:]
 
 
+class LinearPeriodMap:
+    """``F(x, u) = Phi x + sum_i G_i u(tau_i)``: the exact one-period response of a linear model
+    to an input sampled at ``tau_i = i h / steps`` and held over each step (what the plants do),
+    as one matrix product; ``G_i = e^{A (h - tau_{i+1})} int_0^{h/steps} e^{A s} ds B``.
+
+    For the double integrator it equals the RK4 predictor of :mod:`rhc.controller` to rounding
+    (RK4 is exact for it), at a fraction of its cost.
+    """
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, period: float, steps: int) -> None:
+        a = np.atleast_2d(np.asarray(a, dtype=float))
+        b = np.asarray(b, dtype=float).reshape(a.shape[0], -1)
+        step = float(period) / int(steps)
+        phi_step, gamma_step = discretize(a, b, step)
+        blocks, power = [], np.eye(a.shape[0])
+        for _ in range(int(steps)):
+            blocks.append(power @ gamma_step)
+            power = phi_step @ power
+        self.phi = power  # e^{A h}
+        self.g = np.hstack(blocks[::-1])  # (nx, steps * nu), step i's input in columns i*nu...
+        self.taus = np.arange(int(steps)) * step
+        self.nu = b.shape[1]
+
+    def __call__(self, x0: np.ndarray, schedule: object) -> np.ndarray:
+        """``F(x0, u)`` ``(nx,)`` for ``x0`` ``(nx,)`` and a schedule ``u(tau)`` (``sample`` used
+        when it has one)."""
+        sample = getattr(schedule, "sample", None)
+        if sample is not None:
+            u = np.asarray(sample(self.taus), dtype=float)
+        else:
+            u = np.array([schedule(t) for t in self.taus], dtype=float)  # type: ignore[operator]
+        return self.phi @ np.asarray(x0, dtype=float) + self.g @ u.reshape(-1)
+
+
 def augmented(
     phi: np.ndarray, gamma_d: np.ndarray, c: np.ndarray, c_d: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -120,7 +120,7 @@ class OffsetFreeController:
         inner: Controller,
         solver: ShiftedSolver,
         est_design: estimation.EstimatorDesign,
-        predictor: NominalPredictor | AugmentedPredictor,
+        predictor: estimation.LinearPeriodMap | AugmentedPredictor,
     ) -> None:
         self.mode = mode
         self.inner = inner
@@ -224,10 +224,11 @@ def make_offset_free(
     if isinstance(inner, PredictAheadController):
         a, b = solver.ocp.model.linearize_origin()
         gamma_u = estimation.discretize(a, b, settings.period)[1]
-        predictor: NominalPredictor | AugmentedPredictor = AugmentedPredictor(
+        predictor: estimation.LinearPeriodMap | AugmentedPredictor = AugmentedPredictor(
             inner.predictor, est_design.gamma_d, gamma_u
         )
         inner.predictor = predictor
     else:
-        predictor = NominalPredictor(solver.ocp.model.f, settings.period, settings.prediction_steps)
+        a, b = solver.ocp.model.linearize_origin()
+        predictor = estimation.LinearPeriodMap(a, b, settings.period, settings.prediction_steps)
     return OffsetFreeController(settings.mode, inner, shifted, est_design, predictor)

@@ -148,10 +148,11 @@ def test_lowpass_step_response_is_closed_form():
 @pytest.fixture(scope="module")
 def constant_runs():
     setup = build_setup(load_scenario("ode_offset_free_constant_v1"))
-    return setup, {m: run_mode(setup, m, 0) for m in setup.scenario.modes}
+    modes = (*setup.scenario.modes, "unmodified", "unmodified+observer")
+    return setup, {m: run_mode(setup, m, 0) for m in modes}
 
 
-@pytest.mark.parametrize("mode", ["ideal+observer", "corrected+observer"])
+@pytest.mark.parametrize("mode", ["ideal+observer", "unmodified+observer", "corrected+observer"])
 def test_zero_offset_under_a_constant_disturbance(constant_runs, mode):
     """Closed form: with d = (0.3, -0.2) constant the only steady state of the offset-free loop
     is x = 0 with the estimate g_hat = d; without the observer the loop stops off the origin."""
@@ -175,3 +176,20 @@ def test_offset_free_runs_are_deterministic(constant_runs):
     setup, logs = constant_runs
     again = run_mode(setup, "corrected+observer", 0)
     assert logs_equal(logs["corrected+observer"], again, ignore_timing=True)
+
+
+def test_linear_period_map_is_the_rk4_prediction_for_the_double_integrator():
+    """RK4 with the input held per step is exact for the double integrator, so the matrix
+    form of the exact discretisation must agree with the controller's predictor to rounding."""
+    from rhc.controller import NominalPredictor
+    from rhc.models import make_model
+
+    model = make_model("double_integrator_2d")
+    rk4 = NominalPredictor(model.f, H, 50)
+    exact = est.LinearPeriodMap(A_DI, B_DI, H, 50)
+
+    def schedule(tau: float) -> np.ndarray:
+        return np.array([np.sin(3.0 * tau) + 0.2, tau**2 - 0.1])
+
+    x0 = np.array([0.4, -0.3, 1.2, 0.7])
+    np.testing.assert_allclose(exact(x0, schedule), rk4(x0, schedule), rtol=0, atol=1e-13)

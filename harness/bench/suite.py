@@ -619,19 +619,23 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
         unmodified_s=per_u,
         corrected_s=per_c,
     )
-    # The disturbance observer's share of a corrected+observer period's on-line time (solve,
+    # The disturbance observer's share of an observer mode's on-line time per period (solve,
     # sweep, prediction, correction and estimation, as the loop logs them; target <= 10 %).
+    # ideal+observer with lq_exact: the "solve" is the Riccati oracle's matrix product, so the
+    # estimator's fixed cost is a large share there (docs/results_offset_free.md).
     scenario = load_scenario("thesis_ch4_offset_free_v1")
-    obs = run_mode(build_setup(scenario), "corrected+observer", scenario.seed)
-    parts = [obs.solve_time, *(obs.info[k] for k in ("sweep_time", "prediction_time"))]
-    busy = np.nansum([*parts, obs.info["correction_time"], obs.info["estimation_time"]], axis=0)
-    est = summarize_samples(obs.info["estimation_time"])
-    res.add(
-        sec,
-        "ch4 corrected+observer loop: estimation_time per period",
-        est,
-        ratio_to_period_online=est.median / float(np.median(busy)),
-    )
+    setup = build_setup(scenario)
+    for mode in ("corrected+observer", "ideal+observer"):
+        obs = run_mode(setup, mode, scenario.seed)
+        keys = ("sweep_time", "prediction_time", "correction_time", "estimation_time")
+        busy = np.nansum([obs.solve_time, *(obs.info[k] for k in keys)], axis=0)
+        est = summarize_samples(obs.info["estimation_time"])
+        res.add(
+            sec,
+            f"ch4 {mode} loop: estimation_time per period",
+            est,
+            ratio_to_period_online=est.median / float(np.median(busy)),
+        )
 
 
 # ------------------------------------------------------------------------------ closed loop
