@@ -133,6 +133,8 @@ def test_rti_iterated_converges_to_the_nmpc_solution(limited: OCP, tight: NMPCSo
     assert errors[0] > 1e-1  # the first step is far from the optimum
     assert errors[-1] < 1e-7
     np.testing.assert_allclose(plan.x, ref.x, atol=1e-8)
+    # the feedback's objective (linearisation point + the QP's second-order model) is the NLP's
+    assert plan.cost == pytest.approx(ref.cost, rel=1e-9)
 
 
 def test_rti_feedback_is_affine_in_the_measured_state_between_preparations(limited: OCP) -> None:

@@ -83,7 +83,7 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
     rti = RTISolver(ocp, RTISettings(n_intervals=20, rk4_substeps=4, warm_start_shift=h))
     asn = AdvancedStepNMPC(ocp, setup.solver.settings)
     ham = extremal.Hamiltonian(ocp)
-    sweep = extremal.SweepSettings(max_step=scenario.controller.sweep_max_step)
+    sweep = scenario.controller.settings("corrected").sweep_settings()
     qp_opts = {"printLevel": "none", "error_on_fail": False}
     t_ipopt, t_prep, t_fb, t_daqp, t_osqp, t_qpoases, t_corr, t_as = ([] for _ in range(8))
     prev = nmpc.solve(states[0])

@@ -81,9 +81,9 @@ class _Prepared:
     e: np.ndarray  # (m, nx)
     bu: np.ndarray  # (N nu + m,) upper bounds at d0 = 0
     bl: np.ndarray  # (N nu + m,)
-    cost_lin: float
-    hw: np.ndarray  # full projected Hessian (n_w, n_w)
-    gw: np.ndarray  # full gradient (n_w,)
+    cost_lin: float  # objective at the linearisation point plus c0 (its d0-free constant)
+    c1: np.ndarray  # (nx,) linear and
+    c2: np.ndarray  # (nx, nx) quadratic d0 terms of the objective's constant
     hc: np.ndarray  # condensed Hessian (N nu, N nu)
     a_c: np.ndarray  # condensed linear rows (m, N nu)
     model: daqp.Model
@@ -121,11 +121,22 @@ class RTISolver:
         self.nlp = ShootingNLP(ocp, settings.n_intervals, settings.rk4_substeps)
         self.t_grid = self.nlp.t_grid
         self._lin = self._linearisation().map(settings.n_intervals)
+        self._placement_groups = self._group_placements()
         self._prepared: _Prepared | None = None
         nu, n = ocp.model.nu, settings.n_intervals
         self._lo = np.tile(np.clip(ocp.lower_bound(), -BIG, BIG), n)
         self._hi = np.tile(np.clip(ocp.upper_bound(), -BIG, BIG), n)
         self._n_du = n * nu
+
+    def _group_placements(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The placements of the linear rows grouped by row set: ``(rows, x_nodes, u_nodes)``."""
+        groups: dict[tuple[int, ...], list[tuple[int, int]]] = {}
+        for pl in self.nlp.placements:
+            groups.setdefault(tuple(pl.rows.tolist()), []).append((pl.x_node, pl.u_node))
+        return [
+            (np.array(rows), np.array([j for j, _ in nodes]), np.array([k for _, k in nodes]))
+            for rows, nodes in groups.items()
+        ]
 
     def _linearisation(self) -> ca.Function:
         nx, nu = self.nlp.nx, self.nlp.nu
@@ -172,9 +183,10 @@ class RTISolver:
         hess = np.asarray(hess).reshape(nz, n, nz).transpose(1, 0, 2)
         ev, evec = np.linalg.eigh(0.5 * (hess + hess.transpose(0, 2, 1)))
         ev = np.maximum(ev, self.settings.hessian_min_eig)
-        hess = np.einsum("kij,kj,klj->kil", evec, ev, evec)
+        hess = (evec * ev[:, None, :]) @ evec.transpose(0, 2, 1)
+        # condensing: dx_k = Phi_k d0 + Gam_k du + cc_k
         defects = xf - x_lin[1:]
-        phi = np.zeros((n + 1, nx, nx))
+        phi = np.empty((n + 1, nx, nx))
         gam = np.zeros((n + 1, nx, n * nu))
         cc = np.zeros((n + 1, nx))
         phi[0] = np.eye(nx)
@@ -183,18 +195,7 @@ class RTISolver:
             gam[k + 1] = a[k] @ gam[k]
             gam[k + 1][:, k * nu : (k + 1) * nu] += b[k]
             cc[k + 1] = a[k] @ cc[k] + defects[k]
-        # the full Hessian / gradient on w = [dX; dU]
-        n_xs = (n + 1) * nx
-        hw = np.zeros((nlp.n_w, nlp.n_w))
-        gw = np.zeros(nlp.n_w)
-        for k in range(n):
-            xs, us = slice(k * nx, (k + 1) * nx), slice(n_xs + k * nu, n_xs + (k + 1) * nu)
-            hw[xs, xs] = hess[k, :nx, :nx]
-            hw[xs, us] = hess[k, :nx, nx:]
-            hw[us, xs] = hess[k, nx:, :nx]
-            hw[us, us] = hess[k, nx:, nx:]
-            gw[xs] = grad[k, :nx]
-            gw[us] = grad[k, nx:]
+        # stage blocks; the terminal cost is stage N without an input
         p2 = 2.0 * np.asarray(self.ocp.P)
         x_ref_end = (
             np.zeros(nx)
@@ -202,31 +203,46 @@ class RTISolver:
             else self.ocp.reference.at(t0 + self.ocp.horizon)[0]
         )
         e_end = x_lin[-1] - x_ref_end
-        last = slice(n * nx, n_xs)
-        hw[last, last] += p2
-        gw[last] += p2 @ e_end
+        hxx = np.concatenate([hess[:, :nx, :nx], p2[None]])  # (N + 1, nx, nx)
+        hxu, huu = hess[:, :nx, nx:], hess[:, nx:, nx:]  # (N, nx, nu), (N, nu, nu)
+        gx = np.concatenate([grad[:, :nx], (p2 @ e_end)[None]])  # (N + 1, nx)
+        gu = grad[:, nx:]  # (N, nu)
         cost_lin = float(np.sum(np.asarray(cost))) + float(e_end @ np.asarray(self.ocp.P) @ e_end)
-        phi_s, gam_s, cc_s = phi.reshape(n_xs, nx), gam.reshape(n_xs, n * nu), cc.reshape(-1)
-        m_mat = np.vstack([gam_s, np.eye(n * nu)])
-        m0 = np.concatenate([cc_s, np.zeros(n * nu)])
-        m1 = np.vstack([phi_s, np.zeros((n * nu, nx))])
-        hm = hw @ m_mat
-        hc = m_mat.T @ hm
+        n_du = n * nu
+        # Hc = sum Gam' Hxx Gam + Gam' Hxu S + S' Hux Gam + S' Huu S
+        n_xs = (n + 1) * nx
+        gam_s, phi_s = gam.reshape(n_xs, n_du), phi.reshape(n_xs, nx)
+        hg = (hxx @ gam).reshape(n_xs, n_du)  # Hxx Gam, stacked
+        hc = gam_s.T @ hg
+        cross = (gam[:n].transpose(0, 2, 1) @ hxu).transpose(1, 0, 2).reshape(n_du, n_du)
+        hc += cross + cross.T
+        blocks = np.arange(n)
+        hc.reshape(n, nu, n, nu)[blocks, :, blocks, :] += huu
         hc = 0.5 * (hc + hc.T)
-        gc0 = m_mat.T @ (hw @ m0 + gw)
-        gc = hm.T @ m1
+        hcc = (hxx @ cc[:, :, None])[:, :, 0]  # Hxx cc (N + 1, nx)
+        lin_x = (hcc + gx).reshape(-1)  # Hxx cc + gx, stacked
+        lin_u = (hxu.transpose(0, 2, 1) @ cc[:n, :, None])[:, :, 0] + gu  # Hux cc + gu
+        gc0 = gam_s.T @ lin_x + lin_u.reshape(-1)
+        hp = (hxx @ phi).reshape(n_xs, nx)  # Hxx Phi, stacked
+        gc = gam_s.T @ hp + (hxu.transpose(0, 2, 1) @ phi[:n]).reshape(n_du, nx)
+        # the d0-dependent constant of the objective: c0 + c1'd0 + 0.5 d0'C2 d0
+        c2 = phi_s.T @ hp
+        c1 = phi_s.T @ lin_x
+        c0 = float(cc.reshape(-1) @ (0.5 * hcc + gx).reshape(-1))
         a_rows, b0, e_rows = [], [], []
         if nlp.placements:
             gm, gv = np.asarray(self.ocp.G), np.asarray(self.ocp.g)
-            for pl in nlp.placements:
-                gx, gu = gm[pl.rows, :nx], gm[pl.rows, nx:]
-                j = pl.x_node
-                rows = gx @ gam[j]
-                rows[:, pl.u_node * nu : (pl.u_node + 1) * nu] += gu
-                a_rows.append(rows)
-                b0.append(gv[pl.rows] - gx @ (x_lin[j] + cc[j]) - gu @ u_lin[pl.u_node])
-                e_rows.append(gx @ phi[j])
-        a_c = np.vstack(a_rows) if a_rows else np.zeros((0, n * nu))
+            for rows_idx, xj, uk in self._placement_groups:
+                g_x, g_u = gm[rows_idx, :nx], gm[rows_idx, nx:]
+                rows = np.einsum("ri,pia->pra", g_x, gam[xj])  # (P, r, n_du)
+                cols = uk[:, None] * nu + np.arange(nu)  # (P, nu)
+                p_idx = np.arange(len(xj))[:, None, None]
+                rows[p_idx, np.arange(len(rows_idx))[None, :, None], cols[:, None, :]] += g_u
+                a_rows.append(rows.reshape(-1, n_du))
+                rhs = gv[rows_idx] - (x_lin[xj] + cc[xj]) @ g_x.T - u_lin[uk] @ g_u.T
+                b0.append(rhs.reshape(-1))
+                e_rows.append(np.einsum("ri,pil->prl", g_x, phi[xj]).reshape(-1, nx))
+        a_c = np.vstack(a_rows) if a_rows else np.zeros((0, n_du))
         b0_v = np.concatenate(b0) if b0 else np.zeros(0)
         e_m = np.vstack(e_rows) if e_rows else np.zeros((0, nx))
         u_flat = u_lin.reshape(-1)
@@ -248,16 +264,16 @@ class RTISolver:
             u_lin,
             phi_s,
             gam_s,
-            cc_s,
+            cc.reshape(-1),
             gc0,
             gc,
             b0_v,
             e_m,
             bu,
             bl,
-            cost_lin,
-            hw,
-            gw,
+            cost_lin + c0,
+            c1,
+            c2,
             hc,
             a_c,
             model,
@@ -328,8 +344,7 @@ class RTISolver:
         dx = prep.phi @ d0 + prep.gam @ du + prep.cc
         x = prep.x_lin + dx.reshape(prep.x_lin.shape)
         u = prep.u_lin + du.reshape(prep.u_lin.shape)
-        dw = np.concatenate([dx, du])
-        cost = prep.cost_lin + float(prep.gw @ dw + 0.5 * dw @ prep.hw @ dw)
+        cost = prep.cost_lin + float(prep.c1 @ d0 + 0.5 * d0 @ prep.c2 @ d0) + float(fval)
         elapsed = time.perf_counter() - start
         return Plan(
             t=self.t_grid,

@@ -79,6 +79,22 @@ def row_placements(ocp: OCP, n: int) -> list[RowPlacement]:
     return out
 
 
+def sample_plan(plan: object, tx: np.ndarray, tu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``Plan.x_at`` at every ``tx`` and ``Plan.u_at`` at every ``tu`` (s, plan time), as
+    ``(len(tx), nx)`` and ``(len(tu), nu)``: times clamped to the plan, states interpolated
+    linearly, inputs by the plan's own rule (zero-order hold or linear)."""
+    t, x, u = plan.t, plan.x, plan.u
+    tx = np.clip(tx, t[0], t[-1])
+    tu = np.clip(tu, t[0], t[-1])
+    xs = np.column_stack([np.interp(tx, t, col) for col in x.T])
+    if plan.u_interp == "zoh":
+        i = np.clip(np.searchsorted(t, tu, side="right") - 1, 0, len(t) - 1)
+        us = np.array(u[i], dtype=float)
+    else:
+        us = np.column_stack([np.interp(tu, t, col) for col in u.T])
+    return xs, us
+
+
 class ShootingNLP:
     """The multiple-shooting NLP of one OCP (see the module docstring).
 
@@ -202,18 +218,17 @@ class ShootingNLP:
     def guess(self, x0: np.ndarray, warm_start: object | None, shift: float) -> np.ndarray:
         """Primal guess ``(n_w,)``: a previous plan sampled at ``t_k + shift`` (the shifted
         plan; beyond its end the last values are held), else ``x0`` held and ``u = 0``; inputs
-        clipped to the box, ``X_0 = x0``."""
-        nx, n = self.nx, self.n
+        clipped to the box, ``X_0 = x0``. Sampled as ``Plan.x_at`` / ``Plan.u_at`` do, all
+        nodes at once."""
+        n = self.n
         lo, hi = self.ocp.lower_bound(), self.ocp.upper_bound()
         plan = warm_start
-        usable = plan is not None and bool(np.all(np.isfinite(plan.x)))
-        xg = np.empty((n + 1, nx))
-        ug = np.zeros((n, self.nu))
-        for k in range(n + 1):
-            xg[k] = plan.x_at(self.t_grid[k] + shift) if usable else x0
-        if usable:
-            for k in range(n):
-                ug[k] = plan.u_at(self.t_grid[k] + 0.5 * self.interval + shift)
+        if plan is not None and bool(np.all(np.isfinite(plan.x))):
+            xg, ug = sample_plan(
+                plan, self.t_grid + shift, self.t_grid[:-1] + 0.5 * self.interval + shift
+            )
+        else:
+            xg, ug = np.tile(np.asarray(x0, dtype=float), (n + 1, 1)), np.zeros((n, self.nu))
         xg[0] = x0
         return np.concatenate([xg.reshape(-1), np.clip(ug, lo, hi).reshape(-1)])
 
