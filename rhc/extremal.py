@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -86,6 +87,10 @@ class SweepSettings:
             raise ValueError(f"SweepSettings.max_step must be > 0 s, got {self.max_step}")
         if not self.active_tol >= 0:
             raise ValueError(f"SweepSettings.active_tol must be >= 0, got {self.active_tol}")
+
+
+DATA_MEMO_SIZE = 8
+"""Constant-coefficient results :func:`prepare` keeps per :class:`Hamiltonian` (oldest dropped)."""
 
 
 class Hamiltonian:
@@ -129,6 +134,9 @@ class Hamiltonian:
         self._mapped: dict[int, ca.Function] = {}
         self._sweep_memo: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None
         """Last sweep's coefficients and results (see :func:`prepare`)."""
+        self._data_memo: dict[tuple[Any, ...], dict[str, Any]] = {}
+        """Constant-coefficient case: :func:`prepare`'s arrays by (plan grid, settings, free
+        masks); see :func:`prepare`."""
 
     def evaluate(self, x: np.ndarray, u: np.ndarray, lam: np.ndarray) -> dict[str, np.ndarray]:
         """Evaluate at ``N`` points: ``x (N, nx)``, ``u (N, nu)``, ``lam (N, nx)``.
@@ -355,6 +363,13 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
 
     Returns:
         The data :func:`correct` needs; ``sweep_time`` is this call's wall time in s.
+
+    With constant coefficients (a linear model, quadratic cost) the result depends only on the
+    plan's time grid, ``settings`` and the free-input masks: ``ham`` keeps the last
+    :data:`DATA_MEMO_SIZE` results and a call with equal ones returns their (read-only)
+    arrays, bit for bit what a fresh computation gives, without the sweep's arithmetic (the
+    receding-horizon plans of one controller share their grid, so every period after the
+    first costs about a tenth).
     """
     start = time.perf_counter()
     settings = settings or SweepSettings()
@@ -387,7 +402,7 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
         raise ValueError(f"plan time grid must be strictly increasing, got {t.tolist()}")
     n_sub = np.maximum(1, np.ceil(dts / settings.max_step - 1e-9).astype(int))
     interval = np.repeat(np.arange(len(dts)), n_sub)
-    j_in = np.concatenate([np.arange(n) for n in n_sub])
+    j_in = np.arange(interval.size) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub)
     frac0 = j_in / n_sub[interval]
     frac1 = (j_in + 1) / n_sub[interval]
     m = interval.size
@@ -399,6 +414,20 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
         ue = u[iv]
     else:
         ue = u[iv] + fr[:, None] * (u[iv + 1] - u[iv])
+    lb, ub = ocp.lower_bound(), ocp.upper_bound()
+    if settings.variant == "active_set":
+        at_bound = (ue <= lb + settings.active_tol) | (ue >= ub - settings.active_tol)
+        free = ~at_bound
+    else:
+        free = np.ones_like(ue, dtype=bool)
+    # Constant coefficients: everything below is a function of the plan grid, the settings and
+    # the free masks alone (the bounds, P and the derivatives are fixed on ``ham``), so equal
+    # inputs give the arrays of the earlier call, bit for bit.
+    memo_key = (t.tobytes(), settings, free.tobytes()) if constant else None
+    kept = ham._data_memo.get(memo_key) if memo_key is not None else None
+    if kept is not None:
+        return CorrectionData(plan=plan, **kept, sweep_time=time.perf_counter() - start)
+
     if constant:
         one = ham.evaluate(np.zeros((1, nx)), np.zeros((1, nu)), np.zeros((1, nx)))
         ev = {k: np.broadcast_to(v, (iv.size, *v.shape[1:])) for k, v in one.items()}
@@ -406,13 +435,6 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
         xe = _hermite(x[iv], x[iv + 1], xdot[iv], xdot[iv + 1], dts[iv], fr)
         le = _hermite(lam[iv], lam[iv + 1], lamdot[iv], lamdot[iv + 1], dts[iv], fr)
         ev = ham.evaluate(xe, ue, le)
-
-    lb, ub = ocp.lower_bound(), ocp.upper_bound()
-    if settings.variant == "active_set":
-        at_bound = (ue <= lb + settings.active_tol) | (ue >= ub - settings.active_tol)
-        free = ~at_bound
-    else:
-        free = np.ones_like(ue, dtype=bool)
     w = _masked_inverse(ev["Huu"], free)
     fu, hxu = ev["fu"], ev["Hxu"]
     hux = np.transpose(hxu, (0, 2, 1))
@@ -452,22 +474,25 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
             "positive enough there); no neighbouring-extremal correction exists"
         )
 
-    for arr in (t_nodes, gain, free_n, gain_transition):
+    for arr in (t_nodes, gain, free_n, gain_transition, lb, ub):
         arr.setflags(write=False)
-    return CorrectionData(
-        plan=plan,
-        variant=settings.variant,
-        t=t_nodes,
-        S=s_nodes,
-        gain=gain,
-        propagator=propagator,
-        free=free_n,
-        transition=transition,
-        gain_transition=gain_transition,
-        u_lb=lb,
-        u_ub=ub,
-        sweep_time=time.perf_counter() - start,
-    )
+    fields = {
+        "variant": settings.variant,
+        "t": t_nodes,
+        "S": s_nodes,
+        "gain": gain,
+        "propagator": propagator,
+        "free": free_n,
+        "transition": transition,
+        "gain_transition": gain_transition,
+        "u_lb": lb,
+        "u_ub": ub,
+    }
+    if memo_key is not None:
+        if len(ham._data_memo) >= DATA_MEMO_SIZE:
+            ham._data_memo.pop(next(iter(ham._data_memo)))
+        ham._data_memo[memo_key] = fields
+    return CorrectionData(plan=plan, **fields, sweep_time=time.perf_counter() - start)
 
 
 def correct(data: CorrectionData, dx0: np.ndarray, h: float) -> Correction:

@@ -168,3 +168,35 @@ def test_bound_aware_variants_against_the_constrained_resolve():
     # inward). A factor 100 leaves room for QP tolerances.
     assert err["active_set"] < 1e-2 * err["saturate"]
     assert err["saturate"] > 0.05
+
+
+def test_constant_coefficients_reuse_the_whole_offline_part_only_on_the_same_grid():
+    """Linear model, quadratic cost: prepare's arrays depend on the plan grid, the settings and
+    the free masks alone; a second plan on the same grid gets the first call's arrays (the
+    same objects), equal bit for bit to a fresh Hamiltonian's; another grid recomputes."""
+    ocp = OCP(double_integrator_2d(), 5.0, np.eye(4), np.eye(2), P_ARE)
+    ham = ex.Hamiltonian(ocp)
+    coarse = BSplineFlatSolver(ocp, BSplineFlatSettings(n_intervals=10))
+    fine = BSplineFlatSolver(ocp, BSplineFlatSettings(n_intervals=12))
+    first = ex.prepare(coarse.solve(X0), ham)
+    second = ex.prepare(coarse.solve(-2.0 * X0), ham)
+    fresh = ex.prepare(coarse.solve(-2.0 * X0), ex.Hamiltonian(ocp))
+    names = ("t", "S", "gain", "propagator", "free", "transition", "gain_transition")
+    for name in names:
+        assert getattr(second, name) is getattr(first, name), name
+        assert np.array_equal(getattr(second, name), getattr(fresh, name)), name
+        assert not getattr(second, name).flags.writeable
+    assert second.plan is not first.plan and not second.u_lb.flags.writeable
+    other = ex.prepare(fine.solve(X0), ham)  # another grid: computed, not reused
+    assert other.t.shape != first.t.shape
+    alone = ex.prepare(fine.solve(X0), ex.Hamiltonian(ocp))
+    for name in names:
+        assert np.array_equal(getattr(other, name), getattr(alone, name)), name
+    coarser = ex.SweepSettings(max_step=0.05)  # other settings: computed, not reused
+    assert ex.prepare(coarse.solve(X0), ham, coarser).t.size < first.t.size
+    saturating = ex.prepare(coarse.solve(X0), ham, ex.SweepSettings(variant="saturate"))
+    assert saturating.variant == "saturate" and saturating.gain is not first.gain
+    for n in range(2 * ex.DATA_MEMO_SIZE):  # the memo stays bounded
+        solver = BSplineFlatSolver(ocp, BSplineFlatSettings(n_intervals=4 + n))
+        ex.prepare(solver.solve(X0), ham)
+    assert len(ham._data_memo) == ex.DATA_MEMO_SIZE
