@@ -721,8 +721,9 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
 
 def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> None:
     """The closed loop followed by its video (replayed in the MuJoCo scene from the logged
-    ``qpos``), and the render / whole-call frame rates of that video. The pymunk rover logs a
-    planar pose, not a MuJoCo ``qpos``, so only the MuJoCo rover is filmed here."""
+    ``qpos``), and the render / whole-call frame rates of that video with 1 and 2 render
+    processes (the closed-loop row uses the 1-process video). The pymunk rover is drawn in 2-D
+    without OpenGL, so only the MuJoCo rover is filmed here."""
     from harness.experiment import build_setup, run_mode
     from harness.video.compose import VideoSettings, render_single_video
     from harness.video.scenes import rover_scene_builder
@@ -731,11 +732,17 @@ def _video_after(cfg: BenchConfig, res: Results, scenario: Any, kind: str) -> No
         build_setup(scenario.with_overrides(duration=cfg.video_duration)), "corrected", 0
     )
     label = f"{kind} closed loop + video (corrected, 640x480, 30 fps)"
+    outs = {}
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            out = render_single_video(
-                vlog, rover_scene_builder(), Path(tmp) / "bench.mp4", "corrected", VideoSettings()
-            )
+            for procs in (1, 2):
+                outs[procs] = render_single_video(
+                    vlog,
+                    rover_scene_builder(),
+                    Path(tmp) / "bench.mp4",
+                    "corrected",
+                    VideoSettings(render_procs=procs),
+                )
         except Exception as exc:  # no GL backend: reported, the rest goes on
             res.add("closed_loop", label, None, error=f"{type(exc).__name__}: {exc}")
             return
