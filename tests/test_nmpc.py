@@ -118,12 +118,15 @@ def test_converged_nmpc_equals_tight_ipopt_and_holds_the_limits(
         assert _row_violation(limited, plan) <= 1e-6
 
 
-def test_rti_iterated_converges_to_the_nmpc_solution(limited: OCP, tight: NMPCSolver) -> None:
+@pytest.mark.parametrize("hessian", ["gauss_newton", "exact"])
+def test_rti_iterated_converges_to_the_nmpc_solution(
+    limited: OCP, tight: NMPCSolver, hessian: str
+) -> None:
     """Full-step SQP from a cold start: every iterate satisfies the rows and the box at the
     nodes (they are linear in the QP's own variables), and the iterates reach the IPOPT
     optimum with the active torque limits."""
     ref = tight.solve(X0)
-    rti = RTISolver(limited, RTISettings())
+    rti = RTISolver(limited, RTISettings(hessian=hessian))
     plan, errors = None, []
     for _ in range(40):
         plan = rti.solve(X0, warm_start=plan)

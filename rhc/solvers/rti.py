@@ -5,9 +5,11 @@ One SQP step of the :class:`~rhc.solvers.shooting.ShootingNLP` per control perio
 * :meth:`RTISolver.prepare` -- before the state is known (while the previous input runs):
   the linearisation point is the previous plan shifted by ``warm_start_shift`` (shift
   initialisation); the RK4 step is linearised (``A_k``, ``B_k``, defects ``c_k``), the stage
-  cost's gradient and Hessian taken by CasADi, each stage's Hessian block projected onto the
-  matrices with eigenvalues ``>= hessian_min_eig`` (acados' ``PROJECT`` regularisation;
-  constraint curvature is left out, a Gauss-Newton-type Hessian), and the QP condensed onto
+  cost's gradient taken by CasADi, the QP Hessian either the constant Gauss-Newton
+  ``blockdiag(2Q, 2R) h`` (``hessian = "gauss_newton"``, the default, acados' default) or the
+  stage cost's exact Hessian with each block projected onto the matrices with eigenvalues
+  ``>= hessian_min_eig`` (``"exact"``, acados' ``PROJECT`` regularisation); constraint
+  curvature is left out in both. The QP is condensed onto
   the input steps ``du (N nu,)``:
   ``dx = Phi d0 + Gam du + cc``, ``min 0.5 du'Hc du + (gc0 + Gc d0)'du`` subject to the box
   on ``U + du`` and the linear rows ``A_c du <= b0 - E d0``. The DAQP workspace is set up
@@ -36,9 +38,11 @@ from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.nmpc import check_shift
 from rhc.solvers.qp_backends import BIG
-from rhc.solvers.settings import check_int, check_positive
+from rhc.solvers.settings import check_choice, check_int, check_positive
 from rhc.solvers.shooting import SHOOTING_MAX_INTERVALS, ShootingNLP
 
+HESSIANS = ("exact", "gauss_newton")
+"""Hessian choices of the RTI's QP (:class:`RTISettings`)."""
 _DAQP_FLAGS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -4: "iteration limit"}
 
 
@@ -55,6 +59,10 @@ class RTISettings:
     period for shift initialisation; 0 iterates SQP on a fixed problem)."""
     hessian_min_eig: float = 1e-6
     """Smallest eigenvalue of each projected stage Hessian block (> 0)."""
+    hessian: str = "gauss_newton"
+    """``"exact"``: the stage cost's own Hessian, projected; ``"gauss_newton"``: the constant
+    ``blockdiag(2Q, 2R) h`` of the cost's rectangle rule (the fixed point is the same, the
+    convergence slower, the preparation cheaper)."""
     qp_max_iter: int = 1000
     """DAQP iteration limit."""
 
@@ -63,6 +71,7 @@ class RTISettings:
         check_int(self, "rk4_substeps", 1, 1000)
         check_int(self, "qp_max_iter", 1, 10**6)
         check_positive(self, "hessian_min_eig")
+        check_choice(self, "hessian", HESSIANS)
         check_shift(self)
 
 
@@ -120,7 +129,8 @@ class RTISolver:
         self.settings = settings
         self.nlp = ShootingNLP(ocp, settings.n_intervals, settings.rk4_substeps)
         self.t_grid = self.nlp.t_grid
-        self._lin = self._linearisation().map(settings.n_intervals)
+        self._lin = self._linearisation(settings.hessian == "exact").map(settings.n_intervals)
+        self._gn_hess = self._gauss_newton_hessian()
         self._placement_groups = self._group_placements()
         self._prepared: _Prepared | None = None
         nu, n = ocp.model.nu, settings.n_intervals
@@ -138,17 +148,27 @@ class RTISolver:
             for rows, nodes in groups.items()
         ]
 
-    def _linearisation(self) -> ca.Function:
+    def _linearisation(self, exact_hessian: bool) -> ca.Function:
+        """``(x, u, t) -> (x_next, A, B, cost, grad[, Hessian])`` of one interval."""
         nx, nu = self.nlp.nx, self.nlp.nu
         x, u, t = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("t")
         z = ca.vertcat(x, u)
         xf, cost = self.nlp.step(x, u, t)
-        hess, grad = ca.hessian(cost, z)
-        return ca.Function(
-            "rti_lin",
-            [x, u, t],
-            [xf, ca.jacobian(xf, x), ca.jacobian(xf, u), cost, grad, hess],
-        )
+        outs = [xf, ca.jacobian(xf, x), ca.jacobian(xf, u), cost, ca.gradient(cost, z)]
+        if exact_hessian:
+            outs.append(ca.hessian(cost, z)[0])
+        return ca.Function("rti_lin", [x, u, t], outs)
+
+    def _gauss_newton_hessian(self) -> np.ndarray:
+        """``(N, nz, nz)`` copies of ``blockdiag(2Q, 2R) h``, eigenvalues at least
+        ``hessian_min_eig``."""
+        nx, nu, n = self.nlp.nx, self.nlp.nu, self.nlp.n
+        block = np.zeros((nx + nu, nx + nu))
+        block[:nx, :nx] = 2.0 * np.asarray(self.ocp.Q) * self.nlp.interval
+        block[nx:, nx:] = 2.0 * np.asarray(self.ocp.R) * self.nlp.interval
+        ev, evec = np.linalg.eigh(block)
+        block = (evec * np.maximum(ev, self.settings.hessian_min_eig)) @ evec.T
+        return np.broadcast_to(block, (n, nx + nu, nx + nu))
 
     # ------------------------------------------------------------------ preparation
     def prepare(
@@ -174,16 +194,19 @@ class RTISolver:
         w = nlp.guess(x_first, warm_start if usable else None, shift)
         x_lin, u_lin = nlp.split(w)
         times = t0 + nlp.t_grid[:-1]
-        xf, a, b, cost, grad, hess = self._lin(x_lin[:-1].T, u_lin.T, times[None, :])
+        xf, a, b, cost, grad, *hess = self._lin(x_lin[:-1].T, u_lin.T, times[None, :])
         xf = np.asarray(xf).T  # (N, nx)
         a = np.asarray(a).reshape(nx, n, nx).transpose(1, 0, 2)
         b = np.asarray(b).reshape(nx, n, nu).transpose(1, 0, 2)
         grad = np.asarray(grad).T  # (N, nz)
         nz = nx + nu
-        hess = np.asarray(hess).reshape(nz, n, nz).transpose(1, 0, 2)
-        ev, evec = np.linalg.eigh(0.5 * (hess + hess.transpose(0, 2, 1)))
-        ev = np.maximum(ev, self.settings.hessian_min_eig)
-        hess = (evec * ev[:, None, :]) @ evec.transpose(0, 2, 1)
+        if hess:
+            hess = np.asarray(hess[0]).reshape(nz, n, nz).transpose(1, 0, 2)
+            ev, evec = np.linalg.eigh(0.5 * (hess + hess.transpose(0, 2, 1)))
+            ev = np.maximum(ev, self.settings.hessian_min_eig)
+            hess = (evec * ev[:, None, :]) @ evec.transpose(0, 2, 1)
+        else:
+            hess = self._gn_hess
         # condensing: dx_k = Phi_k d0 + Gam_k du + cc_k
         defects = xf - x_lin[1:]
         phi = np.empty((n + 1, nx, nx))
