@@ -929,8 +929,34 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
     first: dict[tuple[str, str], Any] = {}
     errors: dict[str, str] = {}
     try:
-        for n in (1, 2):
-            _dask_sweep(res, cfg, spec, n, LocalCluster, Client)
+        try:
+            started = _started_executors(cfg)
+        except Exception as exc:  # a cluster that does not start is a result, not a crash
+            errors[SWEEP_EXECUTORS[4]] = f"{type(exc).__name__}: {exc}"
+            started = {}
+        if cfg.dask:
+            missing = missing_baselines().get("distributed")
+            if missing is not None:
+                errors[SWEEP_EXECUTORS[4]] = missing
+        try:
+            for _ in range(cfg.sweep_repeats):
+                for problem, spec in specs.items():
+                    for label in SWEEP_EXECUTORS:
+                        if label in started:
+                            executor = started[label][0]
+                            client = executor[0] if isinstance(executor, tuple) else executor
+                            kwargs: dict[str, Any] = {"scheduler": client}
+                        elif label in _STARTED:
+                            continue
+                        else:
+                            kwargs = {"workers": SWEEP_WORKERS[SWEEP_EXECUTORS.index(label)]}
+                        pids = _worker_pids(started[label][0]) if label in started else ()
+                        out, *cpu = _timed_sweep(spec, pids, **kwargs)
+                        walls.setdefault((problem, label), []).append(out.wall_time)
+                        cpus.setdefault((problem, label), []).append(tuple(cpu))
+                        first.setdefault((problem, label), out)
+        finally:
+            _close_executors(started)
     finally:
         logger.setLevel(level)
     for problem, spec in specs.items():
