@@ -36,14 +36,21 @@ SQUARE = 0.75 * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
 
 
 def test_formation_plant_keeps_the_plant_contract_with_per_rover_draws():
-    params = mf.Params(n_rovers=3, friction_spread=0.3, lag_spread=0.02, mass_spread=0.1)
+    params = mf.Params(
+        n_rovers=3, friction_spread=0.3, actuator_lag=0.004, lag_spread=0.02, mass_spread=0.1
+    )
     x0 = np.array([0.3, 0.1, -0.2, 0.05, 0.3, 0.0, 1.1, 0.0, -1.0, 0.0, 0.4, 0.1])
     check_plant(lambda: mf.build(params, MODEL), x0, CheckSettings(random=False, n_steps=12))
 
 
 def test_draws_are_the_stated_uniforms_per_rover_and_reach_the_compiled_model():
     params = mf.Params(
-        n_rovers=5, draw_seed=7, friction_spread=0.3, lag_spread=0.02, mass_spread=0.1
+        n_rovers=5,
+        draw_seed=7,
+        friction_spread=0.3,
+        actuator_lag=0.004,
+        lag_spread=0.02,
+        mass_spread=0.1,
     )
     draws = mf.draw_rovers(params)
     rng = np.random.default_rng(7)
@@ -51,7 +58,7 @@ def test_draws_are_the_stated_uniforms_per_rover_and_reach_the_compiled_model():
     for k, d in enumerate(draws):
         a, b, c = rng.uniform(-1, 1), rng.uniform(0, 1), rng.uniform(-1, 1)
         assert d.geometry.wheel_friction == pytest.approx(1.0 * (1 + 0.3 * a), rel=1e-15)
-        assert d.geometry.actuator_lag == pytest.approx(0.02 * b, rel=1e-15)
+        assert d.geometry.actuator_lag == pytest.approx(0.004 + 0.02 * b, rel=1e-15)
         assert d.mass_factor == pytest.approx(1 + 0.1 * c, rel=1e-15)
         geom = plant.model.geom(f"rover{k}/right_wheel_geom")
         assert plant.model.geom_friction[geom.id][0] == pytest.approx(d.geometry.wheel_friction)
@@ -62,13 +69,25 @@ def test_draws_are_the_stated_uniforms_per_rover_and_reach_the_compiled_model():
     assert len({tuple(c) for c in mf.rover_colors(32)}) == 32
 
 
+def test_a_lag_draw_that_could_diverge_is_refused():
+    """MuJoCo's explicit motor filter diverges for a lag below dt / 2 (the one-rover plant
+    flips within 0.02 s at 0.5 ms): drawn lags must start at dt or more."""
+    with pytest.raises(ValueError, match="actuator_lag must be >= dt"):
+        mf.Params(n_rovers=2, lag_spread=0.02)
+
+
 def test_rovers_far_apart_each_follow_the_single_rover_plant():
     """Three rovers 10 m apart, each with its own draw, against the single-rover plant with that
     rover's parameters: the same trajectory to 1e-10 m (measured 2.5e-14). Not bit for bit:
     MuJoCo solves all contacts of the scene as one constraint problem, so the iterations and
     sums run over more rows in another order."""
     params = mf.Params(
-        n_rovers=3, arena_half_size=30.0, friction_spread=0.3, lag_spread=0.02, mass_spread=0.1
+        n_rovers=3,
+        arena_half_size=30.0,
+        friction_spread=0.3,
+        actuator_lag=0.004,
+        lag_spread=0.02,
+        mass_spread=0.1,
     )
     plant = mf.build(params, MODEL)
     x0 = np.array([0.3, 0.1, -0.2, 0.05, 10.3, 0.0, -0.2, 0.2, -9.7, -0.1, 10.0, 0.0])

@@ -121,7 +121,8 @@ class Params(RoverParams):
     friction_spread: float = 0.0
     """Relative half width of the uniform wheel-friction draw (dimensionless, in [0, 1))."""
     lag_spread: float = 0.0
-    """Width in s of the uniform actuator-lag draw added to ``actuator_lag``."""
+    """Width in s of the uniform actuator-lag draw added to ``actuator_lag`` (which must then
+    be at least ``dt``: MuJoCo's explicit motor filter diverges for a lag below ``dt / 2``)."""
     mass_spread: float = 0.0
     """Relative half width of the uniform draw of the input map's mass factor (in [0, 1))."""
     arena_growth: float = 1.0
@@ -143,6 +144,12 @@ class Params(RoverParams):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"Params.{name} must be a finite number >= 0, got {v!r}")
+        if self.lag_spread > 0 and self.actuator_lag < self.dt:
+            raise ValueError(
+                f"Params.actuator_lag must be >= dt = {self.dt} s when lag_spread > 0, got "
+                f"{self.actuator_lag!r}: MuJoCo integrates the motor filter explicitly, and a "
+                "lag below dt / 2 diverges"
+            )
         if self.align_time != 0:
             raise ValueError(
                 f"Params.align_time must be 0 for a formation (no alignment turn), "
