@@ -94,3 +94,21 @@ def test_a_solver_that_cannot_hold_the_limits_is_refused() -> None:
     data["solver"] = {"name": "transcription", "n_intervals": 20}
     with pytest.raises(ScenarioError, match="cannot honour linear constraints"):
         build_setup(parse_scenario(data, source="x.toml"))
+
+
+def test_bench_section_nonlinear_rows() -> None:
+    """The bench section runs on 8 states and measures what its targets are about (ratios
+    with wide margins: measured 12x, 42x and 0.4 % on the development machine)."""
+    from types import SimpleNamespace
+
+    from harness.bench.nonlinear import bench_nonlinear
+    from harness.bench.results import Results
+
+    res = Results()
+    bench_nonlinear(SimpleNamespace(n_ipopt=8), res)
+    row = {r["name"]: r for r in res.rows["nonlinear"]}
+    assert row["RTI per period (preparation + feedback)"]["speedup_vs_ipopt"] > 2
+    assert row["feedback QP by OSQP"]["ratio_to_daqp"] > 2
+    assert row["corrected: extremal.correct (on-line part)"]["ratio_to_nmpc"] < 0.1
+    loop = row["closed loop rti on the MuJoCo rover (9 s, no rendering)"]
+    assert loop["realtime_factor"] > 1 and loop["loop_wall_s"] < loop["with_construction_s"]

@@ -9,8 +9,9 @@ Rows (all measured side by side in one process, the timed calls interleaved stat
   choice of DAQP rests on;
 * the on-line part of ``corrected`` (:func:`rhc.extremal.correct`) and of ``advanced_step``
   (the sensitivity update) vs the full NMPC solve; target <= 10 %;
-* the closed loop with ``rti`` on the MuJoCo rover: real-time factor (simulated / wall time,
-  no rendering); target >= 20x.
+* the closed loop with ``rti`` on the MuJoCo rover: real-time factor (simulated time over the
+  loop's own wall time, ``RunLog.wall_time``: plant, controller and log, without building the
+  plant and the controller; no rendering); target >= 20x.
 
 States: the nodes of an ideal NMPC closed loop on the nominal model from the scenario's
 ``x0`` (so every warm start is the shifted plan of the previous period, as in the loop).
@@ -174,13 +175,14 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
         )
     start = time.perf_counter()
     log = run_mode(setup, "rti", scenario.seed)
-    wall = time.perf_counter() - start
-    rtf = scenario.run.duration / wall
+    total = time.perf_counter() - start
+    rtf = scenario.run.duration / log.wall_time  # the loop itself: plant, controller, log
     res.add(
         sec,
         "closed loop rti on the MuJoCo rover (9 s, no rendering)",
         None,
-        wall_s=wall,
+        loop_wall_s=log.wall_time,
+        with_construction_s=total,
         realtime_factor=rtf,
         target_met=bool(rtf >= TARGET_RTI_REALTIME and log.failure is None),
     )
