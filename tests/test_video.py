@@ -548,3 +548,23 @@ def test_skybox_is_skipped_only_where_the_floor_fills_the_view(backend):
         assert view.renderer.skybox is True
     finally:
         view.close()
+
+
+def test_trail_boxes_of_a_polyline_are_its_segments_boxes_bit_for_bit():
+    from harness.video.compose import trail_boxes
+
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([np.cumsum(rng.normal(size=(40, 2)), axis=0), np.full(40, 0.004)])
+    pts[7] = pts[6]  # a zero-length segment draws no box
+    whole = trail_boxes(pts, 0.02)
+    pieces = [b for j in range(len(pts) - 1) for b in trail_boxes(pts[j : j + 2], 0.02)]
+    assert len(whole) == len(pieces) == 38
+    for (s1, p1, m1), (s2, p2, m2) in zip(whole, pieces, strict=True):
+        assert np.array_equal(s1, s2) and np.array_equal(p1, p2) and np.array_equal(m1, m2)
+    # a box lies along its segment: centre at the midpoint, x axis along it, half length
+    # = |segment| / 2 + radius / 2
+    size, pos, mat = whole[0]
+    seg = pts[1] - pts[0]
+    np.testing.assert_allclose(pos, 0.5 * (pts[0] + pts[1]), atol=1e-15)
+    np.testing.assert_allclose(mat.reshape(3, 3)[:, 0], seg / np.linalg.norm(seg), atol=1e-15)
+    assert size[0] == pytest.approx(0.5 * np.linalg.norm(seg) + 0.01)

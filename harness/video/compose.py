@@ -12,8 +12,12 @@ the target marked; every pane uses the same overhead camera, framed on the union
 trajectories, so positions compare directly across panes. ``layout="overlay"`` instead
 draws all rovers, coloured, in one scene.
 
-Encoding: :mod:`harness.video.encode` (H.264 in a worker thread). Scenes: a
-:data:`SceneBuilder` makes the K-rover replay scene (:mod:`harness.video.scenes`).
+Encoding: :mod:`harness.video.encode` (H.264), once, in frame order; the frames are rendered
+in this process or in worker processes (:mod:`harness.video.frames`). Scenes: a
+:data:`SceneBuilder` makes the K-rover MuJoCo replay scene (:mod:`harness.video.scenes`); a
+:class:`ViewBuilder` makes another view of the same composition (the top-down 2-D view of
+:mod:`harness.video.planar`, for plants without a MuJoCo scene), sharing the framing, trail
+sampling, target mark and HUD defined here.
 """
 
 from __future__ import annotations
@@ -500,15 +504,23 @@ def add_trail_geoms(
     Returns:
         The number of segments added.
     """
-    tint = np.array([TRAIL_SHADE * c for c in color[:3]] + [1.0], dtype=np.float32)
+    return append_trail_boxes(scene, trail_boxes(points, radius), color)
+
+
+TrailBox = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""One trail segment's box: ``size (3,)``, centre ``pos (3,)`` in m, rotation ``mat (9,)``."""
+
+
+def trail_boxes(points: np.ndarray, radius: float) -> list[TrailBox]:
+    """The boxes of the trail through ``points`` ``(N, 3)`` (m), one per segment of nonzero
+    finite length, in order. Box ``k`` depends only on ``points[k]`` and ``points[k + 1]``, so
+    the boxes of a trail's fixed vertices can be computed once and reused."""
     pts = np.asarray(points, dtype=float)
     d = np.diff(pts, axis=0)
     length = np.linalg.norm(d, axis=1)
     up = np.array([0.0, 0.0, 1.0])
-    added = 0
+    boxes: list[TrailBox] = []
     for k in np.flatnonzero(np.isfinite(length) & (length > 1e-9)):
-        if scene.ngeom >= scene.maxgeom:
-            break
         ex = d[k] / length[k]
         ey = np.cross(up, ex)
         ny = np.linalg.norm(ey)
@@ -516,15 +528,21 @@ def add_trail_geoms(
         ez = np.cross(ex, ey)
         mat = np.column_stack([ex, ey, ez]).ravel()
         size = np.array([0.5 * length[k] + 0.5 * radius, radius, 0.25 * radius])
-        mujoco.mjv_initGeom(
-            scene.geoms[scene.ngeom],
-            mujoco.mjtGeom.mjGEOM_BOX,
-            size,
-            0.5 * (pts[k] + pts[k + 1]),
-            mat,
-            tint,
-        )
-        scene.geoms[scene.ngeom].category = mujoco.mjtCatBit.mjCAT_DECOR
+        boxes.append((size, 0.5 * (pts[k] + pts[k + 1]), mat))
+    return boxes
+
+
+def append_trail_boxes(scene: mujoco.MjvScene, boxes: Sequence[TrailBox], color: RGBA) -> int:
+    """Append ``boxes`` (:func:`trail_boxes`) to ``scene`` in the trail's shade of ``color``;
+    stops silently when the scene is full. Returns the number added."""
+    tint = np.array([TRAIL_SHADE * c for c in color[:3]] + [1.0], dtype=np.float32)
+    added = 0
+    for size, pos, mat in boxes:
+        if scene.ngeom >= scene.maxgeom:
+            break
+        geom = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_BOX, size, pos, mat, tint)
+        geom.category = mujoco.mjtCatBit.mjCAT_DECOR
         scene.ngeom += 1
         added += 1
     return added
@@ -715,6 +733,7 @@ class _Composer:
         self.panes = 1 if overlay else len(self.tracks)
         self._geom_root = self.model.body_rootid[self.model.geom_bodyid]
         self._trail_world: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._trail_fixed: list[list[list[TrailBox]]] = []
 
     @property
     def frame_size(self) -> tuple[int, int]:
@@ -742,6 +761,10 @@ class _Composer:
                 keep = thin_trail(xy, 3.0 * self.trail_radius)
                 pts = np.column_stack([xy[keep], np.full(len(keep), TRAIL_HEIGHT)])
                 self._trail_world.append((self._trail_times[keep], pts))
+                # box j joins vertices j and j + 1: computed once, reused by every frame
+                self._trail_fixed.append(
+                    [trail_boxes(pts[j : j + 2], self.trail_radius) for j in range(len(pts) - 1)]
+                )
         return self._trail_world
 
     def _decorate(self, image: np.ndarray, tracks: Sequence[int], at: float) -> None:
@@ -788,8 +811,13 @@ class _Composer:
                 times, vertices = trails[k]
                 n_shown = int(np.searchsorted(times, at + 1e-9, side="right"))
                 head = np.append(self.tracks[k].state(at)[idx], TRAIL_HEIGHT)
-                pts = np.vstack([vertices[:n_shown], head])
-                add_trail_geoms(self.renderer.scene, pts, self.colors[k], self.trail_radius)
+                # the boxes of add_trail_geoms(vertices[:n_shown] + head), fixed ones reused
+                boxes = [b for seg in self._trail_fixed[k][: max(n_shown - 1, 0)] for b in seg]
+                if n_shown:
+                    boxes += trail_boxes(
+                        np.vstack([vertices[n_shown - 1], head]), self.trail_radius
+                    )
+                append_trail_boxes(self.renderer.scene, boxes, self.colors[k])
         pane = self.renderer.render()
         self._decorate(pane, list(tracks), at)
         out[:] = pane
