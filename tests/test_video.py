@@ -568,3 +568,32 @@ def test_trail_boxes_of_a_polyline_are_its_segments_boxes_bit_for_bit():
     np.testing.assert_allclose(pos, 0.5 * (pts[0] + pts[1]), atol=1e-15)
     np.testing.assert_allclose(mat.reshape(3, 3)[:, 0], seg / np.linalg.norm(seg), atol=1e-15)
     assert size[0] == pytest.approx(0.5 * np.linalg.norm(seg) + 0.01)
+
+
+def test_parking_the_other_panes_rovers_out_of_view_changes_no_pixel(backend):
+    from harness.video.compose import _Composer, tracks_of
+    from harness.video.scenes import RoverSceneBuilder
+
+    logs = {}
+    for label, (start, end) in {
+        "unmodified": ((-1.0, -1.0), (1.0, 0.5)),
+        "corrected": ((-1.0, 0.5), (1.0, -1.0)),
+        "ideal": ((0.0, -1.0), (0.0, 1.0)),
+    }.items():
+        log = straight_log(start, end)  # the rover's qpos: free joint and two wheel angles
+        log.extra["qpos"] = np.column_stack([log.extra["qpos"], np.zeros((log.t.size, 2))])
+        logs[label] = log
+    builder = RoverSceneBuilder()
+    view = _Composer(tracks_of(logs, builder), builder, VideoSettings(fps=FPS, size=PANE))
+    try:
+        assert view.park_hidden
+        parked = [view.frame(at) for at in (0.0, 0.9, 1.9)]
+        view.park_hidden = False  # transparent where they stand
+        in_place = [view.frame(at) for at in (0.0, 0.9, 1.9)]
+    finally:
+        view.close()
+    for a, b in zip(parked, in_place, strict=True):
+        assert np.array_equal(a, b)
+    # each pane still shows its own rover and only it: the panes differ
+    w = PANE[0]
+    assert not np.array_equal(parked[1][:, :w], parked[1][:, w : 2 * w])

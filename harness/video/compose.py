@@ -68,6 +68,10 @@ TRAIL_SHADE = 0.6
 MAX_TRAIL = 600
 """Most trail samples per run (uniform in simulated time)."""
 
+HIDDEN_POS = (0.0, 0.0, -1.0e4)
+"""Where, in m, a side-by-side pane parks the other panes' rover geoms (fully transparent, far
+below the floor, outside the view)."""
+
 HUD_ROW_PX = 62
 """Height in pixels of one run's head-up display block (3 text lines and padding)."""
 
@@ -734,6 +738,7 @@ class _Composer:
         self._geom_root = self.model.body_rootid[self.model.geom_bodyid]
         self._trail_world: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._trail_fixed: list[list[list[TrailBox]]] = []
+        self.park_hidden = True
 
     @property
     def frame_size(self) -> tuple[int, int]:
@@ -799,11 +804,15 @@ class _Composer:
     def _render_into(self, out: np.ndarray, tracks: Sequence[int], at: float) -> None:
         self.renderer.update_scene(self.data, self.camera)
         hidden = {r for k, r in enumerate(self.rover_roots) if k not in tracks}
-        if hidden:  # side by side: only this pane's rover is drawn (others fully transparent)
+        if hidden:  # side by side: only this pane's rover is drawn
             geom_obj = mujoco.mjtObj.mjOBJ_GEOM
             for g in self.renderer.scene.geoms[: self.renderer.scene.ngeom]:
                 if g.objtype == geom_obj and self._geom_root[g.objid] in hidden:
+                    # fully transparent, and parked out of view: a transparent geom in view
+                    # still costs the rasteriser its fragments (a third of a four-pane frame)
                     g.rgba[3] = 0.0
+                    if self.park_hidden:
+                        g.pos[:] = HIDDEN_POS
         if self.trail_radius > 0:
             idx = list(self.settings.point_indices)
             trails = self._trail_points()
