@@ -244,12 +244,21 @@ def _registered(kind: str) -> Mapping[str, Callable[..., Any]]:
 # --------------------------------------------------------------------------------------------
 
 
+_ENTRY_POINT_SCAN: dict[tuple[str, tuple[str, ...]], dict[str, importlib.metadata.EntryPoint]] = {}
+"""Entry points per (kind, ``sys.path``): the installed metadata is read once per search path
+(about 5 ms a scan, several per parsed scenario otherwise)."""
+
+
 def _entry_points(kind: str) -> dict[str, importlib.metadata.EntryPoint]:
     """Entry points of ``kind``'s group by name (metadata only: nothing is imported)."""
-    found: dict[str, importlib.metadata.EntryPoint] = {}
-    for ep in importlib.metadata.entry_points(group=GROUPS[kind]):
-        found.setdefault(ep.name, ep)
-    return found
+    key = (kind, tuple(sys.path))
+    found = _ENTRY_POINT_SCAN.get(key)
+    if found is None:
+        found = {}
+        for ep in importlib.metadata.entry_points(group=GROUPS[kind]):
+            found.setdefault(ep.name, ep)
+        _ENTRY_POINT_SCAN[key] = found
+    return dict(found)
 
 
 def _entry_point_modules() -> set[str]:

@@ -524,3 +524,28 @@ def test_show_refuses_what_run_refuses_with_the_same_line_and_a_hint(tmp_path: P
     assert "stuck_v1.toml: ocp: rejected for this model:" in lines["show"]
     assert "(overridden)" not in lines["run"]
     assert "ocp.terminal = 'none' (or 'explicit' with P and alpha)" in lines["show"]
+
+
+def test_entry_points_are_read_once_per_search_path(
+    clean: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The installed metadata is scanned once per sys.path; a new path entry is scanned anew."""
+    import importlib.metadata
+
+    calls = []
+    real = importlib.metadata.entry_points
+
+    def counting(**kw):
+        calls.append(kw)
+        return real(**kw)
+
+    monkeypatch.setattr(plugins, "_ENTRY_POINT_SCAN", {})
+    monkeypatch.setattr(importlib.metadata, "entry_points", counting)
+    for _ in range(3):
+        plugins.names("plants")
+    assert len(calls) == 1
+    assert "ep_damped_ode" not in plugins.names("plants")
+    _fake_distribution(tmp_path / "site")
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    assert "ep_damped_ode" in plugins.names("plants")  # the new search path was scanned
+    assert len(calls) == 2
