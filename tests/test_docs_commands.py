@@ -174,3 +174,16 @@ def test_readme_everyday_use_block_runs(tmp_path: Path, monkeypatch, capsys) -> 
     assert len(videos) == 1 and videos[0].stat().st_size > 10_000
     assert (tmp_path / "runs" / "rover_ch4_delay_v1" / "compare_seed0" / "metrics.json").is_file()
     assert list((tmp_path / "runs" / "sweeps").glob("*/summary.csv"))
+
+
+def test_the_architecture_map_names_every_module() -> None:
+    """``docs/architecture.md``'s module map lists every module of ``rhc/`` and ``harness/``."""
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    block = text.split("```", 2)[1]
+    missing = [
+        path.relative_to(ROOT).as_posix()
+        for package in ("rhc", "harness")
+        for path in sorted((ROOT / package).rglob("*.py"))
+        if path.name not in ("__init__.py", "__main__.py") and path.name not in block
+    ]
+    assert not missing, f"modules missing from docs/architecture.md's map: {missing}"
