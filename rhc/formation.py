@@ -87,7 +87,8 @@ class FormationProblem:
     Attributes:
         offsets: Slots relative to the centre, ``(N, 2)`` m.
         centre: Formation centre (the virtual leader) ``(2,)`` m.
-        adjacency: Neighbour graph ``(N, N)`` bool, symmetric, no self loops.
+        adjacency: Neighbour graph ``(N, N)`` bool, symmetric, no self loops (an empty
+            ``(0, 0)`` array, the default: no edges).
         period: Control period ``h`` in s (the sampling of the discrete model).
         horizon: Prediction steps ``H`` (horizon ``H h`` s).
         q_pos, q_vel: Weights on the own slot error in position (1/s^2... per m^2) and
@@ -105,7 +106,7 @@ class FormationProblem:
 
     offsets: np.ndarray
     centre: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    adjacency: np.ndarray | None = None
+    adjacency: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
     period: float = 0.1
     horizon: int = 20
     q_pos: float = 1.0
@@ -127,7 +128,9 @@ class FormationProblem:
             raise ValueError(f"centre must be a finite (x, y) in m, got {self.centre!r}")
         object.__setattr__(self, "centre", centre)
         n = off.shape[0]
-        adj = np.zeros((n, n), bool) if self.adjacency is None else np.array(self.adjacency)
+        adj = np.array(self.adjacency, dtype=bool)
+        if adj.size == 0:
+            adj = np.zeros((n, n), dtype=bool)
         if adj.shape != (n, n) or not (adj == adj.T).all() or adj.diagonal().any():
             raise ValueError(f"adjacency must be a symmetric ({n}, {n}) bool array, no self loops")
         object.__setattr__(self, "adjacency", adj.astype(bool))
@@ -546,6 +549,7 @@ class DistributedFormationRHC:
         slots = p.slots.reshape(n, 4)
         own = self._own[i] if self._own is not None else e_i
         mine = (own + slots[i])[:, [0, 2]]
+        assert self._assumed is not None  # set by the first solve, before any collision test
         others = (self._assumed[i] + slots[:, None, :])[:, :, [0, 2]]  # (N, H+1, 2)
         others[~self.network.adjacency[i]] = np.inf  # rover i knows the plans it receives
         d = mine[None, 1:] - others[:, 1:]

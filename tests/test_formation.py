@@ -196,7 +196,9 @@ def test_uncoupled_distributed_equals_independent_single_rover_controllers():
     net = F.Network(problem.adjacency, default=F.Link(delay=3, loss=0.4), rng=rng)
     dist = F.DistributedFormationRHC(problem, net)
     singles = [
-        F.CentralisedFormationRHC(replace(problem, offsets=SQUARE[i : i + 1], adjacency=None))
+        F.CentralisedFormationRHC(
+            replace(problem, offsets=SQUARE[i : i + 1], adjacency=np.zeros((0, 0)))
+        )
         for i in range(4)
     ]
     a1, b1 = F.double_integrator_zoh(problem.period)
