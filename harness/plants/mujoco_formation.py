@@ -85,6 +85,8 @@ if TYPE_CHECKING:
 MAX_ROVERS = 64
 """Largest ``n_rovers`` (the scene, and the per-step pair distances, grow with ``N^2``)."""
 
+_WHEEL_SIGN = np.array([[1.0], [-1.0]])
+"""``tau_r, tau_l = r/2 (F +- tau/b)``: the sign of the yaw torque per wheel row."""
 _NODE_CHANNELS = ("qpos", "heading", "yaw_rate", "wheel_slip", "min_separation", "rover_contacts")
 _VEL_EPS = 1e-9  # m/s: below this the initial velocity counts as zero
 _ROWS = (
@@ -258,6 +260,7 @@ class FormationPhysics:
         self._wheel_dofs = np.stack((self._dof_r, self._dof_l))
         self._act_r = np.array([i.actuators[0] for i in self.indices])
         self._act_l = np.array([i.actuators[1] for i in self.indices])
+        self._acts = np.stack((self._act_r, self._act_l))
         self._qpos_idx = np.concatenate(
             [np.arange(i.qpos_adr, i.qpos_adr + ROVER_NQ) for i in self.indices]
         )
@@ -267,6 +270,7 @@ class FormationPhysics:
         self._ctrl, self._qfrc = d.ctrl, d.qfrc_actuator
         self._warn = d.warning.number
         self._warn_baseline = 0
+        self._warn_ok = b""
         # geom -> rover (-1: the world), for the rover-rover contact test
         rover_of_body = np.full(m.nbody, -1)
         for k, idx in enumerate(self.indices):
@@ -318,18 +322,18 @@ class FormationPhysics:
         """Every rover's 9 ``qpos`` entries, ``(9 N,)``."""
         return self._qpos[self._qpos_idx]
 
-    def step(self, cmd_r: np.ndarray, cmd_l: np.ndarray) -> np.ndarray:
-        """One physics step with the motor commands ``(N,)`` each clipped to the actuator
-        ranges: ``mj_step2``, then ``mj_step1`` of the new state.
+    def step(self, cmd: np.ndarray) -> np.ndarray:
+        """One physics step with the motor commands ``cmd`` ``(2, N)`` (right, left rows; N m
+        at the motor) clipped to the actuator ranges: ``mj_step2``, then ``mj_step1`` of the
+        new state.
 
         Returns:
-            The applied joint torques ``(N, 2)`` (right, left) in N m.
+            The applied joint torques ``(2, N)`` (right, left) in N m.
         """
         lim = self._ctrl_lim
-        self._ctrl[self._act_r] = np.clip(cmd_r, -lim, lim)
-        self._ctrl[self._act_l] = np.clip(cmd_l, -lim, lim)
+        self._ctrl[self._acts] = np.minimum(np.maximum(cmd, -lim), lim)
         mujoco.mj_step2(self.model, self.data)
-        qf = np.array((self._qfrc[self._dof_r], self._qfrc[self._dof_l])).T
+        qf = self._qfrc[self._wheel_dofs]
         mujoco.mj_step1(self.model, self.data)
         self.fresh = True
         return qf
@@ -348,12 +352,20 @@ class FormationPhysics:
         return {(int(a), int(b)) for a, b in pairs}
 
     def warned(self) -> bool:
-        """True when MuJoCo's warning counters exceed the baseline."""
-        return int(self._warn.sum()) > self._warn_baseline
+        """True when MuJoCo's warning counters exceed the baseline (counter bytes already
+        found below it cost one comparison, as in ``RoverPhysics.warned``)."""
+        raw = self._warn.tobytes()
+        if raw == self._warn_ok:
+            return False
+        if int(self._warn.sum()) > self._warn_baseline:
+            return True
+        self._warn_ok = raw
+        return False
 
     def mark_warnings(self) -> None:
         """Take the present counters as the baseline of :meth:`warned`."""
         self._warn_baseline = int(self._warn.sum())
+        self._warn_ok = b""
 
     def warning_cause(self) -> str:
         """The warnings raised so far, as a failure cause."""
@@ -677,6 +689,7 @@ class MujocoFormationPlant:
             physics._qpos_idx,
         )
         warned, step, reach2 = physics.warned, physics.step, 2.0 * physics.reach
+        sign = _WHEEL_SIGN
         rows: list[np.ndarray] = []
         xs: list[np.ndarray] = []
         wheel_rates: list[np.ndarray] = []
@@ -727,8 +740,7 @@ class MujocoFormationPlant:
                     fx, fy = self._m_eff[k] * gk[1], self._m_eff[k] * gk[3]
                     fext[i, 2 * k : 2 * k + 2] = fx, fy
                     physics.push(k, fx, fy)
-            tq_b = tq / track
-            torque.append(step(half_r * (force + tq_b) / gear, half_r * (force - tq_b) / gear))
+            torque.append(step(half_r * (force + sign * (tq / track)) / gear))
         return self._segment(t0, rows, xs, wheel_rates, poses, us, torque, contacts, fext, failure)
 
     def _segment(
@@ -782,7 +794,10 @@ class MujocoFormationPlant:
         extra = {
             "accel": accel,
             "g": accel - u_arr,
-            "wheel_torque": np.array(torque[:m], dtype=float).reshape(m, 2 * nr),
+            "wheel_torque": np.array(torque[:m], dtype=float)
+            .reshape(m, 2, nr)
+            .transpose(0, 2, 1)
+            .reshape(m, 2 * nr),
             "external_force": fext[:m].copy(),
             "qpos": np.array(poses[:k], dtype=float),
             "heading": th,
