@@ -485,36 +485,6 @@ def test_default_render_procs_one_per_cpu_for_long_videos(monkeypatch):
     assert frames.default_render_procs(600, gl=False) == 1  # the 2-D view draws in ms
 
 
-def test_progress_is_plain_lines_every_ten_percent_off_a_tty():
-    import io
-
-    from harness.video.progress import FrameProgress
-
-    stream = io.StringIO()
-    progress = FrameProgress("video", stream=stream)  # a StringIO is not a TTY
-    for done in range(1, 201):
-        progress(done, 200)
-    progress.close()
-    lines = stream.getvalue().splitlines()
-    assert "\r" not in stream.getvalue()
-    assert lines[0] == "video: 1/200 frames (0 %)"  # the start
-    assert lines[1:] == [f"video: {20 * k}/200 frames ({10 * k} %)" for k in range(1, 11)]
-
-
-def test_progress_draws_a_tqdm_bar_on_a_tty():
-    import io
-
-    from harness.video.progress import FrameProgress
-
-    stream = io.StringIO()
-    progress = FrameProgress("video", stream=stream, tty=True)
-    for done in range(1, 31):
-        progress(done, 30)
-    progress.close()
-    text = stream.getvalue()
-    assert "\r" in text and "30/30" in text and "frame" in text
-
-
 def test_skybox_is_skipped_only_where_the_floor_fills_the_view(backend):
     from harness.video.compose import _Composer, floor_fills_view, tracks_of
     from harness.video.scenes import RoverSceneBuilder

@@ -13,7 +13,8 @@ arena from ``extra["qpos"]``; the pymunk rover is drawn top-down in 2-D from its
 ``extra["pose"]`` (chassis and wheels); any other plant whose model's state holds planar
 positions (:data:`PLANAR_MODELS`) is drawn in 2-D as its tracked point with a velocity arrow.
 A model without planar positions gets one line naming it. Rendering reports its progress
-(:class:`harness.video.progress.FrameProgress`) unless ``--quiet``.
+(:class:`harness.progress.Progress`: a bar on a terminal, a line per 10 % elsewhere) unless
+``--quiet``.
 """
 
 from __future__ import annotations
@@ -130,13 +131,13 @@ def after_run(
     except Unfilmable as err:
         _err(f"{err} (the run folder {out} is complete)")
         return 1
+    from harness.progress import Progress
     from harness.video.compose import (
         VideoSettings,
         pose_channel,
         render_comparison_video,
         render_snapshots,
     )
-    from harness.video.progress import FrameProgress
     from harness.video.render import RendererUnavailable
 
     channel = pose_channel(builder)
@@ -161,7 +162,7 @@ def after_run(
         if args.video:
             path = video_path(Path(args.video_dir), scenario.name, tuple(filmed))
             path.parent.mkdir(parents=True, exist_ok=True)
-            progress = None if getattr(args, "quiet", False) else FrameProgress("video")
+            progress = None if getattr(args, "quiet", False) else Progress("video", "frames")
             try:
                 result = render_comparison_video(filmed, builder, path, settings, progress)
             finally:
