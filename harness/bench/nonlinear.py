@@ -110,7 +110,7 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
         prob = _osqp_solver(hq, fq, aq, lo, up)
         start = time.perf_counter()
         prob.update(q=fq, l=lo, u=up)
-        prob.solve()
+        prob.solve(raise_error=False)
         t_osqp.append(time.perf_counter() - start)
         if qpoases is None:
             qpoases = ca.conic(
