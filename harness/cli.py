@@ -34,8 +34,19 @@ from typing import Any
 
 import numpy as np
 
-from harness import tables
-from harness.artifacts import OutputError, check_output_folder
+from harness import metrics, plugins, regress, tables
+from harness.artifacts import OutputError, check_output_folder, write_run_folder
+from harness.experiment import (
+    build_setup,
+    certificate_report_for,
+    compare_scenario,
+    describe_setup,
+    lipschitz_estimates,
+    robustness_certificate,
+    run_scenario,
+)
+from harness.metrics import tail_metrics
+from harness.regress import scenarios_with_goldens
 from harness.scenario import (
     Scenario,
     ScenarioError,
@@ -137,8 +148,6 @@ def run_metrics(scenario: Scenario, log: Any, r: float | None = None) -> dict[st
 
     ``r`` is the radius of ``B_r`` (chapter-3 certificate) for the ball metrics, or None.
     """
-    from harness import metrics
-
     return dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array, r=r))
 
 
@@ -152,13 +161,6 @@ def _certificate(scenario: Scenario, logs: Mapping[str, Any]) -> tuple[Any, dict
     """
     if scenario.robustness is None:
         return None, {}
-    from harness.experiment import (
-        build_setup,
-        certificate_report_for,
-        lipschitz_estimates,
-        robustness_certificate,
-    )
-
     setup = build_setup(scenario)
     primary = robustness_certificate(setup, scenario.seed)
     estimates = lipschitz_estimates(setup, scenario.seed)
@@ -232,9 +234,6 @@ def _finish(
 ) -> int:
     """Metrics and results tables, certificate, run folder, post-run hooks; exit 1 when a
     run failed."""
-    from harness.artifacts import write_run_folder
-    from harness.metrics import tail_metrics
-
     print(f"{scenario.name}  seed {scenario.seed}")
     cert, reports = _certificate(scenario, logs)
     r = None if cert is None or not math.isfinite(cert.r) else float(cert.r)
@@ -284,8 +283,6 @@ def _finish(
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from harness.regress import scenarios_with_goldens
-
     if args.plugins:
         return _list_plugins()
     goldens = set(scenarios_with_goldens())
@@ -305,8 +302,6 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 def _list_plugins() -> int:
     """``list --plugins``: every plugin (Python registrations and installed entry points)."""
-    from harness import plugins
-
     rows = plugins.describe_plugins()
     if not rows:
         groups = ", ".join(plugins.GROUPS.values())
@@ -319,8 +314,6 @@ def _list_plugins() -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from harness.experiment import describe_setup
-
     scenario = _load(args.scenario, args)
     sys.stdout.write(scenario.to_toml())
     sys.stdout.write("\n" + "".join(f"# {line}\n" for line in describe_setup(scenario)))
@@ -328,8 +321,6 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from harness.experiment import run_scenario
-
     scenario = _load(args.scenario, args)
     mode = args.mode or scenario.modes[0]
     seed = scenario.seed if args.seed is None else args.seed
@@ -342,8 +333,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from harness.experiment import compare_scenario
-
     scenario = _load(args.scenario, args)
     modes = _parse_modes(args.modes) or scenario.modes
     seed = scenario.seed if args.seed is None else args.seed
@@ -366,10 +355,6 @@ def parse_overlay_spec(text: str) -> tuple[str, str, str]:
 
 
 def _cmd_overlay(args: argparse.Namespace) -> int:
-    from harness.artifacts import write_run_folder
-    from harness.experiment import run_scenario
-    from harness.metrics import tail_metrics
-
     specs = [parse_overlay_spec(text) for text in args.runs]
     labels = [label for _, _, label in specs]
     if len(set(labels)) != len(labels):
@@ -445,8 +430,6 @@ def _register_overlay(subparsers: Any) -> None:
 
 
 def _cmd_regress(args: argparse.Namespace) -> int:
-    from harness import regress
-
     goldens_dir = Path(args.goldens) if args.goldens else regress.GOLDENS_DIR
     names = list(args.scenarios) or regress.scenarios_with_goldens(goldens_dir)
     if not names:
@@ -595,8 +578,6 @@ def _load_plugins(specs: Sequence[str]) -> None:
     """Import the ``--plugin`` modules (a failure is one UsageError line)."""
     if not specs:
         return
-    from harness import plugins
-
     try:
         plugins.load_plugins(list(specs))
     except plugins.PluginError as err:

@@ -217,7 +217,7 @@ def test_read_only_out_is_found_before_simulating(tmp_path, capsys, monkeypatch)
     def no_run(*args, **kwargs):
         raise AssertionError("the simulation ran although the output folder is unwritable")
 
-    monkeypatch.setattr("harness.experiment.run_scenario", no_run)
+    monkeypatch.setattr("harness.cli.run_scenario", no_run)
     code, _, err = _main(capsys, "run", str(case), "--out", str(target), "--quiet")
     assert code == 1
     line = _one_line(err)
