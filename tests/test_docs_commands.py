@@ -187,3 +187,6 @@ def test_the_architecture_map_names_every_module() -> None:
         if path.name not in ("__init__.py", "__main__.py") and path.name not in block
     ]
     assert not missing, f"modules missing from docs/architecture.md's map: {missing}"
+    named = set(re.findall(r"([a-z_]+\.py)\b", block))
+    existing = {p.name for package in ("rhc", "harness") for p in (ROOT / package).rglob("*.py")}
+    assert named <= existing, f"the map names modules that do not exist: {named - existing}"
