@@ -40,3 +40,11 @@ def test_annotated_scenario_example_parses_and_matches_the_library_file():
     library = load_scenario(example.name)
     # same behaviour as the shipped file (descriptions may be abridged)
     assert example.resolved() | {"description": ""} == library.resolved() | {"description": ""}
+
+
+def test_every_docs_page_is_in_the_readme_documentation_table():
+    section = README.split("## Documentation", 1)[1].split("\n## ", 1)[0]
+    linked = set(re.findall(r"\]\((docs/[a-z_]+\.md)\)", section))
+    pages = {p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md")}
+    assert pages - linked == set(), "docs pages a reader of the README cannot find"
+    assert linked - pages == set(), "the README links docs pages that do not exist"
