@@ -135,7 +135,15 @@ def test_lq_exact_refuses_a_nonlinear_model_naming_exactly_the_solvers_that_solv
     message = _refusal(ocp)
     assert "x2' depends nonlinearly on x1, x2" in message
     named = _named_solvers(message)
-    assert named == ["bspline_flat", "transcription", "tpbvp_shooting", "tpbvp_collocation"]
+    assert named == [
+        "bspline_flat",
+        "transcription",
+        "tpbvp_shooting",
+        "tpbvp_collocation",
+        "nmpc",
+        "advanced_step",
+        "rti",
+    ]
     x0 = np.array([0.5, -0.3])
     costs = {}
     for name in SOLVERS:
@@ -152,9 +160,11 @@ def test_lq_exact_refuses_a_nonlinear_model_naming_exactly_the_solvers_that_solv
     assert costs["tpbvp_collocation"] == pytest.approx(ref, rel=1e-8)
     assert costs["bspline_flat"] == pytest.approx(ref, rel=1e-3)
     assert costs["transcription"] == pytest.approx(ref, rel=1e-3)
+    assert costs["nmpc"] == pytest.approx(ref, rel=1e-3)  # multiple shooting, 5.4e-4 measured
     # With an input box the indirect methods drop out of the list (and refuse it themselves).
     boxed = replace(ocp, u_lb=np.array([-1.0]), u_ub=np.array([1.0]))
-    assert _named_solvers(_refusal(boxed)) == ["bspline_flat", "transcription"]
+    nonlinear_mpc = ["nmpc", "advanced_step", "rti"]
+    assert _named_solvers(_refusal(boxed)) == ["bspline_flat", "transcription", *nonlinear_mpc]
     with pytest.raises(ValueError, match="unconstrained inputs only"):
         make_solver("tpbvp_shooting", boxed)
 
@@ -167,7 +177,14 @@ def test_lq_exact_on_an_unflagged_linear_model_says_so_and_omits_bspline_flat() 
     ocp = OCP(model=model, horizon=2.0, Q=np.eye(2), R=np.eye(1), P=np.eye(2))
     message = _refusal(ocp)
     assert "'mine' is linear in (x, u) but has is_linear=False" in message
-    assert _named_solvers(message) == ["transcription", "tpbvp_shooting", "tpbvp_collocation"]
+    assert _named_solvers(message) == [
+        "transcription",
+        "tpbvp_shooting",
+        "tpbvp_collocation",
+        "nmpc",
+        "advanced_step",
+        "rti",
+    ]
     with pytest.raises(ValueError, match="no flat parametrisation known for model 'mine'"):
         make_solver("bspline_flat", ocp)
     # With the flag set, lq_exact takes it and agrees with a named solver (the Riccati oracle
