@@ -30,6 +30,7 @@ import numpy as np
 from harness.scenario import LIBRARY_DIR
 from harness.typed_toml import (
     FieldError,
+    InvalidField,
     build_dataclass,
     check_keys,
     join_path,
@@ -111,7 +112,7 @@ class FormationSpec:
     def __post_init__(self) -> None:
         n = self.n_rovers
         if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= 32:
-            raise ValueError(f"n_rovers must be an integer in [2, 32], got {n!r}")
+            raise InvalidField("n_rovers", repr(n), "an integer in [2, 32]")
         for name, known in (
             ("shape", SHAPES),
             ("graph", GRAPHS),
@@ -119,21 +120,23 @@ class FormationSpec:
             ("start", STARTS),
         ):
             if getattr(self, name) not in known:
-                raise ValueError(f"{name} must be one of {known}, got {getattr(self, name)!r}")
+                raise InvalidField(name, repr(getattr(self, name)), f"one of {', '.join(known)}")
         for name in ("spacing", "start_radius", "period", "u_max"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+                raise InvalidField(name, repr(v), "a finite number > 0")
         for name in ("start_separation", "start_jitter"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+                raise InvalidField(name, repr(v), "a finite number >= 0")
         self.problem(np.zeros((n, 2)))  # the OCP fields' own checks
         cost, comm = neighbour_graph(self.graph, n), neighbour_graph(self.comm_graph, n)
         if (cost & ~comm).any():
-            raise ValueError(
-                f"comm_graph {self.comm_graph!r} lacks edges of graph {self.graph!r}: a rover "
-                "must receive its cost neighbours' plans"
+            raise InvalidField(
+                "comm_graph",
+                repr(self.comm_graph),
+                f"a graph holding every edge of graph {self.graph!r} (a rover must receive its "
+                "cost neighbours' plans)",
             )
 
     def offsets(self) -> np.ndarray:

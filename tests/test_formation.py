@@ -331,8 +331,9 @@ def test_library_formations_parse():
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
-        (("formation", "graph", "tree"), "graph must be one of"),
-        (("formation", "n_rovers", 40), "n_rovers must be an integer in"),
+        (("formation", "graph", "tree"), r"formation\.graph: found 'tree'; expected one of"),
+        (("formation", "n_rovers", 40), r"formation\.n_rovers: found 40; expected an integer"),
+        (("formation", "comm_graph", "line"), r"formation\.comm_graph: found 'line'"),
         (("plant", "lag_spread", -1.0), "plant"),
         (("formation", "colour", 1), "formation.colour"),
         (("run", "modes", ["ideal"]), "modes"),
