@@ -64,7 +64,13 @@ def outcomes(request, previous_run: Path, tmp_path_factory):
     pool.shutdown(wait=True, cancel_futures=True)
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def _param(case: corpus.Case):
+    """A case as a test parameter; a known defect is an expected (strict) failure."""
+    marks = [pytest.mark.xfail(reason=case.known_defect, strict=True)] if case.known_defect else []
+    return pytest.param(case, id=case.id, marks=marks)
+
+
+@pytest.mark.parametrize("case", [_param(c) for c in CASES])
 def test_hostile_input(case: corpus.Case, outcomes: dict[str, Future[corpus.Outcome]]):
     out = outcomes[case.id].result()
     assert not out.problems, (

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -56,6 +57,9 @@ class Case:
             line on stderr (0: never).
         report_prefix: When set, the answer is a report on stdout (``regress``): the message
             is its first line starting with this prefix, and stderr needs no error line.
+        timeout: Seconds the command may take (default :data:`CASE_TIMEOUT`).
+        known_defect: Non-empty for a case the tool still gets wrong: what it does instead
+            (the test expects the failure, strictly, so a fix shows up).
     """
 
     id: str
@@ -70,6 +74,8 @@ class Case:
     untouched: tuple[str, ...] = ()
     sigint_after: float = 0.0
     report_prefix: str = ""
+    timeout: float = CASE_TIMEOUT
+    known_defect: str = ""
 
 
 @dataclass
@@ -106,12 +112,18 @@ class Outcome:
     def verdict(self) -> str:
         """One table cell: exit status and message, or traceback / hang / lost result."""
         if self.rc is None:
-            return f"hang (killed after {CASE_TIMEOUT:.0f} s)"
+            return f"hang (killed after {self.seconds:.0f} s)"
         if "Traceback" in self.stderr:
-            last = [ln for ln in self.stderr.splitlines() if ln.strip()][-1]
-            return f"{self.rc}: traceback: {last.strip()}"
-        lost = [p for p in self.problems if p.startswith(("lost", "changed", "left"))]
-        prefix = f"{self.rc}: lost result: {lost[0]}; " if lost else f"{self.rc}: "
+            tail = self.stderr[self.stderr.rindex("Traceback") :].splitlines()
+            raised = [
+                ln for ln in tail if re.match(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt)", ln)
+            ]
+            return f"{self.rc}: traceback: {(raised or [tail[-1]])[-1].strip()}"
+        harm = [p for p in self.problems if p.startswith(("lost", "changed", "left"))]
+        harm += [
+            p.replace(" exists but must not", " written") for p in self.problems if "exists" in p
+        ]
+        prefix = f"{self.rc}: [{'; '.join(harm)}] " if harm else f"{self.rc}: "
         return prefix + (self.error_line.strip() or "(no message)")
 
 
@@ -281,13 +293,21 @@ def prepare(case: Case, folder: Path, previous_run: Path) -> None:
         GENERATORS[name](folder)
 
 
-def _limit_memory() -> None:
+def _child_setup() -> None:
+    """In the child before exec: cap its memory, and take SIGINT as a terminal would.
+
+    A process started in the background inherits SIGINT ignored; reset to the default,
+    Python installs its KeyboardInterrupt handler however the test run was launched.
+    """
     import resource
 
     resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _run(command: list[str], folder: Path, sigint_after: float, env: dict[str, str]):
+def _run(
+    command: list[str], folder: Path, sigint_after: float, env: dict[str, str], timeout: float
+):
     """Run ``command`` in ``folder``; returns (rc or None on a hang, stdout, stderr, seconds)."""
     start = time.monotonic()
     proc = subprocess.Popen(
@@ -299,7 +319,7 @@ def _run(command: list[str], folder: Path, sigint_after: float, env: dict[str, s
         stderr=subprocess.PIPE,
         text=True,
         errors="replace",
-        preexec_fn=_limit_memory,
+        preexec_fn=_child_setup,
         start_new_session=True,
     )
     try:
@@ -309,9 +329,9 @@ def _run(command: list[str], folder: Path, sigint_after: float, env: dict[str, s
             time.sleep(sigint_after)
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole group
-            out, rest = proc.communicate(timeout=CASE_TIMEOUT)
+            out, rest = proc.communicate(timeout=timeout)
             return proc.returncode, out, first + rest, time.monotonic() - start
-        out, err = proc.communicate(timeout=CASE_TIMEOUT)
+        out, err = proc.communicate(timeout=timeout)
         return proc.returncode, out, err, time.monotonic() - start
     except subprocess.TimeoutExpired:
         with contextlib.suppress(ProcessLookupError):
@@ -340,11 +360,11 @@ def run_case(
     watched = {p: tree_digest(folder / p) for p in ("prev", *case.untouched)}
     args = [_fill(a) for a in case.args]
     rc, stdout, err, seconds = _run(
-        [*command, *args], folder, case.sigint_after, {**os.environ, **(env or {})}
+        [*command, *args], folder, case.sigint_after, {**os.environ, **(env or {})}, case.timeout
     )
     out = Outcome(rc, err, stdout, seconds, case.report_prefix)
     if rc is None:
-        out.problems.append(f"hang: no exit within {CASE_TIMEOUT:.0f} s")
+        out.problems.append(f"hang: no exit within {case.timeout:.0f} s")
     elif rc != case.exit:
         out.problems.append(f"exit status {rc}, expected {case.exit}")
     if "Traceback" in err:
