@@ -37,14 +37,14 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import casadi as ca
 import numpy as np
 
 from rhc import extremal
 from rhc.plan import Plan
-from rhc.solvers.base import OCPSolver
+from rhc.solvers.base import OCPSolver, TimedOCPSolver
 from rhc.solvers.settings import check_int
 
 InputSchedule = Callable[[float], np.ndarray]
@@ -387,6 +387,12 @@ def _nan_info() -> dict[str, float]:
     return dict.fromkeys(INFO_KEYS, float("nan"))
 
 
+class PeriodPredictor(Protocol):
+    """A one-period prediction: ``x(h)`` ``(nx,)`` from ``x0`` ``(nx,)`` under a schedule."""
+
+    def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray: ...
+
+
 class NominalPredictor:
     """RK4 prediction of the nominal model over one period, the input held per step.
 
@@ -444,7 +450,10 @@ class _BaseController:
         if self.solver.ocp.reference is None:
             plan = self.solver.solve(np.asarray(x0, dtype=float), warm_start=warm)
         else:
-            plan = self.solver.solve(np.asarray(x0, dtype=float), warm_start=warm, t0=t0)
+            # make_solver builds only solvers that honour a reference for such an OCP, and
+            # those take the absolute start time.
+            timed = cast(TimedOCPSolver, self.solver)
+            plan = timed.solve(np.asarray(x0, dtype=float), warm_start=warm, t0=t0)
         elapsed = time.perf_counter() - start
         if plan.success:
             self._last_plan = plan
@@ -543,7 +552,7 @@ class PredictAheadController(_DeferredController):
 
     def __init__(self, settings: ControllerSettings, solver: OCPSolver) -> None:
         super().__init__(settings, solver)
-        self.predictor = NominalPredictor(
+        self.predictor: PeriodPredictor = NominalPredictor(
             solver.ocp.model.f, self.period, settings.prediction_steps
         )
         self.corrects = settings.mode == "corrected"

@@ -35,6 +35,7 @@ of any plant; :mod:`rhc.offset_free` puts it in the controller modes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -160,14 +161,14 @@ class LinearPeriodMap:
         self.taus = np.arange(int(steps)) * step
         self.nu = b.shape[1]
 
-    def __call__(self, x0: np.ndarray, schedule: object) -> np.ndarray:
+    def __call__(self, x0: np.ndarray, schedule: Callable[[float], np.ndarray]) -> np.ndarray:
         """``F(x0, u)`` ``(nx,)`` for ``x0`` ``(nx,)`` and a schedule ``u(tau)`` (``sample`` used
         when it has one)."""
         sample = getattr(schedule, "sample", None)
         if sample is not None:
             u = np.asarray(sample(self.taus), dtype=float)
         else:
-            u = np.array([schedule(t) for t in self.taus], dtype=float)  # type: ignore[operator]
+            u = np.array([schedule(t) for t in self.taus], dtype=float)
         return self.phi @ np.asarray(x0, dtype=float) + self.g @ u.reshape(-1)
 
 
@@ -209,7 +210,7 @@ def _pbh_detectable(a: np.ndarray, c: np.ndarray, tol: float) -> bool:
         if abs(z) < 1.0 - tol:
             continue
         m = np.vstack([z * np.eye(n) - a, c.astype(complex)])
-        if np.linalg.matrix_rank(m, tol=tol * max(1.0, np.linalg.norm(m))) < n:
+        if np.linalg.matrix_rank(m, tol=tol * max(1.0, float(np.linalg.norm(m)))) < n:
             return False
     return True
 
@@ -231,7 +232,7 @@ def offset_free_conditions(
     c, c_d = np.atleast_2d(c), np.atleast_2d(c_d)
     n, nd = gamma_d.shape
     m = np.block([[np.eye(n) - phi, -gamma_d], [c, c_d]])
-    rank = int(np.linalg.matrix_rank(m, tol=tol * max(1.0, np.linalg.norm(m))))
+    rank = int(np.linalg.matrix_rank(m, tol=tol * max(1.0, float(np.linalg.norm(m)))))
     phi_aug, c_aug = augmented(phi, gamma_d, c, c_d)
     return OffsetFreeCheck(
         detectable=_pbh_detectable(phi, c, tol),

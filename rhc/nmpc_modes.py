@@ -35,6 +35,7 @@ from rhc.controller import (
     NMPC_MODES,
     ControlDecision,
     ControllerSettings,
+    InputSchedule,
     NominalPredictor,
     PlanInput,
     ZeroInput,
@@ -165,6 +166,7 @@ class AdvancedStepController(_BaseController):
         x = np.asarray(x, dtype=float).reshape(self.nx)
         info = _nan_info()
         pending, missed = self._pending, False
+        schedule: InputSchedule
         if pending is None:
             schedule, reason = ZeroInput(self.nu), "first period: u = 0"
         elif pending[1]:

@@ -27,7 +27,7 @@ from rhc.controller import (
     Controller,
     ControllerSettings,
     InputSchedule,
-    NominalPredictor,
+    PeriodPredictor,
 )
 from rhc.plan import Plan
 from rhc.solvers.base import OCPSolver
@@ -72,7 +72,7 @@ class AugmentedPredictor:
     """``F(x_k, u) + Gamma_d d``: the nominal one-period prediction plus the estimate's
     contribution (exact for a linear model); keeps the nominal part of the last call."""
 
-    def __init__(self, nominal: NominalPredictor, gamma_d: np.ndarray, gamma_u: np.ndarray) -> None:
+    def __init__(self, nominal: PeriodPredictor, gamma_d: np.ndarray, gamma_u: np.ndarray) -> None:
         self.nominal = nominal
         self.gamma_d = np.asarray(gamma_d, dtype=float)
         self.gamma_u = np.asarray(gamma_u, dtype=float)
@@ -149,19 +149,20 @@ class OffsetFreeController:
         x_s, u_s = self.design.target(d)
         du_s = u_s - self.solver.u_s
         self.solver.set_target(x_s, u_s)
-        augmented = isinstance(self.predictor, AugmentedPredictor)
-        if augmented:
-            self.predictor.d = d
-            self.predictor.du_s = du_s
-            self.predictor.last_nominal = None
+        predictor = self.predictor
+        augmented = predictor if isinstance(predictor, AugmentedPredictor) else None
+        if augmented is not None:
+            augmented.d = d
+            augmented.du_s = du_s
+            augmented.last_nominal = None
         busy = time.perf_counter() - start
         decision = self.inner.decide(k, t, x)
         start = time.perf_counter()
-        if augmented and du_s.any():
+        if augmented is not None and du_s.any():
             decision = dataclasses.replace(decision, schedule=ShiftedInput(decision.schedule, du_s))
-        x_nom = self.predictor.last_nominal if augmented else None
+        x_nom = augmented.last_nominal if augmented is not None else None
         if x_nom is None:
-            nominal = self.predictor.nominal if augmented else self.predictor
+            nominal: PeriodPredictor = augmented.nominal if augmented is not None else predictor
             x_nom = nominal(x, decision.schedule)
         self.estimator.propagate(x, x_nom)
         busy += time.perf_counter() - start

@@ -38,14 +38,16 @@ def lemniscate(
     Raises:
         ValueError: a non-positive or non-finite size, period, mass or inertia.
     """
-    for name, v in (
+    for name, value in (
         ("half_width", half_width),
         ("period", period),
         ("mass", mass),
         ("inertia", inertia),
     ):
-        if isinstance(v, bool) or not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
-            raise ValueError(f"lemniscate: {name} must be a finite number > 0, got {v!r}")
+        if isinstance(value, bool) or not (
+            isinstance(value, int | float) and np.isfinite(value) and value > 0
+        ):
+            raise ValueError(f"lemniscate: {name} must be a finite number > 0, got {value!r}")
     t = ca.SX.sym("t")
     s = 2 * np.pi / period * t
     px = center[0] + half_width * ca.sin(s)

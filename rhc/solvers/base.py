@@ -30,6 +30,15 @@ class OCPSolver(Protocol):
         ...
 
 
+class TimedOCPSolver(OCPSolver, Protocol):
+    """An :class:`OCPSolver` of OCPs with a time-varying reference (``honours_reference``):
+    its solve also takes the plan's absolute start time ``t0`` (s, the reference's clock)."""
+
+    def solve(self, x0: np.ndarray, warm_start: Plan | None = None, t0: float = 0.0) -> Plan:
+        """Solve from ``x0`` ``(nx,)`` at absolute time ``t0``; ``warm_start`` as above."""
+        ...
+
+
 def checked_initial_state(
     x0: np.ndarray, ocp: OCP, solver: str, start: float
 ) -> tuple[np.ndarray, Plan | None]:

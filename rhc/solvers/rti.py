@@ -186,6 +186,7 @@ class RTISolver:
         usable = warm_start is not None and bool(np.all(np.isfinite(warm_start.x)))
         shift = self.settings.warm_start_shift if shift is None else float(shift)
         if usable:
+            assert warm_start is not None  # usable
             x_first = warm_start.x_at(shift)
         elif x_guess is not None:
             x_first = np.asarray(x_guess, dtype=float).reshape(nx)

@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 
 from rhc.ocp import OCP
+from rhc.plan import Plan
 
 SHOOTING_MAX_INTERVALS = 2000
 """Largest ``n_intervals`` of the shooting solvers (the NLP and its derivatives are built as
@@ -60,9 +61,11 @@ def row_placements(ocp: OCP, n: int) -> list[RowPlacement]:
     """The placements of ``G [x; u] <= g`` on ``N = n`` intervals, see the module docstring."""
     if not ocp.has_linear_constraints:
         return []
+    g_mat = ocp.G
+    assert g_mat is not None  # has_linear_constraints
     nx = ocp.model.nx
-    has_x = np.any(ocp.G[:, :nx] != 0.0, axis=1)
-    has_u = np.any(ocp.G[:, nx:] != 0.0, axis=1)
+    has_x = np.any(g_mat[:, :nx] != 0.0, axis=1)
+    has_u = np.any(g_mat[:, nx:] != 0.0, axis=1)
     u_rows = np.flatnonzero(~has_x)
     x_rows = np.flatnonzero(has_x & ~has_u)
     mixed = np.flatnonzero(has_x & has_u)
@@ -79,7 +82,7 @@ def row_placements(ocp: OCP, n: int) -> list[RowPlacement]:
     return out
 
 
-def sample_plan(plan: object, tx: np.ndarray, tu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sample_plan(plan: Plan, tx: np.ndarray, tu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``Plan.x_at`` at every ``tx`` and ``Plan.u_at`` at every ``tu`` (s, plan time), as
     ``(len(tx), nx)`` and ``(len(tu), nu)``: times clamped to the plan, states interpolated
     linearly, inputs by the plan's own rule (zero-order hold or linear)."""
@@ -215,7 +218,7 @@ class ShootingNLP:
         self.ubw = np.concatenate([np.full((n + 1) * nx, np.inf), np.tile(hi, n)])
         self.n_w = int(self.w.shape[0])
 
-    def guess(self, x0: np.ndarray, warm_start: object | None, shift: float) -> np.ndarray:
+    def guess(self, x0: np.ndarray, warm_start: Plan | None, shift: float) -> np.ndarray:
         """Primal guess ``(n_w,)``: a previous plan sampled at ``t_k + shift`` (the shifted
         plan; beyond its end the last values are held), else ``x0`` held and ``u = 0``; inputs
         clipped to the box, ``X_0 = x0``. Sampled as ``Plan.x_at`` / ``Plan.u_at`` do, all
