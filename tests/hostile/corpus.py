@@ -235,6 +235,12 @@ def _long_run(folder: Path) -> None:
     (folder / "long.toml").write_text(_base_text().replace("duration = 1.0 ", "duration = 60.0 "))
 
 
+def _corrupt_metrics(folder: Path) -> None:
+    """``broken/``: a copy of the finished run ``prev/`` whose ``metrics.json`` is cut short."""
+    shutil.copytree(folder / "prev", folder / "broken")
+    (folder / "broken" / "metrics.json").write_text('{"ideal": {"final_state_error": 6.3')
+
+
 GENERATORS: dict[str, Callable[[Path], None]] = {
     "huge_comments": _huge_comments,
     "deep_nesting": _deep_nesting,
@@ -248,6 +254,7 @@ GENERATORS: dict[str, Callable[[Path], None]] = {
     "plain_file": _plain_file,
     "locked": _locked,
     "long_run": _long_run,
+    "corrupt_metrics": _corrupt_metrics,
 }
 
 
