@@ -43,6 +43,7 @@ import os
 import re
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -374,31 +375,56 @@ def write_run_folder(
     return target
 
 
+def _read_json(path: Path) -> Any:
+    """A JSON file of a run folder; a missing or malformed one is a ValueError naming it."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: unreadable ({err}); expected this tool's JSON") from None
+
+
 def load_run_folder(path: str | Path) -> dict[str, Any]:
     """Read a run folder back.
 
     Returns:
         ``{"scenario": dict (from scenario.json), "logs": {mode: RunLog},
         "metrics": {mode: {name: float}} (null -> nan), "manifest": dict}``.
+
+    Raises:
+        FileNotFoundError: no ``manifest.json``.
+        ValueError: a file of the folder is missing or malformed (the message names it).
     """
     folder = Path(path)
     manifest_path = folder / "manifest.json"
     if not manifest_path.is_file():
         raise FileNotFoundError(f"{folder} is not a run folder (no manifest.json)")
-    manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    manifest = _read_json(manifest_path)
     if manifest.get("format") != FORMAT:
         raise ValueError(
             f"{folder}: run folder format {manifest.get('format')!r}, expected {FORMAT!r}"
         )
     from harness.runner import RunLog
 
-    metrics = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
-    return {
-        "scenario": json.loads((folder / "scenario.json").read_text(encoding="utf-8")),
-        "logs": {m: RunLog.load_npz(folder / f"trajectories_{m}.npz") for m in manifest["modes"]},
-        "metrics": {
+    metrics = _read_json(folder / "metrics.json")
+    logs = {}
+    for mode in manifest["modes"]:
+        npz = folder / f"trajectories_{mode}.npz"
+        try:
+            logs[mode] = RunLog.load_npz(npz)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{npz}: unreadable ({err}); expected this tool's log") from None
+    try:
+        metrics = {
             mode: {k: (math.nan if v is None else float(v)) for k, v in values.items()}
             for mode, values in metrics.items()
-        },
+        }
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ValueError(
+            f"{folder / 'metrics.json'}: {err}; expected mode -> name -> number"
+        ) from None
+    return {
+        "scenario": _read_json(folder / "scenario.json"),
+        "logs": logs,
+        "metrics": metrics,
         "manifest": manifest,
     }

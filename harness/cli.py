@@ -12,12 +12,15 @@ stderr, no traceback); :data:`EXIT_INTERRUPTED` 130 on Ctrl-C (run folders are w
 atomically, so nothing is left half-written).
 
 Layers: this module is the only core module that imports the leaf packages
-(``harness.sweeps``, ``harness.video``, ``harness.bench``; ruff's TID251 enforces it), and it
+(``harness.sweeps``, ``harness.video``, ``harness.report``, ``harness.bench``; ruff's TID251
+enforces it), and it
 imports them through the tables below, each module when the parser is built. A leaf
 command module defines ``add_command(subparsers) -> parser``; a run-option module defines
 ``add_options(parser)`` (called for ``run`` and ``compare``) and
 ``after_run(args, scenario, logs, out_dir) -> exit code``, called after the run folder is
-written (so a missing renderer never costs the other artifacts).
+written (so a missing renderer never costs the other artifacts); it may also define
+``check_options(args, scenario) -> problem or None``, called before any run (an option that
+cannot be honoured is refused before the simulation).
 """
 
 from __future__ import annotations
@@ -320,11 +323,21 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _check_run_options(args: argparse.Namespace, scenario: Scenario) -> None:
+    """Before any run: the :data:`RUN_OPTIONS` modules' ``check_options`` (a UsageError)."""
+    for module_name in RUN_OPTIONS:
+        check = getattr(importlib.import_module(module_name), "check_options", None)
+        problem = check(args, scenario) if check is not None else None
+        if problem:
+            raise UsageError(problem)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     scenario = _load(args.scenario, args)
     mode = args.mode or scenario.modes[0]
     seed = scenario.seed if args.seed is None else args.seed
     scenario = scenario.with_overrides(modes=[mode], seed=seed)
+    _check_run_options(args, scenario)
     out = _out_dir(args, scenario, f"{mode}_seed{seed}")
     _announce(scenario, (mode,), seed, out)
     factory = _progress_factory(args.quiet, scenario.run.duration)
@@ -337,6 +350,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     modes = _parse_modes(args.modes) or scenario.modes
     seed = scenario.seed if args.seed is None else args.seed
     scenario = scenario.with_overrides(modes=modes, seed=seed)
+    _check_run_options(args, scenario)
     out = _out_dir(args, scenario, f"compare_seed{seed}")
     _announce(scenario, modes, seed, out)
     factory = _progress_factory(args.quiet, scenario.run.duration)

@@ -430,8 +430,9 @@ def test_bench_without_python_control_marks_its_baselines_not_measured(monkeypat
     for name in suite.PYTHON_CONTROL_ROWS:
         row = res.row("solvers", name)
         assert row is not None and "median_s" not in row
-        assert 'not measured: python-control is not installed (pip install -e ".[bench]"' in (
-            row["error"]
+        assert (
+            'not measured: python-control is not installed (pip install -e ".[bench]"'
+            in (row["error"])
         )
     names = [t["name"] for t in res.targets]
     assert "flat QP vs IPOPT same problem (speed-up)" in names

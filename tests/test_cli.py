@@ -291,3 +291,27 @@ def test_an_unknown_name_that_is_no_typo_says_how_to_load_a_plugin(capsys):
     assert cli.main(["show", "thesis_ch4_delay_v1", "--set", "plant.kind=od"]) == 2
     err = capsys.readouterr().err
     assert "did you mean 'ode'?" in err and "--plugin" not in err  # a typo, not a plugin
+
+
+def test_filming_options_that_cannot_be_honoured_are_refused_before_any_run(tmp_path, capsys):
+    from harness import cli
+
+    out = tmp_path / "r"
+    van_der_pol = [
+        "--set", "model.name=van_der_pol", "--set", "run.x0=[1.0, 0.0]",
+        "--set", "ocp.Q=[1.0, 1.0]", "--set", "ocp.R=[1.0]", "--set", "solver.name=transcription",
+    ]  # fmt: skip
+    argv = ["run", "thesis_ch2_double_integrator_v1", *van_der_pol, "--video", "--out", str(out)]
+    assert cli.main(argv) == cli.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "cannot film plant kind 'ode' with model 'van_der_pol'" in err and not out.exists()
+    argv = ["run", "thesis_ch4_delay_v1", "--snapshot", "1,25", "--out", str(out)]
+    assert cli.main(argv) == cli.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "--snapshot 25 s: after the run's end; expected times in [0, 20] s" in err
+    assert not out.exists()
+    for bad in (["--fps", "0"], ["--snapshot", "nan"]):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["run", "thesis_ch4_delay_v1", "--video", *bad, "--out", str(out)])
+        assert exc.value.code == 2
+    assert not out.exists()

@@ -161,10 +161,15 @@ def test_non_finite_state_is_a_failure() -> None:
 
 
 def test_validation_messages() -> None:
-    with pytest.raises(ValueError, match="dt must be > 0 s, got 0"):
+    with pytest.raises(ValueError, match=r"dt: found 0.0; expected a step > 0 s"):
         Params(dt=0.0)
-    with pytest.raises(ValueError, match=r"integrator must be one of \('rk4', 'dop853'\)"):
+    with pytest.raises(ValueError, match=r"integrator: found 'euler'; expected one of \['rk4'"):
         Params(integrator="euler")
+    with pytest.raises(ValueError, match=r"substeps: found 1001; expected an int in \[1, 1000\]"):
+        Params(substeps=1001)
+    assert Params(substeps=1000).substeps == 1000
+    with pytest.raises(ValueError, match=r"rtol: found nan; expected a finite number > 0"):
+        Params(rtol=float("nan"))
     with pytest.raises(ValueError, match="nx = 2"):
         build(Params(), van_der_pol(), make_disturbance("sinusoid_state"))
     plant = build(Params(), DI, None)

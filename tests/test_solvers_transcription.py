@@ -105,6 +105,9 @@ def test_registry_errors_name_the_bad_value():
         "lq_exact",
         "tpbvp_shooting",
         "tpbvp_collocation",
+        "nmpc",
+        "advanced_step",
+        "rti",
     }
     with pytest.raises(ValueError, match="unknown solver 'ntg'"):
         make_solver("ntg", _di())

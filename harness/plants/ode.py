@@ -47,9 +47,15 @@ from harness.plants.base import (
     input_failure,
     stopped_segment,
 )
+from harness.typed_toml import InvalidField
 from rhc.models import NominalModel
 
 INTEGRATORS = ("rk4", "dop853")
+
+
+MAX_SUBSTEPS = 1000
+"""Most RK4 sub-steps per physics step (a finer step wants a smaller ``dt``): with the run's
+step cap it bounds a run's integration work."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +66,7 @@ class Params:
         dt: Physics / output step in s: the input is sampled and held once per step and the
             state is recorded at every step.
         integrator: ``"rk4"`` (fixed-step Runge-Kutta 4) or ``"dop853"`` (scipy solve_ivp).
-        substeps: RK4 sub-steps per physics step (ignored by DOP853), >= 1.
+        substeps: RK4 sub-steps per physics step (ignored by DOP853), in [1, MAX_SUBSTEPS].
         rtol: Relative tolerance of DOP853 (dimensionless).
         atol: Absolute tolerance of DOP853 (state units).
         state_limit: A state with ``max |x_i|`` above this (state units) counts as diverged.
@@ -75,21 +81,19 @@ class Params:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"ode plant dt must be > 0 s, got {self.dt}")
+            raise InvalidField("dt", repr(self.dt), "a step > 0 s")
         if self.integrator not in INTEGRATORS:
-            raise ValueError(
-                f"ode plant integrator must be one of {INTEGRATORS}, got {self.integrator!r}"
-            )
+            raise InvalidField("integrator", repr(self.integrator), f"one of {list(INTEGRATORS)}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int):
-            raise TypeError(f"ode plant substeps must be an int, got {self.substeps!r}")
-        if self.substeps < 1:
-            raise ValueError(f"ode plant substeps must be >= 1, got {self.substeps}")
-        if not (self.rtol > 0 and self.atol > 0):
-            raise ValueError(
-                f"ode plant rtol and atol must be > 0, got rtol={self.rtol}, atol={self.atol}"
+            raise InvalidField("substeps", repr(self.substeps), "an int")
+        if not 1 <= self.substeps <= MAX_SUBSTEPS:
+            raise InvalidField(
+                "substeps", repr(self.substeps), f"an int in [1, {MAX_SUBSTEPS}] (MAX_SUBSTEPS)"
             )
-        if not self.state_limit > 0:
-            raise ValueError(f"ode plant state_limit must be > 0, got {self.state_limit}")
+        for name in ("rtol", "atol", "state_limit"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InvalidField(name, repr(value), "a finite number > 0")
 
 
 class OdePlant:

@@ -20,6 +20,7 @@ A model without planar positions gets one line naming it. Rendering reports its 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -45,9 +46,25 @@ def _times(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(
             f"--snapshot wants comma-separated times in s, e.g. 0,5,10; got {text!r}"
         ) from None
-    if not values or any(v < 0 for v in values):
-        raise argparse.ArgumentTypeError(f"--snapshot times must be >= 0 s, got {text!r}")
+    if not values or any(not (math.isfinite(v) and v >= 0) for v in values):
+        raise argparse.ArgumentTypeError(
+            f"--snapshot times must be finite and >= 0 s, got {text!r}"
+        )
     return values
+
+
+MAX_FPS = 240
+"""Highest video frame rate accepted (frames per second)."""
+
+
+def _fps(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= MAX_FPS:
+        raise argparse.ArgumentTypeError(f"--fps wants an int in [1, {MAX_FPS}], got {text!r}")
+    return value
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -118,6 +135,27 @@ def scene_for(scenario: Scenario) -> tuple[Any, tuple[int, int]]:
 def _target(scenario: Scenario) -> tuple[float, float]:
     target = getattr(scenario.plant.params, "target", (0.0, 0.0))
     return (float(target[0]), float(target[1]))
+
+
+def check_options(args: argparse.Namespace, scenario: Scenario) -> str | None:
+    """Before any run: why the filming options cannot be honoured for ``scenario``, or None.
+
+    A plant that cannot be filmed, and a snapshot time past the run's end, are found here, so
+    the simulation is not run for nothing.
+    """
+    if not (args.video or args.snapshot):
+        return None
+    try:
+        scene_for(scenario)
+    except Unfilmable as err:
+        return str(err)
+    late = [t for t in args.snapshot or () if t > scenario.run.duration + 1e-9]
+    if late:
+        return (
+            f"--snapshot {', '.join(f'{t:g}' for t in late)} s: after the run's end; "
+            f"expected times in [0, {scenario.run.duration:g}] s (run.duration)"
+        )
+    return None
 
 
 def after_run(
@@ -195,7 +233,7 @@ def add_options(parser: argparse.ArgumentParser) -> None:
         metavar="T1,T2",
         help="PNG stills of these simulated instants (s) into the run folder",
     )
-    group.add_argument("--fps", type=int, default=30, help="video frame rate (default 30)")
+    group.add_argument("--fps", type=_fps, default=30, help="video frame rate (default 30)")
     group.add_argument(
         "--pane-size",
         type=_size,
