@@ -1053,6 +1053,22 @@ def _parse_goldens(data: Mapping[str, Any]) -> GoldenSpec:
     return spec
 
 
+def _check_resample_count(disturbances: Sequence[DisturbanceSpec], run: RunSpec) -> None:
+    """A disturbance resampled every ``period`` s draws at most :data:`MAX_STEPS` values over
+    the run (``period = 1e-9`` would otherwise draw 10^9 samples a second of simulated time)."""
+    for i, spec in enumerate(disturbances):
+        period = getattr(spec.params, "period", None)
+        if period is None:
+            continue
+        draws = run.duration / period
+        if draws > MAX_STEPS:
+            raise FieldError(
+                f"disturbance[{i}].period",
+                f"found period = {period} s over run.duration = {run.duration} s, {draws:.3g} "
+                f"resamples; expected at most {MAX_STEPS} (MAX_STEPS)",
+            )
+
+
 def _check_timing(plant: PlantSpec, ocp: OCPSpec, controller: ControllerSpec, run: RunSpec) -> None:
     """The cross-field timing rules, all before anything is built: the run's step count is
     at most :data:`MAX_STEPS`, ``h`` is a whole multiple of ``dt``, the duration a whole
@@ -1173,6 +1189,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     run = _parse_run(data, model.nx)
     _check_timing(plant, ocp, controller, run)  # before a disturbance is built
     disturbances = _parse_disturbances(data, model.nx, model.nu)
+    _check_resample_count(disturbances, run)
     robustness = _parse_robustness(data)
     goldens = _parse_goldens(data)
     estimator = _parse_estimator(data, model, ocp, controller)

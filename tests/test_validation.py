@@ -109,6 +109,12 @@ SCENARIO_CASES = [
         f"controller.sweep_max_step: found inf; {FINITE}",
     ),
     (
+        "disturbance_resample_cap",
+        _edit("amp = 0.5\nperiod = 0.5", "amp = 0.5\nperiod = 1e-9"),
+        "disturbance[0].period: found period = 1e-09 s over run.duration = 2.0 s, 2e+09 "
+        "resamples; expected at most 10000000 (MAX_STEPS)",
+    ),
+    (
         "disturbance_float_huge",
         _edit("amp = 0.5", "amp = 1e300"),
         f"disturbance[0].amp: found 1e+300; {FINITE}",
