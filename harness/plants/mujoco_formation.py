@@ -59,6 +59,7 @@ from harness.plants.base import (
 )
 from harness.plants.mujoco_rover import (
     _SENSORS,
+    SteppedPhysics,
     _flip_cause,
     _quat_mul,
     _slip_cause,
@@ -214,7 +215,7 @@ def _add_sensors(scene: mjcf.RootElement, names: list[str]) -> None:
             scene.sensor.add(kind, name=f"{rover}_{name}", objtype=objtype, objname=obj)
 
 
-class FormationPhysics:
+class FormationPhysics(SteppedPhysics):
     """The MuJoCo side of the formation: the compiled N-rover scene, its data, the index
     arrays of every rover's sensors, dofs and actuators, and the vectorised reads and writes.
 
@@ -281,23 +282,6 @@ class FormationPhysics:
         self.reach = max(_reach(k.geometry) for k in draws)
         """Largest distance in m from a rover's off-axis point to any of its collision geoms
         (plus a 5 cm margin)."""
-
-    def reset_data(self) -> None:
-        """``mj_resetData``."""
-        mujoco.mj_resetData(self.model, self.data)
-        self.fresh = False
-
-    def settle(self, n: int) -> None:
-        """``n`` whole ``mj_step`` calls."""
-        for _ in range(n):
-            mujoco.mj_step(self.model, self.data)
-        self.fresh = False
-
-    def step1(self) -> None:
-        """``mj_step1`` of the current state unless already done."""
-        if not self.fresh:
-            mujoco.mj_step1(self.model, self.data)
-            self.fresh = True
 
     def sense(self) -> tuple[np.ndarray, ...]:
         """All rovers' reading of the current (step1) state: ``x`` the stacked off-axis

@@ -205,7 +205,37 @@ _STEP_CHANNELS = {"accel": (2,), "g": (2,), "wheel_torque": (2,), "external_forc
 """The (n)-row channels of a segment and the shape of one row."""
 
 
-class RoverPhysics:
+class SteppedPhysics:
+    """Stepping a MuJoCo ``model`` / ``data`` pair with the one-``mj_step1``-per-state rule.
+
+    ``fresh`` is True while ``data`` holds ``mj_step1`` of the current state (sensor reads
+    belong to it); every method that moves the state clears it. Subclasses set ``model``,
+    ``data`` and ``fresh = False`` in their constructor.
+    """
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    fresh: bool
+
+    def reset_data(self) -> None:
+        """``mj_resetData``: the model's reference configuration, time 0, no warnings."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.fresh = False
+
+    def settle(self, n: int) -> None:
+        """``n`` whole ``mj_step`` calls with the present controls (no reads in between)."""
+        for _ in range(n):
+            mujoco.mj_step(self.model, self.data)
+        self.fresh = False
+
+    def step1(self) -> None:
+        """``mj_step1`` of the current state, unless already done (:attr:`fresh`)."""
+        if not self.fresh:
+            mujoco.mj_step1(self.model, self.data)
+            self.fresh = True
+
+
+class RoverPhysics(SteppedPhysics):
     """The MuJoCo side of the rover plant: the compiled one-rover scene, its data, the sensor
     addresses, and every read from and write to them in a physics step.
 
@@ -257,23 +287,6 @@ class RoverPhysics:
         self._warn_ok = b""  # counter bytes known not to exceed the baseline: see warned
 
     # -- stepping ---------------------------------------------------------------------
-
-    def reset_data(self) -> None:
-        """``mj_resetData``: the model's reference configuration, time 0, no warnings."""
-        mujoco.mj_resetData(self.model, self.data)
-        self.fresh = False
-
-    def settle(self, n: int) -> None:
-        """``n`` whole ``mj_step`` calls with the present controls (no reads in between)."""
-        for _ in range(n):
-            mujoco.mj_step(self.model, self.data)
-        self.fresh = False
-
-    def step1(self) -> None:
-        """``mj_step1`` of the current state, unless already done (:attr:`fresh`)."""
-        if not self.fresh:
-            mujoco.mj_step1(self.model, self.data)
-            self.fresh = True
 
     def step(self, cmd_r: float, cmd_l: float) -> tuple[float, float]:
         """One physics step from a :meth:`step1` state with the motor commands (right,
