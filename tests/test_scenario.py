@@ -179,7 +179,7 @@ BAD_CASES = [
     (
         "plant_param_value",
         _replace("dt = 0.01", 'dt = 0.01\nintegrator = "euler"'),
-        r"plant: rejected by Params: .*integrator",
+        r"plant.integrator: found 'euler'; expected one of \['rk4', 'dop853'\]",
     ),
     (
         "x0_shape",
