@@ -15,13 +15,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from harness import controllers, plugins
 from harness.plants import build_plant
 from harness.plants.base import Disturbance, Plant
+from harness.plants.disturbances import DisturbanceSum, make_disturbance
+from harness.runner import FailurePolicy, run_closed_loop
 from harness.scenario import OCPSpec, Scenario, ScenarioError
-from rhc.controller import Controller
-from rhc.models import MODELS, NominalModel, make_model
-from rhc.ocp import OCP
+from rhc import robustness, solvers
+from rhc.controller import Controller, make_controller
+from rhc.models import BUILTIN_MODELS, MODELS, NominalModel, make_model
+from rhc.ocp import OCP, differential_drive_rows
+from rhc.references import lemniscate
 from rhc.solvers.base import OCPSolver
+from rhc.terminal import terminal_ingredients
 
 ProgressCallback = Callable[[float, float], None]
 """``progress(t, duration)``: simulated time reached and total, both in s."""
@@ -50,8 +56,6 @@ class Setup:
 def build_model(scenario: Scenario) -> NominalModel:
     """The scenario's nominal model: a built-in or registered model by name, a model plugin
     (:mod:`harness.plugins`), or ``[model] factory`` (an allowed plugin module's function)."""
-    from harness import plugins
-
     spec = scenario.model
     params = dict(spec.params)
     if spec.factory is not None:
@@ -76,8 +80,6 @@ def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | No
     ingredients = None
     alpha: float | None = None
     if spec.terminal == "lyapunov":
-        from rhc.terminal import terminal_ingredients
-
         ingredients = terminal_ingredients(
             model, q, r, u_lb=spec.u_lb, u_ub=spec.u_ub, kappa=spec.kappa
         )
@@ -111,15 +113,11 @@ def _nonlinear_parts(spec: OCPSpec, model: NominalModel) -> dict:
     lemniscate with the model's ``M``, ``J``); empty when the file has neither."""
     out: dict = {}
     if spec.wheels is not None:
-        from rhc.ocp import differential_drive_rows
-
         w = spec.wheels
         out["G"], out["g"] = differential_drive_rows(
             w.radius, w.half_track, w.torque_limit, w.speed_limit
         )
     if spec.reference is not None:
-        from rhc.references import lemniscate
-
         ref = spec.reference
         mass, inertia = model.params.get("M"), model.params.get("J")
         if mass is None or inertia is None:
@@ -139,8 +137,6 @@ def describe_setup(scenario: Scenario) -> list[str]:
     ``kappa_max``), ``P`` ``(nx, nx)`` and ``alpha`` (with the input box's level and the
     method) as :func:`build_ocp` computes them (what ``rhc-harness show`` prints).
     """
-    from rhc.models import BUILTIN_MODELS
-
     spec = scenario.model
     model = build_model(scenario)
     if spec.factory is not None:
@@ -179,8 +175,6 @@ def build_setup(scenario: Scenario) -> Setup:
         ScenarioError: the OCP or the solver rejects the scenario's combination (e.g. an
             input box with the unconstrained ``lq_exact`` solver).
     """
-    from rhc.solvers import make_solver
-
     model = build_model(scenario)
     try:
         ocp, ingredients = build_ocp(scenario, model)
@@ -195,7 +189,7 @@ def build_setup(scenario: Scenario) -> Setup:
             f"{scenario.source}: ocp: rejected for this model: {err}{hint}"
         ) from None
     try:
-        solver = make_solver(scenario.solver.name, ocp, scenario.solver.settings)
+        solver = solvers.make_solver(scenario.solver.name, ocp, scenario.solver.settings)
     except ValueError as err:
         raise ScenarioError(
             f"{scenario.source}: solver: {scenario.solver.name!r} rejects this OCP: {err}"
@@ -207,8 +201,6 @@ def build_disturbance(scenario: Scenario) -> Disturbance | None:
     """The scenario's disturbances as one Disturbance (a sum when several), or None."""
     if not scenario.disturbances:
         return None
-    from harness.plants.disturbances import DisturbanceSum, make_disturbance
-
     parts = [make_disturbance(d.kind, d.params) for d in scenario.disturbances]
     if len(parts) == 1:
         return parts[0]
@@ -229,13 +221,11 @@ def _check_mode(mode: str, scenario: Scenario | None = None) -> None:
         ValueError: unknown mode.
         ScenarioError: an external mode's package is missing (named with the scenario file).
     """
-    from harness.controllers import CONTROLLERS, known_modes
-
-    if mode not in known_modes():
+    if mode not in controllers.known_modes():
         raise ValueError(
-            f"unknown controller mode {mode!r}; known modes: {', '.join(known_modes())}"
+            f"unknown controller mode {mode!r}; known modes: {', '.join(controllers.known_modes())}"
         )
-    entry = CONTROLLERS.get(mode)
+    entry = controllers.CONTROLLERS.get(mode)
     reason = None if entry is None else entry.missing()
     if reason is not None:
         where = "<scenario>" if scenario is None else scenario.source
@@ -246,9 +236,6 @@ def build_controller(setup: Setup, mode: str) -> Controller:
     """A fresh controller of ``mode`` for one run: a thesis mode around ``setup.solver``
     (:func:`rhc.controller.make_controller`), or an external mode from the table of
     :mod:`harness.controllers` with the scenario's ``[controller.<mode>]`` fields."""
-    from harness import controllers
-    from rhc.controller import make_controller
-
     spec = setup.scenario.controller
     if controllers.is_external(mode):
         try:
@@ -277,8 +264,6 @@ def run_mode(
     Returns:
         ``harness.runner.RunLog``.
     """
-    from harness.runner import FailurePolicy, run_closed_loop
-
     scenario = setup.scenario
     _check_mode(mode, scenario)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -332,8 +317,6 @@ def compare_scenario(
     Returns:
         ``{mode: RunLog}`` in the order of ``modes``.
     """
-    from harness.controllers import is_external
-
     modes = tuple(scenario.modes if modes is None else modes)
     if not modes:
         raise ValueError("compare_scenario needs at least one mode")
@@ -344,7 +327,7 @@ def compare_scenario(
     seed = scenario.seed if seed is None else seed
     setup = build_setup(scenario)
     # external controllers are built first: one refusing the scenario stops before any run
-    built = {mode: build_controller(setup, mode) for mode in modes if is_external(mode)}
+    built = {mode: build_controller(setup, mode) for mode in modes if controllers.is_external(mode)}
     return {
         mode: run_mode(
             setup,
@@ -371,8 +354,6 @@ def robustness_certificate(setup: Setup, seed: int | None = None):
     Raises:
         ScenarioError: the scenario's OCP has no input box (the certificate needs one).
     """
-    from rhc import robustness
-
     scenario = setup.scenario
     spec = scenario.robustness
     if spec is None:
@@ -421,8 +402,6 @@ def lipschitz_estimates(setup: Setup, seed: int | None = None) -> list:
     Returns:
         ``rhc.robustness.LipschitzEstimate`` list, sorted by radius, ``lq_exact`` first.
     """
-    from rhc import robustness
-
     scenario = setup.scenario
     spec = scenario.robustness
     if spec is None:
