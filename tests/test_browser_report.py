@@ -21,7 +21,7 @@ import pytest
 
 from harness.cli import main
 from harness.video.encode import VideoWriter
-from tests.conftest import skip_or_fail_in_ci
+from tests.conftest import CHROMIUM, launch_chromium, skip_or_fail_in_ci
 from tests.report_data import (
     HOSTILE,
     SHORT_MODES,
@@ -32,7 +32,6 @@ from tests.report_data import (
     sweep_folder,
 )
 
-CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [pytest.mark.browser]
 
 CLIP_FRAMES, CLIP_FPS = 24, 24  # a 1 s clip stands in for the rendered comparison
@@ -47,19 +46,7 @@ def browser() -> Iterator[object]:
     except ImportError:
         skip_or_fail_in_ci("playwright is not installed")
     with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(
-            executable_path=str(CHROMIUM),
-            args=[
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--no-first-run",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                "--autoplay-policy=no-user-gesture-required",
-            ],
-        )
+        b = launch_chromium(pw)
         try:
             yield b
         finally:

@@ -9,15 +9,13 @@ from __future__ import annotations
 import functools
 import http.server
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from harness.video.encode import VideoWriter
-from tests.conftest import skip_or_fail_in_ci
+from tests.conftest import CHROMIUM, launch_chromium, skip_or_fail_in_ci
 
-CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [pytest.mark.browser]
 
 
@@ -69,20 +67,7 @@ def test_chromium_plays_the_mp4_to_the_end(served):
     except ImportError:
         skip_or_fail_in_ci("playwright is not installed")
     with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(
-            executable_path=str(CHROMIUM),
-            args=[
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-quic",
-                "--no-first-run",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                "--autoplay-policy=no-user-gesture-required",
-            ],
-        )
+        browser = launch_chromium(pw)
         try:
             page = browser.new_page()
             page.goto(served)

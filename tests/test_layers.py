@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import skip_or_fail_in_ci
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -25,7 +27,7 @@ def _ruff() -> list[str]:
         return [str(exe)]
     found = shutil.which("ruff")
     if found is None:
-        pytest.skip("ruff is not installed (it is part of the 'test' extra)")
+        skip_or_fail_in_ci("ruff is not installed (it is part of the 'test' extra)")
     return [found]
 
 
