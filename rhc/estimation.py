@@ -41,7 +41,6 @@ from typing import Protocol
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 ESTIMATOR_KINDS = ("kalman", "luenberger", "lowpass")
 """How the disturbance is estimated (see the module docstring)."""
@@ -279,7 +278,12 @@ def kalman_gain(
 
 def placed_gain(phi_aug: np.ndarray, c_aug: np.ndarray, poles: np.ndarray) -> np.ndarray:
     """Filter gain ``L`` ``(n+nd, ny)`` whose error dynamics ``(I - L C_aug) Phi_aug`` have the
-    eigenvalues ``poles``: ``M = Phi_aug L`` places ``Phi_aug - M C_aug`` (similar to it)."""
+    eigenvalues ``poles``: ``M = Phi_aug L`` places ``Phi_aug - M C_aug`` (similar to it).
+
+    ``scipy.signal`` is imported here, not with the module: it pulls in ``scipy.stats`` (0.3 s
+    of CPU), which every scenario parse would pay, since parsing imports this module."""
+    import scipy.signal
+
     res = scipy.signal.place_poles(phi_aug.T, c_aug.T, np.asarray(poles, dtype=float))
     m = res.gain_matrix.T
     return np.linalg.solve(phi_aug, m)
