@@ -11,7 +11,9 @@ A formation scenario (``harness/scenarios/formations/<name>_vN.toml``) has the t
 * ``[run]`` (:class:`FormationRun`): duration, seeds and the modes.
 
 Modes (:data:`MODES`): ``centralised`` (one stacked OCP), ``distributed`` (Dunbar-Murray over
-the scenario's network) and ``distributed_ideal`` (the same without delay or loss). Every mode
+the scenario's network), ``distributed_ideal`` (the same without delay or loss), and
+``distributed_unmodified`` / ``distributed_corrected`` (the scenario's network, each rover's
+own solve taking one period: :class:`rhc.formation.PredictAheadFormationRHC`). Every mode
 of one seed gets a fresh plant with the same draws and starts, so modes are comparable seed by
 seed. The controller holds its first input over each period (clipped to ``u_max`` per axis).
 """
@@ -42,15 +44,26 @@ from rhc.formation import (
     CentralisedFormationRHC,
     DistributedFormationRHC,
     FormationProblem,
+    LemniscatePath,
     Link,
     Network,
+    PredictAheadFormationRHC,
     neighbour_graph,
 )
 
 FORMATION_DIR = LIBRARY_DIR / "formations"
 """The library of formation scenarios."""
 
-MODES = ("centralised", "distributed", "distributed_ideal")
+MODES = (
+    "centralised",
+    "distributed",
+    "distributed_ideal",
+    "distributed_unmodified",
+    "distributed_corrected",
+)
+PATHS = ("none", "lemniscate")
+"""Centre paths: ``none`` (the centre at rest) or ``lemniscate`` (the figure eight of
+:class:`rhc.formation.LemniscatePath` about ``centre``, starting there at ``t = 0``)."""
 SHAPES = ("square", "wedge", "swap", "grid", "line")
 """Formation shapes: ``square`` (a ring of ``N`` on a square's perimeter; 4: its corners),
 ``wedge`` (a V behind a tip rover), ``swap`` (start on a circle, each slot the antipode of the
@@ -108,6 +121,12 @@ class FormationSpec:
     u_max: float = 2.0
     """Input box of each component in m/s^2: in the controllers' QPs (a plan leaving it is
     solved again with the box) and a clip of the applied input."""
+    path: str = "none"
+    """The centre's path, one of :data:`PATHS`."""
+    path_half_width: float = 3.0
+    """``lemniscate``: half width ``a`` in m (the figure spans ``2a`` by ``a``)."""
+    path_period: float = 40.0
+    """``lemniscate``: time of one loop in s."""
 
     def __post_init__(self) -> None:
         n = self.n_rovers
@@ -118,10 +137,18 @@ class FormationSpec:
             ("graph", GRAPHS),
             ("comm_graph", GRAPHS),
             ("start", STARTS),
+            ("path", PATHS),
         ):
             if getattr(self, name) not in known:
                 raise InvalidField(name, repr(getattr(self, name)), f"one of {', '.join(known)}")
-        for name in ("spacing", "start_radius", "period", "u_max"):
+        for name in (
+            "spacing",
+            "start_radius",
+            "period",
+            "u_max",
+            "path_half_width",
+            "path_period",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise InvalidField(name, repr(v), "a finite number > 0")
@@ -191,6 +218,9 @@ class FormationSpec:
             w_col=self.w_col,
             compat=self.compat,
             u_max=self.u_max,
+            path=None
+            if self.path == "none"
+            else LemniscatePath(self.path_half_width, self.path_period, self.centre),
         )
 
     def starts(self, rng: np.random.Generator) -> np.ndarray:
@@ -372,7 +402,9 @@ class FormationLog:
     Attributes:
         mode, seed: What ran.
         t: Period starts ``(K+1,)`` s; x: stacked states there ``(K+1, 4N)``;
-        u: applied inputs ``(K, 2N)``; slots: the slots' rest states ``(4N,)``.
+        u: applied inputs ``(K, 2N)`` (at each period start); slots: the slots' states at
+        ``t = 0`` ``(4N,)``; slot_states: the slots' states at every ``t`` ``(K+1, 4N)``
+        (moving with a centre path; None in a log made without it: ``slots`` throughout).
         min_separation, rover_contacts: per physics step (all segments joined).
         solve_time: per period and rover ``(K, N)`` s; relaxed: compatibility dropped ``(K, N)``.
         messages, lost: messages sent and lost; collisions: ``(t, i, j)`` first contacts.
@@ -396,6 +428,7 @@ class FormationLog:
     failure: str | None = None
     wall_time: float = 0.0
     cost: float = 0.0
+    slot_states: np.ndarray | None = None
 
 
 def build_formation_plant(scenario: FormationScenario, seed: int) -> Any:
@@ -434,29 +467,37 @@ def run_formation(
     offsets = spec.offsets()
     problem = spec.problem(offsets)
     net_rng = np.random.default_rng([seed, 1])
+    plant = build_formation_plant(scenario, seed) if plant is None else plant
+    steps = int(round(spec.period / plant.dt))
+    delayed = None
     if mode == "centralised":
         ctrl: Any = CentralisedFormationRHC(problem)
     else:
         net = NetworkSpec() if mode == "distributed_ideal" else scenario.network
         comm = neighbour_graph(spec.comm_graph, spec.n_rovers)
         ctrl = DistributedFormationRHC(problem, net.network(comm, net_rng))
-    plant = build_formation_plant(scenario, seed) if plant is None else plant
+        if mode in ("distributed_unmodified", "distributed_corrected"):
+            delayed = PredictAheadFormationRHC(ctrl, mode.removeprefix("distributed_"), steps)
     n = spec.n_rovers
     x0 = np.zeros(4 * n)
     x0[0::4], x0[2::4] = starts[:, 0], starts[:, 1]
     plant.reset(x0, np.random.default_rng([seed, 2]))
-    steps = int(round(spec.period / plant.dt))
     periods = int(round(scenario.run.duration / spec.period))
     ts, xs, us, sep, contacts, solve, relaxed = [0.0], [plant.measure()], [], [], [], [], []
     failure = None
     cost = 0.0
     start = time.perf_counter()
     for _ in range(periods):
-        x = xs[-1]
-        plan = ctrl.solve(x)
-        u = np.clip(plan.u[0], -spec.u_max, spec.u_max)
-        cost += spec.period * problem.stage_cost(x, u)
-        seg = plant.advance(ConstantInput(u), steps)
+        x, t = xs[-1], ts[-1]
+        if delayed is None:
+            plan = ctrl.solve(x, t)
+            u = np.clip(plan.u[0], -spec.u_max, spec.u_max)
+            schedule: Any = ConstantInput(u)
+        else:
+            schedule, plan = delayed.decide(x, t)
+            u = schedule.sample(np.zeros(1))[0]
+        cost += spec.period * problem.stage_cost(x, u, t)
+        seg = plant.advance(schedule, steps)
         us.append(u)
         solve.append(plan.solve_time)
         relaxed.append(plan.relaxed)
@@ -489,6 +530,7 @@ def run_formation(
         failure=failure,
         wall_time=wall,
         cost=cost,
+        slot_states=np.array([problem.slots_at(t) for t in ts]),
     )
 
 
@@ -511,7 +553,8 @@ def formation_metrics(log: FormationLog) -> dict[str, float]:
     i, j = np.triu_indices(n, 1)
     rel = (pos[:, i] - pos[:, j]) - (log.offsets[i] - log.offsets[j])[None]
     err = np.hypot(rel[..., 0], rel[..., 1])
-    final = np.hypot(*(pos[-1] - log.slots.reshape(n, 4)[:, [0, 2]]).T)
+    slots = log.slots if log.slot_states is None else log.slot_states[-1]
+    final = np.hypot(*(pos[-1] - slots.reshape(n, 4)[:, [0, 2]]).T)
     return {
         "formation_error": float(np.sqrt(np.mean(err**2))),
         "final_formation_error": float(np.sqrt(np.mean(err[-1] ** 2))),

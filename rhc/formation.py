@@ -40,10 +40,19 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
+import casadi as ca
 import daqp
 import numpy as np
 import scipy.linalg as sla
+
+from rhc import extremal
+from rhc.controller import NominalPredictor, ZeroInput
+from rhc.models import double_integrator_2d
+from rhc.ocp import OCP
+from rhc.plan import Plan, SolveStatus
+from rhc.references import lemniscate
 
 GRAPHS = ("line", "ring", "star", "complete", "none")
 """Neighbour graphs: ``line`` (i -- i+1), ``ring`` (line plus N-1 -- 0), ``star`` (0 -- i),
@@ -80,6 +89,52 @@ def double_integrator_zoh(h: float) -> tuple[np.ndarray, np.ndarray]:
     return np.kron(np.eye(2), a1), np.kron(np.eye(2), b1)
 
 
+class CentrePath(Protocol):
+    """A moving formation centre (virtual leader)."""
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(c (m, 2) m, c' (m, 2) m/s, c'' (m, 2) m/s^2)`` at the times ``t (m,)`` s."""
+        ...
+
+
+class LemniscatePath:
+    """The centre on the figure eight of :func:`rhc.references.lemniscate` (Gerono's
+    lemniscate ``c + a (sin s, sin s cos s)``, ``s = 2 pi t / period``).
+
+    The position, speed ``v``, heading ``th``, turn rate ``w`` and ``v'`` come from the
+    reference (built with unit mass, so its force is ``v'``); the velocity is
+    ``v (cos th, sin th)`` and the acceleration ``v' (cos th, sin th) + v w (-sin th, cos th)``.
+
+    Args:
+        half_width: ``a`` in m.
+        period: Time of one loop in s.
+        center: ``c`` in m.
+    """
+
+    def __init__(
+        self, half_width: float, period: float, center: tuple[float, float] = (0.0, 0.0)
+    ) -> None:
+        self.reference = lemniscate(half_width, period, 1.0, 1.0, center)
+        self.half_width, self.period = float(half_width), float(period)
+        self.center = (float(center[0]), float(center[1]))
+        self._mapped: dict[int, ca.Function] = {}
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(c, c', c'')``, each ``(m, 2)``, at the times ``t (m,)`` s."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        fn = self._mapped.get(t.size)
+        if fn is None:
+            fn = self._mapped[t.size] = self.reference.fn.map(t.size)
+        xr, ur = fn(t[None, :])
+        xr, ur = np.asarray(xr, dtype=float), np.asarray(ur, dtype=float)
+        th, v, w, dv = xr[2], xr[3], xr[4], ur[0]
+        cos, sin = np.cos(th), np.sin(th)
+        pos = xr[:2].T
+        vel = np.column_stack([v * cos, v * sin])
+        acc = np.column_stack([dv * cos - v * w * sin, dv * sin + v * w * cos])
+        return pos, vel, acc
+
+
 @dataclass(frozen=True)
 class FormationProblem:
     """The formation OCP shared by every controller.
@@ -102,6 +157,10 @@ class FormationProblem:
             previous plan (inf: none).
         u_max: Input box ``|u_i| <= u_max`` per component in m/s^2 (inf: none); a plan
             whose unconstrained optimum leaves it is solved again with the box (DAQP).
+        path: The centre moving along a :class:`CentrePath` (None: at rest at ``centre``).
+            The slots are then ``c(t) + offsets[i]`` moving with ``c'(t)``; the input weight
+            acts on ``u - u_ff`` with the centre's feedforward ``u_ff`` (:meth:`reference`),
+            and the centre's sampling defect enters every prediction.
     """
 
     offsets: np.ndarray
@@ -117,6 +176,7 @@ class FormationProblem:
     w_col: float = 2000.0
     compat: float = math.inf
     u_max: float = math.inf
+    path: CentrePath | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         off = np.array(self.offsets, dtype=float)
@@ -148,6 +208,8 @@ class FormationProblem:
             raise ValueError(f"compat must be > 0 m (inf: none), got {self.compat!r}")
         if not self.u_max > 0:
             raise ValueError(f"u_max must be > 0 m/s^2 (inf: none), got {self.u_max!r}")
+        if self.path is not None and not callable(getattr(self.path, "at", None)):
+            raise ValueError(f"path must have a method at(t), got {type(self.path).__name__}")
 
     @property
     def n_rovers(self) -> int:
@@ -162,6 +224,46 @@ class FormationProblem:
         s[:, 2] = self.centre[1] + self.offsets[:, 1]
         return s.reshape(-1)
 
+    def centre_states(self, t0: float, steps: int) -> np.ndarray:
+        """The centre's state ``[c_x, c_x', c_y, c_y']`` at ``t0 + k h``, ``k = 0..steps``:
+        ``(steps + 1, 4)`` (at rest at ``centre`` without a path)."""
+        r = np.zeros((steps + 1, 4))
+        if self.path is None:
+            r[:, 0], r[:, 2] = self.centre
+            return r
+        pos, vel, _ = self.path.at(t0 + self.period * np.arange(steps + 1))
+        r[:, 0], r[:, 1], r[:, 2], r[:, 3] = pos[:, 0], vel[:, 0], pos[:, 1], vel[:, 1]
+        return r
+
+    def reference(self, t0: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The centre's feedforward ``u_ff (steps, 2)`` m/s^2 and sampling defect
+        ``w (steps, 4)`` over ``steps`` periods from ``t0`` (zeros without a path).
+
+        With ``r(k)`` the centre's state at ``t0 + k h`` and ``(A, B)`` one rover's sampled
+        model, ``u_ff(k)`` is the least-squares solution of ``B u = r(k+1) - A r(k)`` (per
+        axis) and ``w(k) = A r(k) + B u_ff(k) - r(k+1)`` what it leaves: every rover's error
+        ``e_i = x_i - slot_i`` then obeys ``e(k+1) = A e(k) + B (u(k) - u_ff(k)) + w(k)``
+        exactly (the offsets are at rest, and ``A`` leaves a position unchanged).
+        """
+        if self.path is None:
+            return np.zeros((steps, 2)), np.zeros((steps, 4))
+        a, b = double_integrator_zoh(self.period)
+        r = self.centre_states(t0, steps)
+        target = r[1:] - r[:-1] @ a.T  # (steps, 4)
+        uff = target @ np.linalg.pinv(b).T
+        return uff, r[:-1] @ a.T + uff @ b.T - r[1:]
+
+    def slots_at(self, t: float) -> np.ndarray:
+        """The stacked slot states at time ``t`` ``(4 N,)``: :attr:`slots` without a path,
+        else ``[c_x + d_x, c_x', c_y + d_y, c_y']`` of the centre at ``t``."""
+        if self.path is None:
+            return self.slots
+        r = self.centre_states(t, 0)[0]
+        s = np.tile(r, (self.n_rovers, 1))
+        s[:, 0] += self.offsets[:, 0]
+        s[:, 2] += self.offsets[:, 1]
+        return s.reshape(-1)
+
     def stage_q(self) -> np.ndarray:
         """One rover's own state weight ``Q`` ``(4, 4)``."""
         return np.diag([self.q_pos, self.q_vel, self.q_pos, self.q_vel])
@@ -174,12 +276,28 @@ class FormationProblem:
         q = np.kron(np.eye(n), self.stage_q()) + self.w_rel * np.kron(lap, _P.T @ _P)
         return q, self.r * np.eye(2 * n)
 
-    def stage_cost(self, x: np.ndarray, u: np.ndarray) -> float:
-        """The stage cost ``e'Q_s e + u'R_s u`` (without ``h``, no collision terms) of the
-        stacked state ``x (4N,)`` and input ``u (2N,)``."""
-        e = np.asarray(x, dtype=float) - self.slots
+    def stage_cost(self, x: np.ndarray, u: np.ndarray, t: float = 0.0) -> float:
+        """The stage cost ``e'Q_s e + v'R_s v`` (without ``h``, no collision terms) of the
+        stacked state ``x (4N,)`` and input ``u (2N,)`` at the period starting at ``t`` s:
+        ``e = x - slots``, ``v = u - u_ff`` (``v = u`` without a path)."""
         q, r = self.stacked_weights()
-        return float(e @ q @ e + u @ r @ u)
+        if self.path is None:
+            e = np.asarray(x, dtype=float) - self.slots
+            return float(e @ q @ e + u @ r @ u)
+        e = np.asarray(x, dtype=float) - self.slots_at(t)
+        v = np.asarray(u, dtype=float) - np.tile(self.reference(t, 1)[0][0], self.n_rovers)
+        return float(e @ q @ e + v @ r @ v)
+
+    def defect_response(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(u_ff (H, 2), E_w (H+1, 4))``: the centre's feedforward over the horizon from
+        ``t0`` and one rover's predicted error under zero ``e(0)`` and ``v`` (the defects
+        alone, ``E_w(k+1) = A E_w(k) + w(k)``); the same for every rover."""
+        uff, w = self.reference(t0, self.horizon)
+        a, _ = double_integrator_zoh(self.period)
+        ew = np.zeros((self.horizon + 1, 4))
+        for k in range(self.horizon):
+            ew[k + 1] = a @ ew[k] + w[k]
+        return uff, ew
 
 
 def _condensed(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -241,6 +359,8 @@ class CentralisedFormationRHC:
         self._qbar = qbar
         self._hess = self.gamma.T @ qbar @ self.gamma + np.kron(np.eye(hz), self.r)
         self._chol = sla.cho_factor(self._hess)
+        self._gq = self.gamma.T @ qbar  # the gradient's map of the free prediction
+        self._gq_phi = self._gq @ self.phi
         self._gain = sla.cho_solve(self._chol, self.gamma.T @ qbar @ self.phi)  # U = -gain e0
         self._nx = nx
         self._last: np.ndarray | None = None  # last plan's e (H+1, 4N), shifted by one
@@ -249,30 +369,49 @@ class CentralisedFormationRHC:
         """Forget the last plan (a new run)."""
         self._last = None
 
-    def solve(self, x: np.ndarray) -> FormationPlan:
-        """The plan from the stacked measured state ``x (4N,)``."""
+    def solve(self, x: np.ndarray, t: float = 0.0) -> FormationPlan:
+        """The plan from the stacked measured state ``x (4N,)`` at time ``t`` s (used only
+        with a moving centre, :attr:`FormationProblem.path`)."""
         p = self.problem
         n, hz = p.n_rovers, p.horizon
         start = time.perf_counter()
-        e0 = np.asarray(x, dtype=float) - p.slots
+        uff = ew = None
+        if p.path is None:
+            e0 = np.asarray(x, dtype=float) - p.slots
+        else:
+            e0 = np.asarray(x, dtype=float) - p.slots_at(t)
+            uff_1, ew_1 = p.defect_response(t)
+            uff, ew = np.tile(uff_1, (1, n)).reshape(-1), np.tile(ew_1, (1, n)).reshape(-1)
+
+        def drive(mat: np.ndarray, mat_phi: np.ndarray | None = None) -> np.ndarray:
+            """``mat`` times the prediction without inputs, ``Phi e0`` (+ the defects);
+            ``mat_phi`` is ``mat @ Phi`` when it is at hand."""
+            out = (mat @ self.phi if mat_phi is None else mat_phi) @ e0
+            return out if ew is None else out + mat @ ew
+
         terms = self._collision_terms(e0) if p.safe_distance > 0 else None
         if terms is None:
-            u = -self._gain @ e0
+            if ew is None:
+                u = -self._gain @ e0
+            else:
+                u = -sla.cho_solve(self._chol, drive(self._gq, self._gq_phi))
         else:
             g_rows, g_rhs = terms  # penalty w |G E - g|^2
             wc = p.period * p.w_col
             gg = g_rows @ self.gamma
             hess = self._hess + wc * gg.T @ gg
-            grad = self.gamma.T @ self._qbar @ self.phi @ e0 + wc * gg.T @ (
-                g_rows @ self.phi @ e0 - g_rhs
-            )
+            grad = drive(self._gq, self._gq_phi) + wc * gg.T @ (drive(g_rows) - g_rhs)
             u = -np.linalg.solve(hess, grad)
-        if np.abs(u).max() > p.u_max:
+        # u is v = u - u_ff here: the box on u moves by u_ff
+        if np.abs(u if uff is None else u + uff).max() > p.u_max:
             if terms is None:
                 hess = self._hess
-                grad = self.gamma.T @ self._qbar @ self.phi @ e0
-            u = _box_qp(hess, grad, p.u_max, u)
-        e = (self.phi @ e0 + self.gamma @ u).reshape(hz + 1, 4 * n)
+                grad = drive(self._gq, self._gq_phi)
+            u = _box_qp(hess, grad, p.u_max, u, shift=uff)
+        e = self.phi @ e0 + self.gamma @ u
+        if ew is not None:
+            e, u = e + ew, u + uff
+        e = e.reshape(hz + 1, 4 * n)
         self._last = _shifted(e, self.a - self.b @ self._terminal_gain())
         elapsed = time.perf_counter() - start
         return FormationPlan(
@@ -321,17 +460,22 @@ def _box_qp(
     rows: np.ndarray | None = None,
     lower: np.ndarray | None = None,
     upper: np.ndarray | None = None,
+    shift: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``argmin 0.5 U'HU + grad'U`` s.t. ``|U| <= u_max`` and ``lower <= rows U <= upper``
-    (DAQP); ``fallback`` clipped to the box when DAQP reports no solution."""
+    """``argmin 0.5 V'HV + grad'V`` s.t. ``|V + shift| <= u_max`` and
+    ``lower <= rows V <= upper`` (DAQP); ``fallback`` clipped to the box when DAQP reports
+    no solution. ``shift`` (the feedforward, ``(nv,)``; None: zero) moves the box."""
     nv = grad.size
     a = np.zeros((0, nv)) if rows is None else rows
-    up = np.concatenate([np.full(nv, u_max), [] if upper is None else upper])
-    lo = np.concatenate([np.full(nv, -u_max), [] if lower is None else lower])
-    u, _, flag, _ = daqp.solve(hess, grad, a, up, lo, np.zeros(up.size, dtype=np.int32))
+    box_up, box_lo = np.full(nv, u_max), np.full(nv, -u_max)
+    if shift is not None:
+        box_up, box_lo = box_up - shift, box_lo - shift
+    up = np.concatenate([box_up, [] if upper is None else upper])
+    lo = np.concatenate([box_lo, [] if lower is None else lower])
+    v, _, flag, _ = daqp.solve(hess, grad, a, up, lo, np.zeros(up.size, dtype=np.int32))
     if flag == 1:
-        return np.asarray(u, dtype=float)
-    return np.clip(fallback, -u_max, u_max)
+        return np.asarray(v, dtype=float)
+    return np.clip(fallback, box_lo, box_up)
 
 
 def _unit(d: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -444,6 +588,9 @@ class DistributedFormationRHC:
         # per distinct degree: the Hessian, its factor and the two gains of the batched solve
         gain_e0 = np.zeros((n, 2 * hz, 4))
         gain_nb = np.zeros((n, 2 * hz, (hz + 1) * 4))
+        gain_q = np.zeros((n, 2 * hz, (hz + 1) * 4))
+        self.p_terminal: dict[int, np.ndarray] = {}
+        """The terminal weight of the rovers of each degree ``(4, 4)``."""
         self._factor: dict[int, tuple] = {}
         self._qbar: dict[int, np.ndarray] = {}
         self._wbar = np.kron(np.eye(hz + 1), h * 0.5 * p.w_rel * ptp)
@@ -456,12 +603,15 @@ class DistributedFormationRHC:
             chol = sla.cho_factor(hess)
             self._factor[d] = (hess, chol)
             self._qbar[d] = qbar
+            self.p_terminal[d] = pt
             k_t = np.linalg.solve(r + b.T @ pt @ b, b.T @ pt @ a)
             rovers = deg == d
             self.k_terminal[rovers] = k_t
             gain_e0[rovers] = sla.cho_solve(chol, gamma.T @ qbar @ phi)
             gain_nb[rovers] = sla.cho_solve(chol, gamma.T @ self._wbar)
-        self._gain_e0, self._gain_nb = gain_e0, gain_nb
+            if p.path is not None:
+                gain_q[rovers] = sla.cho_solve(chol, gamma.T @ qbar)
+        self._gain_e0, self._gain_nb, self._gain_q = gain_e0, gain_nb, gain_q
         self._a_cl = a[None, :, :] - np.einsum("ij,njk->nik", b, self.k_terminal)
         self.reset()
 
@@ -482,11 +632,17 @@ class DistributedFormationRHC:
             out = np.concatenate([out[:, 1:], tail[:, None, :]], axis=1)
         return out
 
-    def solve(self, x: np.ndarray) -> FormationPlan:
-        """All rovers' plans from the stacked measured state ``x (4N,)``, then the broadcast."""
+    def solve(self, x: np.ndarray, t: float = 0.0) -> FormationPlan:
+        """All rovers' plans from the stacked measured state ``x (4N,)`` at time ``t`` s (used
+        only with a moving centre), then the broadcast."""
         p = self.problem
         n, hz = p.n_rovers, p.horizon
-        e0 = (np.asarray(x, dtype=float) - p.slots).reshape(n, 4)
+        if p.path is None:
+            e0 = (np.asarray(x, dtype=float) - p.slots).reshape(n, 4)
+            uff = ew = None
+        else:
+            e0 = (np.asarray(x, dtype=float) - p.slots_at(t)).reshape(n, 4)
+            uff, ew = p.defect_response(t)  # (H, 2), (H+1, 4): the same for every rover
         if self._assumed is None:  # period 0: every rover's initial state under its feedback
             held = np.zeros((n, hz + 1, 4))
             held[:, 0] = e0
@@ -506,17 +662,26 @@ class DistributedFormationRHC:
         u = -np.einsum("nab,nb->na", self._gain_e0, e0) + np.einsum(
             "nab,nb->na", self._gain_nb, nb_sum.reshape(n, -1)
         )
+        if ew is not None:  # u is v = u - u_ff here; the defects' response
+            u = u - np.einsum("nab,b->na", self._gain_q, ew.reshape(-1))
         batch = (time.perf_counter() - start) / n
         solve_time = np.full(n, batch)
         relaxed = np.zeros(n, bool)
         e = self.phi[None] @ e0[:, :, None] + self.gamma[None] @ u[:, :, None]
         e = e.reshape(n, hz + 1, 4)
-        special = self._special_rovers(e, u)
+        uff_flat = None if uff is None else uff.reshape(-1)
+        if ew is not None:
+            e = e + ew[None]
+        special = self._special_rovers(e, u if uff_flat is None else u + uff_flat)
         for i in special:
             t_i = time.perf_counter()
-            u[i], relaxed[i] = self._solve_one(i, e0[i], nb_sum[i], e[i])
+            u[i], relaxed[i] = self._solve_one(i, e0[i], nb_sum[i], e[i], ew, uff_flat)
             e[i] = (self.phi @ e0[i] + self.gamma @ u[i]).reshape(hz + 1, 4)
+            if ew is not None:
+                e[i] += ew
             solve_time[i] += time.perf_counter() - t_i
+        if uff_flat is not None:
+            u = u + uff_flat
         self._own = self._extend(e, np.arange(n), 1)
         self.network.broadcast(self._period, e)
         self._period += 1
@@ -566,7 +731,13 @@ class DistributedFormationRHC:
         return rows, rhs
 
     def _solve_one(
-        self, i: int, e0: np.ndarray, nb_sum: np.ndarray, batched: np.ndarray
+        self,
+        i: int,
+        e0: np.ndarray,
+        nb_sum: np.ndarray,
+        batched: np.ndarray,
+        ew: np.ndarray | None = None,
+        uff: np.ndarray | None = None,
     ) -> tuple[np.ndarray, bool]:
         """Rover ``i``'s OCP with its collision terms and compatibility box (DAQP); the box
         is dropped (``relaxed``) when the QP with it is infeasible.
@@ -576,37 +747,234 @@ class DistributedFormationRHC:
             e0: Its error state ``(4,)``.
             nb_sum: Sum of its neighbours' assumed plans ``(H+1, 4)``.
             batched: Its plan from the batched (unconstrained) solve ``(H+1, 4)``.
+            ew: The centre's defect response ``(H+1, 4)`` (None: a centre at rest).
+            uff: The centre's feedforward ``(2 H,)`` (None: a centre at rest).
+
+        Returns:
+            ``v = u - u_ff`` ``(2 H,)`` (``u`` without a moving centre) and ``relaxed``.
         """
         p = self.problem
         d = int(self.degree[i])
         hess, _ = self._factor[d]
         phi, gamma = self.phi, self.gamma
-        grad = gamma.T @ (self._qbar[d] @ phi @ e0 - self._wbar @ nb_sum.reshape(-1))
+
+        def drive(mat: np.ndarray) -> np.ndarray:
+            """``mat`` times the prediction without inputs, ``Phi e0`` (+ the defects)."""
+            out = mat @ phi @ e0
+            return out if ew is None else out + mat @ ew.reshape(-1)
+
+        if ew is None:
+            grad = gamma.T @ (self._qbar[d] @ phi @ e0 - self._wbar @ nb_sum.reshape(-1))
+        else:
+            grad = gamma.T @ (drive(self._qbar[d]) - self._wbar @ nb_sum.reshape(-1))
         terms = self._collision_rows(i, batched) if p.safe_distance > 0 else None
         if terms is not None:
             rows, rhs = terms
             wc = 0.5 * p.period * p.w_col
             gg = rows @ gamma
             hess = hess + wc * gg.T @ gg
-            grad = grad + wc * gg.T @ (rows @ phi @ e0 - rhs)
+            grad = grad + wc * gg.T @ (drive(rows) - rhs)
         free = -np.linalg.solve(hess, grad)
         if self._own is None or not math.isfinite(p.compat):
-            if np.abs(free).max() <= p.u_max:
+            if np.abs(free if uff is None else free + uff).max() <= p.u_max:
                 return free, False
-            return _box_qp(hess, grad, p.u_max, free), False
+            return _box_qp(hess, grad, p.u_max, free, shift=uff), False
         sel = np.zeros((2 * p.horizon, (p.horizon + 1) * 4))
         for k in range(1, p.horizon + 1):
             sel[2 * (k - 1) : 2 * k, 4 * k : 4 * k + 4] = _P
         a_in = sel @ gamma
-        centre = self._own[i, 1:][:, [0, 2]].reshape(-1) - sel @ phi @ e0
+        centre = self._own[i, 1:][:, [0, 2]].reshape(-1) - drive(sel)
         upper, lower = centre + p.compat, centre - p.compat
         if math.isfinite(p.u_max):
             nv = grad.size
-            up = np.concatenate([np.full(nv, p.u_max), upper])
-            lo = np.concatenate([np.full(nv, -p.u_max), lower])
+            box_up, box_lo = np.full(nv, p.u_max), np.full(nv, -p.u_max)
+            if uff is not None:
+                box_up, box_lo = box_up - uff, box_lo - uff
+            up = np.concatenate([box_up, upper])
+            lo = np.concatenate([box_lo, lower])
         else:
             up, lo = upper, lower
         u, _, flag, _ = daqp.solve(hess, grad, a_in, up, lo, np.zeros(up.size, dtype=np.int32))
         if flag == 1:
             return np.asarray(u, dtype=float), False
-        return _box_qp(hess, grad, p.u_max, free) if math.isfinite(p.u_max) else free, True
+        if math.isfinite(p.u_max):
+            return _box_qp(hess, grad, p.u_max, free, shift=uff), True
+        return free, True
+
+
+DELAY_MODES = ("unmodified", "corrected")
+"""Modes of the distributed controller whose own solve takes one period
+(:class:`PredictAheadFormationRHC`)."""
+
+
+def rover_ocp(problem: FormationProblem, degree: int, p_terminal: np.ndarray) -> OCP:
+    """One distributed rover's OCP in continuous time, for the neighbouring-extremal sweep.
+
+    The rover of ``degree`` cost neighbours minimises (error coordinates, neighbours'
+    plans fixed) ``int e'Q_i e + v'R v dt + e(T)'P e(T)`` with ``Q_i = Q + (w_rel / 2) d P'P``,
+    ``R = r I``, ``T = H h`` and ``P = p_terminal``: the sum ``h sum_k (...)`` of the sampled
+    problem is its rectangle rule. The neighbours' plans and the centre's feedforward enter
+    its optimum linearly, not its second derivatives, so the sweep of this OCP is the
+    correction of every rover of that degree.
+    """
+    q = problem.stage_q() + 0.5 * problem.w_rel * degree * (_P.T @ _P)
+    box = None if not math.isfinite(problem.u_max) else np.full(2, problem.u_max)
+    return OCP(
+        model=double_integrator_2d(),
+        horizon=problem.horizon * problem.period,
+        Q=q,
+        R=problem.r * np.eye(2),
+        P=np.asarray(p_terminal, dtype=float),
+        u_lb=None if box is None else -box,
+        u_ub=box,
+    )
+
+
+def formation_plan_of_rover(problem: FormationProblem, e: np.ndarray, u: np.ndarray) -> Plan:
+    """One rover's part of a formation plan as an :class:`rhc.plan.Plan` on the grid
+    ``k h``: errors ``e (H+1, 4)``, inputs ``u (H, 2)`` held over each period (``zoh``; the
+    last input repeated at ``T``)."""
+    t = np.arange(problem.horizon + 1) * problem.period
+    return Plan(
+        t=t,
+        x=np.asarray(e, dtype=float),
+        u=np.vstack([u, u[-1:]]),
+        lam=None,
+        cost=math.nan,
+        status=SolveStatus.OPTIMAL,
+        message="formation rover plan",
+        solve_time=0.0,
+        solver="formation",
+        u_interp="zoh",
+    )
+
+
+def stacked_double_integrators(n: int) -> ca.Function:
+    """``f(x (4n,), u (2n,)) -> x'``: ``n`` rovers' double integrators stacked."""
+    x = ca.SX.sym("x", 4 * n)
+    u = ca.SX.sym("u", 2 * n)
+    rows = []
+    for i in range(n):
+        rows += [x[4 * i + 1], u[2 * i], x[4 * i + 3], u[2 * i + 1]]
+    return ca.Function(
+        "formation_double_integrators", [x, u], [ca.vertcat(*rows)], ["x", "u"], ["xdot"]
+    )
+
+
+class FormationInput:
+    """The stacked input of one period: ``u(tau) = u0 + du(tau)``, clipped to ``u_max``.
+
+    ``du`` is linear between the nodes ``t`` and held after the last (as
+    :meth:`rhc.extremal.Correction.du_at`); without nodes ``u = u0`` all period.
+
+    Args:
+        u0: The plan's first input ``(2N,)`` m/s^2.
+        t: Correction nodes ``(m+1,)`` s, or None.
+        du: Corrections at the nodes ``(m+1, 2N)``, or None.
+        u_max: Clip per component (inf: none).
+    """
+
+    def __init__(
+        self,
+        u0: np.ndarray,
+        t: np.ndarray | None = None,
+        du: np.ndarray | None = None,
+        u_max: float = math.inf,
+    ) -> None:
+        self.u0 = np.array(u0, dtype=float)
+        self.t, self.du, self.u_max = t, du, u_max
+
+    def __call__(self, tau: float) -> np.ndarray:
+        return self.sample(np.array([tau]))[0]
+
+    def sample(self, taus: np.ndarray) -> np.ndarray:
+        """``u(taus[i])`` ``(n, 2N)`` for ``taus (n,)`` s since the period start."""
+        taus = np.asarray(taus, dtype=float).reshape(-1)
+        u = np.tile(self.u0, (taus.size, 1))
+        if self.du is not None and self.t is not None:
+            u = u + np.column_stack([np.interp(taus, self.t, col) for col in self.du.T])
+        return np.clip(u, -self.u_max, self.u_max) if math.isfinite(self.u_max) else u
+
+
+class PredictAheadFormationRHC:
+    """The distributed controller with each rover's own solve taking one period (thesis
+    ch. 4, Algorithm 1, per rover): ``unmodified`` and ``corrected``.
+
+    At ``t_k`` every rover applies the plan it solved during the last period (from its
+    predicted state; ``u = 0`` in the first period), predicts ``x(t_{k+1})`` with the
+    nominal model under that input (:class:`rhc.controller.NominalPredictor`, the input
+    held over ``prediction_steps`` steps as the plant holds it) and solves from the
+    prediction for the period starting at ``t_{k+1}``; the plan is broadcast then, so it is
+    one period newer than under :class:`DistributedFormationRHC` alone. ``corrected`` adds,
+    at ``t_k``, the neighbouring-extremal correction of the rover's own plan to its
+    measured state, ``du(tau) = -G(tau) Phi(tau) (x_k - x_pred)``
+    (:func:`rhc.extremal.correct`, the sweep :func:`rhc.extremal.prepare` of
+    :func:`rover_ocp` done once per degree: the coefficients are constant), exactly as the
+    one-rover ``corrected`` mode of :mod:`rhc.controller` does. The applied input is clipped
+    to ``u_max``.
+
+    Args:
+        inner: The distributed controller that solves.
+        mode: One of :data:`DELAY_MODES`.
+        prediction_steps: Steps of the one-period prediction (``h / dt`` of the plant).
+        sweep: Numerics of the sweep (its variant is the one-rover ``correction``).
+    """
+
+    def __init__(
+        self,
+        inner: DistributedFormationRHC,
+        mode: str,
+        prediction_steps: int,
+        sweep: extremal.SweepSettings | None = None,
+    ) -> None:
+        if mode not in DELAY_MODES:
+            raise ValueError(f"mode must be one of {DELAY_MODES}, got {mode!r}")
+        self.inner, self.mode = inner, mode
+        self.problem = p = inner.problem
+        self.network = inner.network
+        n = p.n_rovers
+        self.predictor = NominalPredictor(stacked_double_integrators(n), p.period, prediction_steps)
+        self.sweep = sweep or extremal.SweepSettings()
+        self._data: dict[int, extremal.CorrectionData] = {}
+        if mode == "corrected":
+            template = formation_plan_of_rover(
+                p, np.zeros((p.horizon + 1, 4)), np.zeros((p.horizon, 2))
+            )
+            for d, pt in inner.p_terminal.items():
+                ham = extremal.Hamiltonian(rover_ocp(p, d, pt))
+                self._data[d] = extremal.prepare(template, ham, self.sweep)
+        self.reset()
+
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """A new run: no plan pending, the inner controller reset."""
+        self.inner.reset(rng)
+        self._pending: tuple[FormationPlan, np.ndarray] | None = None
+
+    def decide(self, x: np.ndarray, t: float) -> tuple[Any, FormationPlan]:
+        """The input for ``[t, t + h)`` from the measured ``x (4N,)``, and the plan solved
+        (for the next period) during it.
+
+        Returns:
+            ``(schedule, plan)``: a :class:`FormationInput` (``rhc.controller.ZeroInput`` in
+            the first period) and the new plan.
+        """
+        p = self.problem
+        n = p.n_rovers
+        x = np.asarray(x, dtype=float).reshape(4 * n)
+        schedule: Any = ZeroInput(2 * n)
+        if self._pending is not None:
+            plan, x_pred = self._pending
+            t_nodes = du = None
+            if self.mode == "corrected":
+                dx0 = (x - x_pred).reshape(n, 4)
+                cols = []
+                for i in range(n):
+                    corr = extremal.correct(self._data[int(self.inner.degree[i])], dx0[i], p.period)
+                    cols.append(corr.du)
+                    t_nodes = corr.t
+                du = np.concatenate(cols, axis=1)
+            schedule = FormationInput(plan.u[0], t_nodes, du, p.u_max)
+        x_pred = self.predictor(x, schedule)
+        plan = self.inner.solve(x_pred, t + p.period)
+        self._pending = (plan, x_pred)
+        return schedule, plan
