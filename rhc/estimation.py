@@ -160,6 +160,40 @@ class LinearPeriodMap:
         self.taus = np.arange(int(steps)) * step
         self.nu = b.shape[1]
 
+    def node_gain(self, t: np.ndarray, offset: float) -> tuple[np.ndarray, int, bool]:
+        """The response to an input interpolated linearly between nodes: ``(H, m, whole)`` with
+        ``F(x, u) = Phi x + H vec(U[:p])`` when ``u(tau) = interp(offset + tau, t, U)``
+        (``U`` ``(K, nu)`` on the nodes ``t`` ``(K,)``, held at its end values outside them).
+
+        ``H`` ``(nx, p nu)`` is ``sum_i G_i w_i'`` over the sample times, ``w_i`` the
+        interpolation weights of ``offset + tau_i`` on ``t``, ``p`` the number of leading nodes
+        with a weight; ``m`` (``p`` or ``p + 1``) is the length of the prefix of ``t`` the
+        weights depend on (with the node right of the last sample, which bounds its bracket);
+        ``whole``: a sample is at or past ``t[-1]`` (held at the end value), so the weights hold
+        only for a grid of exactly ``m = K`` nodes. A sample on a node has the weight 1 there and
+        0 elsewhere, so when every sample is on a node ``H``'s blocks are the ``G_i`` bit for bit.
+        """
+        t = np.asarray(t, dtype=float)
+        s = float(offset) + self.taus
+        k = len(t)
+        w = np.zeros((len(s), k))
+        for i, si in enumerate(s.tolist()):
+            if not t[0] < si < t[-1]:
+                w[i, 0 if si <= t[0] else k - 1] = 1.0
+                continue
+            j = int(np.searchsorted(t, si, side="right")) - 1  # t[j] <= si < t[j + 1]
+            if t[j] == si:
+                w[i, j] = 1.0
+            else:
+                r = (si - t[j]) / (t[j + 1] - t[j])
+                w[i, j], w[i, j + 1] = 1.0 - r, r
+        last = int(np.flatnonzero(w.any(axis=0))[-1])
+        nx = self.phi.shape[0]
+        g3 = self.g.reshape(nx, len(s), self.nu)
+        h = np.einsum("xic,ij->xjc", g3, w[:, : last + 1]).reshape(nx, (last + 1) * self.nu)
+        whole = bool(s[-1] >= t[-1])
+        return np.ascontiguousarray(h), (k if whole else min(k, last + 2)), whole
+
     def __call__(self, x0: np.ndarray, schedule: Callable[[float], np.ndarray]) -> np.ndarray:
         """``F(x0, u)`` ``(nx,)`` for ``x0`` ``(nx,)`` and a schedule ``u(tau)`` (``sample`` used
         when it has one)."""
@@ -356,6 +390,9 @@ class DisturbanceEstimator(Protocol):
 
     nd: int
     gamma_d: np.ndarray
+    readout_value: np.ndarray
+    """``R d_k`` ``(r,)`` of the readout matrix ``R`` ``(r, nd)`` the estimator was made with,
+    after the last :meth:`update` (``(0,)`` without one)."""
 
     def reset(self) -> None:
         """Forget everything (start of a run): ``d = 0``, no prior."""
@@ -374,49 +411,108 @@ class AugmentedObserver:
     """Steady-state filter on the augmented model (Kalman or placed gain), full state measured
     (``C = I``, ``C_d = 0``).
 
-    The filter keeps its own ``x_hat``; the prior of ``t_{k+1}`` is
-    ``F(x_k, u) + Phi (x_hat_k - x_k) + Gamma_d d_k`` (``F(x_hat_k, u)`` for the linear model).
+    The filter keeps ``z_k = [x_hat_k; d_k]``; the prior of ``t_{k+1}`` is
+    ``z_{k+1}^- = Phi_aug z_k + E f_k``, ``E = [I; 0]``, with ``f_k = F(x_k, u) - Phi x_k`` the
+    input's part of the nominal one-period prediction (so the state part is
+    ``F(x_hat_k, u) + Gamma_d d_k`` for the linear model), and the measurement update
+    ``z = z^- + L (x - x^-)``. Both are folded into one product per period: with the forced
+    response given as ``f_k = J v_k`` for a fixed matrix ``J``,
+
+        z_{k+1} = M_J [z_k; v_k; x_{k+1}],    M_J = [(I - L C) Phi_aug, (I - L C) E J, L],
+
+    ``M_J`` built once per ``J``. :meth:`propagate` is the general case
+    (``v = [F(x_k, u); x_k]``, ``J = [I, -Phi]``); :meth:`propagate_input` takes ``J`` and ``v``
+    directly (an input on a plan's nodes, ``J = H``, ``v = vec(U)``: no prediction at all).
+    Both only keep their arguments; the next :meth:`update` forms the product. This equals the
+    two-step form to rounding. An optional ``readout`` ``R`` ``(r, nd)`` (the controller's
+    target map and ``B_d`` rows) is computed in the same product: ``readout_value = R d_k``.
     """
 
-    def __init__(self, phi: np.ndarray, gamma_d: np.ndarray, gain: np.ndarray) -> None:
+    def __init__(
+        self,
+        phi: np.ndarray,
+        gamma_d: np.ndarray,
+        gain: np.ndarray,
+        readout: np.ndarray | None = None,
+    ) -> None:
         self.phi = np.asarray(phi, dtype=float)
         self.gamma_d = np.asarray(gamma_d, dtype=float)
         self.gain = np.asarray(gain, dtype=float)
         self.n, self.nd = self.gamma_d.shape
+        n, nd = self.n, self.nd
+        phi_aug, c_aug = augmented(self.phi, self.gamma_d, np.eye(n), np.zeros((n, nd)))
+        ilc = np.eye(n + nd) - self.gain @ c_aug
+        self.readout = np.zeros((0, nd)) if readout is None else np.asarray(readout, dtype=float)
+        # the readout's rows R [0, I] appended: one product gives z_{k+1} and R d_{k+1}
+        rows = np.vstack([np.eye(n + nd), self.readout @ np.eye(n + nd)[n:]])
+        self._ilc_phi = rows @ ilc @ phi_aug
+        self._ilc_e = rows @ ilc[:, :n]  # (I - L C) E
+        self._gain_rows = rows @ self.gain
+        self._general = np.hstack([np.eye(n), -self.phi])  # J of propagate
+        self._j: np.ndarray | None = None
+        self._m = np.zeros((n + nd, 0))
         self.reset()
+
+    def fused(self, j: np.ndarray) -> np.ndarray:
+        """``M_J`` ``(n+nd+r, (n+nd) + len(v) + n)`` for ``J`` ``(n, len(v))`` (class docstring),
+        with the ``r`` rows of the readout ``R d`` appended."""
+        return np.ascontiguousarray(np.hstack([self._ilc_phi, self._ilc_e @ j, self._gain_rows]))
 
     def reset(self) -> None:
         """Forget everything (start of a run)."""
-        self.x_hat: np.ndarray | None = None
+        self.z: np.ndarray | None = None
         self.d_hat = np.zeros(self.nd)
-        self._prior: np.ndarray | None = None
+        self.readout_value = self.readout @ self.d_hat
+        self._pending: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
+
+    @property
+    def x_hat(self) -> np.ndarray | None:
+        """The filtered state ``(nx,)`` after the last update (None before the first)."""
+        return None if self.z is None else self.z[: self.n]
 
     def update(self, x: np.ndarray) -> np.ndarray:
-        """Measurement update with ``x_k`` ``(nx,)``; returns ``d_k`` ``(nd,)``."""
-        x = np.asarray(x, dtype=float).reshape(self.n)
-        if self._prior is None:
-            self.x_hat = x.copy()
-            return self.d_hat.copy()
-        z = self._prior + self.gain @ (x - self._prior[: self.n])
-        self.x_hat, self.d_hat = z[: self.n], z[self.n :]
-        return self.d_hat.copy()
+        """Measurement update with ``x_k`` (float64 ``(nx,)``); returns ``d_k`` ``(nd,)``.
+
+        The hot path of every period: no conversion or shape check (the controller passes
+        the runner's float64 state), and the returned estimate is the filter's own array,
+        replaced (never written to) by the next update: read it, do not modify it. Without a
+        time update since the last one (the first measurement of a run) the filter starts
+        at ``x_hat = x`` with the estimate it has (``d = 0`` after :meth:`reset`).
+        """
+        pending = self._pending
+        if self.z is None or pending is None:
+            self.z = np.concatenate([x, self.d_hat])
+            self.readout_value = self.readout @ self.d_hat
+            return self.d_hat
+        self._pending = None
+        j, parts = pending
+        if j is not self._j:
+            self._j, self._m = j, self.fused(j)
+        out = self._m @ np.concatenate((self.z, *parts, x))
+        nz = self.n + self.nd
+        self.z, self.d_hat, self.readout_value = out[:nz], out[self.n : nz], out[nz:]
+        return self.d_hat
 
     def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
-        """Time update over the period from the nominal prediction ``F(x_k, u)`` ``(nx,)``."""
-        x = np.asarray(x, dtype=float).reshape(self.n)
-        dx = (self.x_hat - x) if self.x_hat is not None else np.zeros(self.n)
-        x_next = np.asarray(x_nominal_next, dtype=float) + self.phi @ dx + self.gamma_d @ self.d_hat
-        self._prior = np.concatenate([x_next, self.d_hat])
+        """Time update over the period from ``x_k`` and the nominal prediction ``F(x_k, u)``
+        (float64 ``(nx,)`` each, not written to afterwards; kept for the next update)."""
+        self._pending = (self._general, (x_nominal_next, x))
+
+    def propagate_input(self, j: np.ndarray, v: np.ndarray) -> None:
+        """Time update with the forced response ``F(x_k, u) - Phi x_k = J v`` (``J`` ``(n, m)``
+        kept by reference: pass the same array while it is the same map; ``v`` ``(m,)``)."""
+        self._pending = (j, (v,))
 
 
 class LowPassEstimator:
     """``d_{k+1} = d_k + beta (Gamma_d^+ (x_{k+1} - F(x_k, u)) - d_k)``, ``beta = 1 - e^{-h/tau}``:
     the period's measured mismatch through a first-order low-pass (per-period pole
-    ``e^{-h/tau}``)."""
+    ``e^{-h/tau}``); ``readout_value = R d_k`` as :class:`AugmentedObserver`'s."""
 
-    def __init__(self, gamma_d: np.ndarray, pole: float) -> None:
+    def __init__(self, gamma_d: np.ndarray, pole: float, readout: np.ndarray | None = None) -> None:
         self.gamma_d = np.asarray(gamma_d, dtype=float)
         self.n, self.nd = self.gamma_d.shape
+        self.readout = np.zeros((0, self.nd)) if readout is None else np.asarray(readout, float)
         self.pinv = np.linalg.pinv(self.gamma_d)
         self.pole = float(pole)
         self.reset()
@@ -424,18 +520,22 @@ class LowPassEstimator:
     def reset(self) -> None:
         """Forget everything (start of a run)."""
         self.d_hat = np.zeros(self.nd)
+        self.readout_value = self.readout @ self.d_hat
         self._predicted: np.ndarray | None = None
 
     def update(self, x: np.ndarray) -> np.ndarray:
-        """Filter the mismatch of the period that ends at ``x_k`` ``(nx,)``; returns ``d_k``."""
+        """Filter the mismatch of the period that ends at ``x_k`` (float64 ``(nx,)``); returns
+        ``d_k`` ``(nd,)`` (the filter's own array, as :meth:`AugmentedObserver.update`)."""
         if self._predicted is not None:
-            raw = self.pinv @ (np.asarray(x, dtype=float).reshape(self.n) - self._predicted)
+            raw = self.pinv @ (x - self._predicted)
             self.d_hat = self.d_hat + (1.0 - self.pole) * (raw - self.d_hat)
-        return self.d_hat.copy()
+            self.readout_value = self.readout @ self.d_hat
+        return self.d_hat
 
     def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
-        """Keep ``F(x_k, u)`` ``(nx,)`` for the next period's mismatch."""
-        self._predicted = np.asarray(x_nominal_next, dtype=float).reshape(self.n).copy()
+        """Keep ``F(x_k, u)`` (float64 ``(nx,)``, not written to afterwards) for the next
+        period's mismatch."""
+        self._predicted = x_nominal_next
 
 
 @dataclass(frozen=True)
@@ -461,11 +561,12 @@ class EstimatorDesign:
     target: TargetMap
     check: OffsetFreeCheck
 
-    def make(self) -> DisturbanceEstimator:
-        """A fresh estimator of this design."""
+    def make(self, readout: np.ndarray | None = None) -> DisturbanceEstimator:
+        """A fresh estimator of this design, with the readout ``R d`` of ``readout`` ``(r, nd)``
+        computed at each update (see :class:`AugmentedObserver`)."""
         if self.gain is None:
-            return LowPassEstimator(self.gamma_d, float(self.poles[0]))
-        return AugmentedObserver(self.phi, self.gamma_d, self.gain)
+            return LowPassEstimator(self.gamma_d, float(self.poles[0]), readout)
+        return AugmentedObserver(self.phi, self.gamma_d, self.gain, readout)
 
 
 def design(

@@ -28,6 +28,7 @@ from rhc.controller import (
     ControllerSettings,
     InputSchedule,
     PeriodPredictor,
+    PlanInput,
 )
 from rhc.plan import Plan
 from rhc.solvers.base import OCPSolver
@@ -52,12 +53,28 @@ class ShiftedSolver:
         self.u_s = np.zeros(base.ocp.model.nu)
 
     def set_target(self, x_s: np.ndarray, u_s: np.ndarray) -> None:
-        """The target ``x_s`` ``(nx,)``, ``u_s`` ``(nu,)`` of the next solves."""
-        self.x_s = np.asarray(x_s, dtype=float).copy()
-        self.u_s = np.asarray(u_s, dtype=float).copy()
+        """The target ``x_s`` ``(nx,)``, ``u_s`` ``(nu,)`` (float64) of the next solves; kept
+        by reference (the controller hands fresh arrays each period and never writes them)."""
+        self.x_s = x_s
+        self.u_s = u_s
 
     def _shift(self, plan: Plan, sign: float) -> Plan:
-        return dataclasses.replace(plan, x=plan.x + sign * self.x_s, u=plan.u + sign * self.u_s)
+        x, u = plan.x + sign * self.x_s, plan.u + sign * self.u_s
+        x.setflags(write=False)
+        u.setflags(write=False)
+        return Plan._trusted(
+            plan.t,
+            x,
+            u,
+            plan.lam,
+            plan.cost,
+            plan.status,
+            plan.message,
+            plan.solve_time,
+            plan.solver,
+            plan.u_interp,
+            plan.multipliers,
+        )
 
     def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
         """Solve from ``x0`` ``(nx,)`` (original coordinates)."""
@@ -105,13 +122,68 @@ class ShiftedInput:
         return np.array([self.schedule(t) for t in np.asarray(taus, dtype=float)]) + self.du
 
 
+class PlanPeriodMap:
+    """:class:`rhc.estimation.LinearPeriodMap` with a fast path for the schedules the ideal
+    and delayed modes apply: a linearly interpolated plan (:class:`rhc.controller.PlanInput`).
+
+    ``F(x, u) = Phi x + H vec(U[:p])`` with ``H`` of the plan's node grid and offset
+    (:meth:`~rhc.estimation.LinearPeriodMap.node_gain`), cached for the last grid: the solvers
+    return their plans on one fixed grid, so each period costs one comparison of the grid's
+    prefix (its raw bytes) and one matrix-vector product instead of sampling the schedule.
+    When every sample is on a node (``lq_exact``'s grid with the default ``prediction_steps``)
+    ``H``'s blocks are the sampled form's, bit for bit; between nodes the interpolation
+    weights are applied to ``H`` instead of to the samples (equal to rounding).
+    """
+
+    def __init__(self, exact: estimation.LinearPeriodMap) -> None:
+        self.exact = exact
+        self.phi = exact.phi
+        self._offset = float("nan")
+        self._prefix = b""  # the raw bytes of the grid's prefix: equal bytes, equal weights
+        self._m = 0
+        self._whole = False
+        self._h = np.zeros((exact.phi.shape[0], 0))
+        self._p = 0
+
+    def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray:
+        """``F(x0, u)`` ``(nx,)`` for ``x0`` (float64 ``(nx,)``) and a schedule."""
+        forced = self.forced(schedule)
+        if forced is None:
+            return self.exact(x0, schedule)
+        return self.phi @ x0 + forced
+
+    def forced(self, schedule: InputSchedule) -> np.ndarray | None:
+        """The input's part ``F(x, u) - Phi x = H vec(U[:p])`` ``(nx,)`` of a linearly
+        interpolated plan's schedule, else None."""
+        if type(schedule) is not PlanInput or schedule.plan.u_interp != "linear":
+            return None
+        plan = schedule.plan
+        t = plan.t
+        m = self._m
+        hit = (
+            schedule.offset == self._offset
+            and (len(t) == m if self._whole else len(t) >= m)
+            and t[:m].tobytes() == self._prefix
+        )
+        if not hit:
+            self._h, m, self._whole = self.exact.node_gain(t, schedule.offset)
+            self._prefix, self._m, self._offset = t[:m].tobytes(), m, schedule.offset
+            self._p = self._h.shape[1] // self.exact.nu
+        return self._h @ plan.u[: self._p].reshape(-1)
+
+
 class OffsetFreeController:
     """A thesis mode with the disturbance estimate in its target and prediction.
 
     Per period: the estimator's measurement update with ``x_k``, the target of the estimate,
     the inner mode's ``decide``, the estimator's time update with the schedule applied.
-    Extra per-period diagnostics: ``estimation_time`` (s) and ``g_hat_<state>`` (the
-    estimate's ``B_d d`` on each state it enters, in that state's derivative units).
+    Extra per-period diagnostics: ``estimation_time`` (s: all of this wrapper's own work,
+    the diagnostics included) and ``g_hat_<state>`` (the estimate's ``B_d d`` on each state
+    it enters, in that state's derivative units).
+
+    The per-period path is a handful of small matrix-vector products with matrices fixed at
+    construction (the target map ``[x_s; u_s] = T d`` stacked, ``B_d``'s rows, the filter's
+    gain); it allocates only their results and validates nothing it has not built itself.
     """
 
     def __init__(
@@ -120,18 +192,28 @@ class OffsetFreeController:
         inner: Controller,
         solver: ShiftedSolver,
         est_design: estimation.EstimatorDesign,
-        predictor: estimation.LinearPeriodMap | AugmentedPredictor,
+        predictor: PlanPeriodMap | AugmentedPredictor,
     ) -> None:
         self.mode = mode
         self.inner = inner
         self.period = inner.period
         self.solver = solver
         self.design = est_design
-        self.estimator = est_design.make()
         self.predictor = predictor
         names = solver.ocp.model.state_names
-        self._rows = [i for i in range(len(names)) if np.any(est_design.b_d[i] != 0.0)]
-        self._keys = [f"g_hat_{names[i]}" for i in self._rows]
+        rows = [i for i in range(len(names)) if np.any(est_design.b_d[i] != 0.0)]
+        self._keys = tuple(f"g_hat_{names[i]}" for i in rows)
+        target = est_design.target
+        # the estimator's update gives [x_s; u_s; g_hat rows] of the estimate in its product
+        readout = np.vstack([target.x_of_d, target.u_of_d, est_design.b_d[rows]])
+        self.estimator = est_design.make(readout)
+        self._augmented = predictor if isinstance(predictor, AugmentedPredictor) else None
+        self._by_nodes = self._augmented is None and isinstance(
+            self.estimator, estimation.AugmentedObserver
+        )
+        self._nx = solver.ocp.model.nx
+        self._identity = np.eye(self._nx)
+        self._nxu = self._nx + solver.ocp.model.nu
 
     def reset(self) -> None:
         """Forget all plans and the estimate (start of a run)."""
@@ -143,35 +225,52 @@ class OffsetFreeController:
 
     def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
         """Estimate, retarget, decide with the inner mode, propagate the estimate."""
-        x = np.asarray(x, dtype=float)
         start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
         d = self.estimator.update(x)
-        x_s, u_s = self.design.target(d)
-        du_s = u_s - self.solver.u_s
-        self.solver.set_target(x_s, u_s)
-        predictor = self.predictor
-        augmented = predictor if isinstance(predictor, AugmentedPredictor) else None
+        out = self.estimator.readout_value
+        u_s = out[self._nx : self._nxu]
+        augmented = self._augmented
         if augmented is not None:
+            du_s = u_s - self.solver.u_s
             augmented.d = d
             augmented.du_s = du_s
             augmented.last_nominal = None
+        self.solver.set_target(out[: self._nx], u_s)
         busy = time.perf_counter() - start
         decision = self.inner.decide(k, t, x)
         start = time.perf_counter()
-        if augmented is not None and du_s.any():
-            decision = dataclasses.replace(decision, schedule=ShiftedInput(decision.schedule, du_s))
-        x_nom = augmented.last_nominal if augmented is not None else None
-        if x_nom is None:
-            nominal: PeriodPredictor = augmented.nominal if augmented is not None else predictor
-            x_nom = nominal(x, decision.schedule)
-        self.estimator.propagate(x, x_nom)
-        busy += time.perf_counter() - start
-        info = dict(decision.info)
-        info["estimation_time"] = busy
-        g_hat = self.design.b_d @ d
-        for key, i in zip(self._keys, self._rows, strict=True):
-            info[key] = float(g_hat[i])
-        return dataclasses.replace(decision, info=info)
+        schedule = decision.schedule
+        x_nom = None
+        if augmented is not None:
+            if du_s.any():
+                schedule = ShiftedInput(schedule, du_s)
+            x_nom = augmented.last_nominal
+            if x_nom is None:
+                x_nom = augmented.nominal(x, schedule)
+        else:
+            forced = self.predictor.forced(schedule) if self._by_nodes else None
+            if forced is not None:  # the filter takes F - Phi x: no prediction of its own
+                self.estimator.propagate_input(self._identity, forced)  # type: ignore[attr-defined]
+            else:
+                x_nom = self.predictor(x, schedule)
+        if x_nom is not None:
+            self.estimator.propagate(x, x_nom)
+        info = decision.info
+        if type(info) is not dict:  # the thesis modes hand a fresh dict per decision
+            info = dict(info)
+        info.update(zip(self._keys, out[self._nxu :].tolist(), strict=True))
+        info["estimation_time"] = busy + (time.perf_counter() - start)
+        if schedule is decision.schedule and info is decision.info:
+            return decision
+        return ControlDecision(
+            schedule,
+            decision.solve_status,
+            decision.solve_time,
+            decision.fallback,
+            decision.deadline_missed,
+            info,
+        )
 
 
 def split_mode(mode: str) -> tuple[str, bool]:
@@ -225,11 +324,13 @@ def make_offset_free(
     if isinstance(inner, PredictAheadController):
         a, b = solver.ocp.model.linearize_origin()
         gamma_u = estimation.discretize(a, b, settings.period)[1]
-        predictor: estimation.LinearPeriodMap | AugmentedPredictor = AugmentedPredictor(
+        predictor: PlanPeriodMap | AugmentedPredictor = AugmentedPredictor(
             inner.predictor, est_design.gamma_d, gamma_u
         )
         inner.predictor = predictor
     else:
         a, b = solver.ocp.model.linearize_origin()
-        predictor = estimation.LinearPeriodMap(a, b, settings.period, settings.prediction_steps)
+        predictor = PlanPeriodMap(
+            estimation.LinearPeriodMap(a, b, settings.period, settings.prediction_steps)
+        )
     return OffsetFreeController(settings.mode, inner, shifted, est_design, predictor)

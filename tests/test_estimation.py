@@ -193,3 +193,61 @@ def test_linear_period_map_is_the_rk4_prediction_for_the_double_integrator():
 
     x0 = np.array([0.4, -0.3, 1.2, 0.7])
     np.testing.assert_allclose(exact(x0, schedule), rk4(x0, schedule), rtol=0, atol=1e-13)
+
+
+# ------------------------------------------------------------------ the fused on-line path
+def test_fused_observer_is_the_two_step_filter():
+    """The one-product update M_J [z; v; x] against the textbook two steps, written out here:
+    z = z^- + L (x - x^-), z^-_next = [F(x, u) + Phi (x_hat - x) + Gamma_d d; d]; random
+    measurements and predictions, both propagate forms, and the readout R d."""
+    design = est.design(A_DI, B_DI, np.eye(4), np.eye(2), H, est.EstimatorSettings())
+    readout = np.array([[1.0, -2.0], [0.5, 0.25], [0.0, 3.0]])
+    obs = design.make(readout)
+    assert isinstance(obs, est.AugmentedObserver)
+    rng = np.random.default_rng(4)
+    phi, gd, gain = design.phi, design.gamma_d, design.gain
+    prior = None
+    for k in range(40):
+        x = rng.normal(size=4)
+        d = obs.update(x)
+        if prior is None:
+            z = np.concatenate([x, np.zeros(2)])
+        else:
+            z = prior + gain @ (x - prior[:4])
+        np.testing.assert_allclose(d, z[4:], rtol=0, atol=1e-13)
+        np.testing.assert_allclose(obs.x_hat, z[:4], rtol=0, atol=1e-13)
+        np.testing.assert_allclose(obs.readout_value, readout @ z[4:], rtol=0, atol=1e-13)
+        x_nom = rng.normal(size=4)
+        if k % 2:
+            obs.propagate(x, x_nom)
+        else:  # the forced response J v of the plan-node path, here J = 2 I, v = (F - Phi x) / 2
+            obs.propagate_input(2.0 * np.eye(4), (x_nom - phi @ x) / 2.0)
+        prior = np.concatenate([x_nom + phi @ (z[:4] - x) + gd @ z[4:], z[4:]])
+
+
+def test_plan_period_map_is_the_sampled_prediction():
+    """F(x, u) from the plan's nodes against the sampled schedule (LinearPeriodMap): bit for bit
+    when every sample is on a node, to rounding between nodes, and from a cached grid."""
+    from rhc.controller import PlanInput
+    from rhc.offset_free import PlanPeriodMap
+    from rhc.plan import Plan, SolveStatus
+
+    exact = est.LinearPeriodMap(A_DI, B_DI, H, 50)
+    fast = PlanPeriodMap(exact)
+    rng = np.random.default_rng(5)
+    x0 = rng.normal(size=4)
+
+    def plan_on(t: np.ndarray) -> Plan:
+        u = np.column_stack([np.sin(3 * t), np.cos(2 * t) - t])
+        return Plan(t, np.zeros((len(t), 4)), u, None, 0.0, SolveStatus.OPTIMAL, "", 0.0, "test")
+
+    on_nodes = PlanInput(plan_on(np.linspace(0.0, 5.0, 501)))  # samples every 0.01 s: nodes
+    sampled = exact.g @ on_nodes.sample(exact.taus).reshape(-1)
+    np.testing.assert_array_equal(fast.forced(on_nodes), sampled)
+    for t in (np.linspace(0.0, 5.0, 384), np.linspace(0.0, 0.3, 7)):  # between nodes; too short
+        for offset in (0.0, 0.137):
+            schedule = PlanInput(plan_on(t), offset)
+            for _ in range(2):  # the second call takes the cached H
+                np.testing.assert_allclose(
+                    fast(x0, schedule), exact(x0, schedule), rtol=0, atol=1e-14
+                )

@@ -622,7 +622,8 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
     # The disturbance observer's share of an observer mode's on-line time per period (solve,
     # sweep, prediction, correction and estimation, as the loop logs them; target <= 10 %).
     # ideal+observer with lq_exact: the "solve" is the Riccati oracle's matrix product, so the
-    # estimator's fixed cost is a large share there (docs/results_offset_free.md).
+    # estimator's fixed cost is a large share there (docs/results_offset_free.md, with the
+    # measurement behind ratio_before: the per-call estimator the fused path replaced).
     scenario = load_scenario("thesis_ch4_offset_free_v1")
     setup = build_setup(scenario)
     for mode in ("corrected+observer", "ideal+observer"):
@@ -635,7 +636,14 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
             f"ch4 {mode} loop: estimation_time per period",
             est,
             ratio_to_period_online=est.median / float(np.median(busy)),
+            ratio_before=ESTIMATOR_RATIO_BEFORE[mode],
         )
+
+
+ESTIMATOR_RATIO_BEFORE = {"corrected+observer": 0.046, "ideal+observer": 0.34}
+"""``ratio_to_period_online`` of the estimator rows before the fused on-line path (the
+estimator of commit 46985a2, measured interleaved with the fused one on the same machine;
+``docs/results_offset_free.md``, "Cost of the estimator on-line")."""
 
 
 # ------------------------------------------------------------------------------ closed loop
