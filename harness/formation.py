@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,6 +119,9 @@ class FormationSpec:
     w_col: float = 2000.0
     compat: float = math.inf
     """Compatibility bound in m of the distributed rovers (inf: none)."""
+    coupling_share: float = 0.5
+    """Share of each edge and collision term in a distributed rover's OCP, 0.5 (the even
+    split) to 1 (each rover holds the whole term); see :class:`rhc.formation.FormationProblem`."""
     u_max: float = 2.0
     """Input box of each component in m/s^2: in the controllers' QPs (a plan leaving it is
     solved again with the box) and a clip of the applied input."""
@@ -218,6 +222,7 @@ class FormationSpec:
             w_col=self.w_col,
             compat=self.compat,
             u_max=self.u_max,
+            coupling_share=self.coupling_share,
             path=None
             if self.path == "none"
             else LemniscatePath(self.path_half_width, self.path_period, self.centre),
@@ -451,9 +456,17 @@ def build_formation_plant(scenario: FormationScenario, seed: int) -> Any:
 
 
 def run_formation(
-    scenario: FormationScenario, mode: str, seed: int, plant: Any | None = None
+    scenario: FormationScenario,
+    mode: str,
+    seed: int,
+    plant: Any | None = None,
+    executor: Any | None = None,
+    chunks: int = 2,
 ) -> FormationLog:
     """Run ``mode`` of ``scenario`` with ``seed`` in closed loop on a fresh plant.
+
+    ``executor`` (with ``chunks``, see :func:`formation_executor`) solves the distributed
+    rovers' own QPs in parallel; the log is the serial one bit for bit.
 
     The starts come from ``numpy.random.default_rng(seed)`` (first draw), the network's
     losses from a generator spawned from the same seed, so every mode sees the same starts,
@@ -475,7 +488,7 @@ def run_formation(
     else:
         net = NetworkSpec() if mode == "distributed_ideal" else scenario.network
         comm = neighbour_graph(spec.comm_graph, spec.n_rovers)
-        ctrl = DistributedFormationRHC(problem, net.network(comm, net_rng))
+        ctrl = DistributedFormationRHC(problem, net.network(comm, net_rng), executor, chunks)
         if mode in ("distributed_unmodified", "distributed_corrected"):
             delayed = PredictAheadFormationRHC(ctrl, mode.removeprefix("distributed_"), steps)
     n = spec.n_rovers
@@ -694,13 +707,20 @@ SUMMARY_KEYS = (
 ``collisions`` and ``failed`` also the number of seeds with one)."""
 
 
-def summarize(scenario: FormationScenario, seeds: Sequence[int]) -> dict[str, dict[str, Any]]:
+def summarize(
+    scenario: FormationScenario,
+    seeds: Sequence[int],
+    executor: Any | None = None,
+    chunks: int = 2,
+) -> dict[str, dict[str, Any]]:
     """Every mode of ``scenario`` on every seed: per mode the means of :data:`SUMMARY_KEYS`,
     the worst ``min_separation``, the seeds with a collision or a failure, and the
-    distributed modes' cost relative to ``centralised`` on the same seeds (mean and max)."""
+    distributed modes' cost relative to ``centralised`` on the same seeds (mean and max).
+    ``executor`` and ``chunks``: as :func:`run_formation`."""
     per: dict[str, list[dict[str, float]]] = {m: [] for m in scenario.run.modes}
     for seed in seeds:
-        for mode, log in compare_formation(scenario, seed).items():
+        for mode in scenario.run.modes:
+            log = run_formation(scenario, mode, seed, executor=executor, chunks=chunks)
             per[mode].append(formation_metrics(log))
     out: dict[str, dict[str, Any]] = {}
     for mode, rows in per.items():
@@ -718,9 +738,37 @@ def summarize(scenario: FormationScenario, seeds: Sequence[int]) -> dict[str, di
     return out
 
 
+@contextmanager
+def formation_executor(workers: int = 0, scheduler: str | None = None) -> Iterator[tuple[Any, int]]:
+    """``(executor, chunks)`` for the distributed rovers' parallel QPs: ``workers``
+    processes (started once, ``spawn``), or the workers of the Dask cluster at ``scheduler``
+    (``"tcp://host:8786"``; needs ``pip install -e ".[distributed]"``); ``(None, 1)`` for
+    neither (in this process). Closed on exit."""
+    if scheduler:
+        from distributed import Client
+
+        client = Client(scheduler)
+        try:
+            yield client.get_executor(), max(1, len(client.scheduler_info()["workers"]))
+        finally:
+            client.close()
+    elif workers > 0:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        try:
+            yield pool, workers
+        finally:
+            pool.shutdown(cancel_futures=True)
+    else:
+        yield None, 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m harness.formation NAME [--seeds N]``: :func:`summarize` over seeds
-    ``0..N-1`` (default: the scenario's seeds), printed as JSON."""
+    """``python -m harness.formation NAME [--seeds N] [--workers W | --scheduler ADDR]``:
+    :func:`summarize` over seeds ``0..N-1`` (default: the scenario's seeds), printed as
+    JSON; the distributed rovers' own QPs in ``W`` processes or on a Dask cluster."""
     import argparse
     import json
     import sys
@@ -728,18 +776,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m harness.formation")
     parser.add_argument("scenario", help="formation scenario name or .toml path")
     parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1")
+    parser.add_argument("--workers", type=int, default=0, help="processes for the rovers' QPs")
+    parser.add_argument("--scheduler", default=None, help="Dask scheduler address")
     args = parser.parse_args(argv)
+    if args.workers < 0:
+        print(f"error: --workers: found {args.workers}; expected an integer >= 0", file=sys.stderr)
+        return 2
     try:
         scenario = load_formation(args.scenario)
     except FormationScenarioError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     seeds = list(range(args.seeds)) if args.seeds else list(scenario.run.seeds)
-    print(
-        json.dumps(
-            {"scenario": scenario.name, "seeds": len(seeds), **summarize(scenario, seeds)}, indent=1
-        )
-    )
+    with formation_executor(args.workers, args.scheduler) as (executor, chunks):
+        summary = summarize(scenario, seeds, executor, chunks)
+    print(json.dumps({"scenario": scenario.name, "seeds": len(seeds), **summary}, indent=1))
     return 0
 
 

@@ -157,6 +157,12 @@ class FormationProblem:
             previous plan (inf: none).
         u_max: Input box ``|u_i| <= u_max`` per component in m/s^2 (inf: none); a plan
             whose unconstrained optimum leaves it is solved again with the box (DAQP).
+        coupling_share: The share of every coupling term (an edge's relative-position
+            error, a pair's collision penalty) a distributed rover carries in its own OCP:
+            0.5 (Dunbar and Murray's even split: the rovers' costs add up to the centralised
+            one) up to 1 (each rover holds the whole term: the gradient of its OCP in its own
+            inputs is the centralised cost's, so plans that no longer change from one
+            exchange to the next are the centralised optimum).
         path: The centre moving along a :class:`CentrePath` (None: at rest at ``centre``).
             The slots are then ``c(t) + offsets[i]`` moving with ``c'(t)``; the input weight
             acts on ``u - u_ff`` with the centre's feedforward ``u_ff`` (:meth:`reference`),
@@ -177,6 +183,7 @@ class FormationProblem:
     compat: float = math.inf
     u_max: float = math.inf
     path: CentrePath | None = field(default=None, compare=False)
+    coupling_share: float = 0.5
 
     def __post_init__(self) -> None:
         off = np.array(self.offsets, dtype=float)
@@ -208,6 +215,8 @@ class FormationProblem:
             raise ValueError(f"compat must be > 0 m (inf: none), got {self.compat!r}")
         if not self.u_max > 0:
             raise ValueError(f"u_max must be > 0 m/s^2 (inf: none), got {self.u_max!r}")
+        if not 0.5 <= self.coupling_share <= 1.0:
+            raise ValueError(f"coupling_share must be in [0.5, 1], got {self.coupling_share!r}")
         if self.path is not None and not callable(getattr(self.path, "at", None)):
             raise ValueError(f"path must have a method at(t), got {type(self.path).__name__}")
 
@@ -569,11 +578,25 @@ class DistributedFormationRHC:
     Args:
         problem: The :class:`FormationProblem`.
         network: The :class:`Network` carrying the plans (None: delay 0, no loss).
+        executor: Solves the rovers' own QPs (those with active collision terms, a
+            compatibility or input box) in ``chunks`` groups through its ``map``: a
+            ``concurrent.futures`` executor (processes) or a Dask ``Client.get_executor()``;
+            None: in this process. The results are the serial ones bit for bit.
+        chunks: Groups of QPs per period given to ``executor`` (its workers).
     """
 
     name = "distributed"
 
-    def __init__(self, problem: FormationProblem, network: Network | None = None) -> None:
+    def __init__(
+        self,
+        problem: FormationProblem,
+        network: Network | None = None,
+        executor: Any | None = None,
+        chunks: int = 2,
+    ) -> None:
+        if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
+            raise ValueError(f"chunks must be an integer >= 1, got {chunks!r}")
+        self.executor, self.chunks = executor, chunks
         self.problem = p = problem
         n, h, hz = p.n_rovers, p.period, p.horizon
         self.network = Network(p.adjacency) if network is None else network
@@ -593,10 +616,10 @@ class DistributedFormationRHC:
         """The terminal weight of the rovers of each degree ``(4, 4)``."""
         self._factor: dict[int, tuple] = {}
         self._qbar: dict[int, np.ndarray] = {}
-        self._wbar = np.kron(np.eye(hz + 1), h * 0.5 * p.w_rel * ptp)
+        self._wbar = np.kron(np.eye(hz + 1), h * p.coupling_share * p.w_rel * ptp)
         self._wbar[-4:, -4:] = 0.0  # the terminal step carries the terminal weight only
         for d in np.unique(deg).tolist():
-            qi = h * (q_own + 0.5 * p.w_rel * d * ptp)
+            qi = h * (q_own + p.coupling_share * p.w_rel * d * ptp)
             pt = sla.solve_discrete_are(a, b, qi, r)
             qbar = sla.block_diag(*([qi] * hz + [pt]))
             hess = gamma.T @ qbar @ gamma + rbar
@@ -673,13 +696,18 @@ class DistributedFormationRHC:
         if ew is not None:
             e = e + ew[None]
         special = self._special_rovers(e, u if uff_flat is None else u + uff_flat)
-        for i in special:
+        qps = []
+        for i in special:  # every QP is built from what the batched solve left, in any order
             t_i = time.perf_counter()
-            u[i], relaxed[i] = self._solve_one(i, e0[i], nb_sum[i], e[i], ew, uff_flat)
+            qps.append(self._rover_qp(i, e0[i], nb_sum[i], e[i], ew, uff_flat))
+            solve_time[i] += time.perf_counter() - t_i
+        for i, (v, rel, seconds) in zip(special, self._solve_qps(qps), strict=True):
+            t_i = time.perf_counter()
+            u[i], relaxed[i] = v, rel
             e[i] = (self.phi @ e0[i] + self.gamma @ u[i]).reshape(hz + 1, 4)
             if ew is not None:
                 e[i] += ew
-            solve_time[i] += time.perf_counter() - t_i
+            solve_time[i] += seconds + time.perf_counter() - t_i
         if uff_flat is not None:
             u = u + uff_flat
         self._own = self._extend(e, np.arange(n), 1)
@@ -691,6 +719,20 @@ class DistributedFormationRHC:
             solve_time=solve_time,
             relaxed=relaxed,
         )
+
+    def _solve_qps(self, qps: list[RoverQP]) -> list[tuple[np.ndarray, bool, float]]:
+        """:func:`solve_rover_qp` of every QP: in this process, or in :attr:`chunks` groups
+        mapped over :attr:`executor` (the same arithmetic on the same arrays, so the same
+        results bit for bit)."""
+        if self.executor is None or len(qps) < 2:
+            return [solve_rover_qp(qp) for qp in qps]
+        k = min(self.chunks, len(qps))
+        groups = [qps[g::k] for g in range(k)]
+        done = list(self.executor.map(solve_rover_qps, groups))
+        out: list[tuple[np.ndarray, bool, float]] = [None] * len(qps)  # type: ignore[list-item]
+        for g, results in enumerate(done):
+            out[g::k] = results
+        return out
 
     def _special_rovers(self, e: np.ndarray, u: np.ndarray) -> list[int]:
         """Rovers whose batched plan ``e (N, H+1, 4)``, ``u (N, 2H)`` has an active collision
@@ -730,7 +772,7 @@ class DistributedFormationRHC:
             rhs[m] = s + nrm @ others[j, k] - nrm @ slots[i, [0, 2]]
         return rows, rhs
 
-    def _solve_one(
+    def _rover_qp(
         self,
         i: int,
         e0: np.ndarray,
@@ -738,9 +780,9 @@ class DistributedFormationRHC:
         batched: np.ndarray,
         ew: np.ndarray | None = None,
         uff: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, bool]:
-        """Rover ``i``'s OCP with its collision terms and compatibility box (DAQP); the box
-        is dropped (``relaxed``) when the QP with it is infeasible.
+    ) -> RoverQP:
+        """Rover ``i``'s OCP with its collision terms and compatibility box, as a
+        :class:`RoverQP` for :func:`solve_rover_qp`.
 
         Args:
             i: Rover.
@@ -749,9 +791,6 @@ class DistributedFormationRHC:
             batched: Its plan from the batched (unconstrained) solve ``(H+1, 4)``.
             ew: The centre's defect response ``(H+1, 4)`` (None: a centre at rest).
             uff: The centre's feedforward ``(2 H,)`` (None: a centre at rest).
-
-        Returns:
-            ``v = u - u_ff`` ``(2 H,)`` (``u`` without a moving centre) and ``relaxed``.
         """
         p = self.problem
         d = int(self.degree[i])
@@ -770,36 +809,72 @@ class DistributedFormationRHC:
         terms = self._collision_rows(i, batched) if p.safe_distance > 0 else None
         if terms is not None:
             rows, rhs = terms
-            wc = 0.5 * p.period * p.w_col
+            wc = p.coupling_share * p.period * p.w_col
             gg = rows @ gamma
             hess = hess + wc * gg.T @ gg
             grad = grad + wc * gg.T @ (drive(rows) - rhs)
-        free = -np.linalg.solve(hess, grad)
         if self._own is None or not math.isfinite(p.compat):
-            if np.abs(free if uff is None else free + uff).max() <= p.u_max:
-                return free, False
-            return _box_qp(hess, grad, p.u_max, free, shift=uff), False
+            return RoverQP(hess, grad, p.u_max, uff)
         sel = np.zeros((2 * p.horizon, (p.horizon + 1) * 4))
         for k in range(1, p.horizon + 1):
             sel[2 * (k - 1) : 2 * k, 4 * k : 4 * k + 4] = _P
-        a_in = sel @ gamma
         centre = self._own[i, 1:][:, [0, 2]].reshape(-1) - drive(sel)
-        upper, lower = centre + p.compat, centre - p.compat
-        if math.isfinite(p.u_max):
-            nv = grad.size
-            box_up, box_lo = np.full(nv, p.u_max), np.full(nv, -p.u_max)
-            if uff is not None:
-                box_up, box_lo = box_up - uff, box_lo - uff
-            up = np.concatenate([box_up, upper])
-            lo = np.concatenate([box_lo, lower])
-        else:
-            up, lo = upper, lower
-        u, _, flag, _ = daqp.solve(hess, grad, a_in, up, lo, np.zeros(up.size, dtype=np.int32))
-        if flag == 1:
-            return np.asarray(u, dtype=float), False
-        if math.isfinite(p.u_max):
-            return _box_qp(hess, grad, p.u_max, free, shift=uff), True
-        return free, True
+        return RoverQP(hess, grad, p.u_max, uff, sel @ gamma, centre + p.compat, centre - p.compat)
+
+
+@dataclass(frozen=True)
+class RoverQP:
+    """One distributed rover's QP in ``v = u - u_ff`` ``(nv,)``: minimise
+    ``0.5 v'Hv + grad'v`` subject to ``|v + shift| <= u_max`` and, with a compatibility
+    box, ``lower <= a_in v <= upper``.
+
+    Attributes:
+        hess: ``H`` ``(nv, nv)``; grad: ``(nv,)``; u_max: m/s^2 (inf: no box).
+        shift: The centre's feedforward ``(nv,)`` (None: zero).
+        a_in, upper, lower: The compatibility rows ``(2H, nv)`` and bounds in m (None:
+            no compatibility box).
+    """
+
+    hess: np.ndarray
+    grad: np.ndarray
+    u_max: float
+    shift: np.ndarray | None = None
+    a_in: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    lower: np.ndarray | None = None
+
+
+def solve_rover_qp(qp: RoverQP) -> tuple[np.ndarray, bool, float]:
+    """``(v, relaxed, seconds)``: the QP's solution (DAQP where a box is active), whether
+    the compatibility box was dropped because it made the QP infeasible, and the wall time.
+    A pure function of ``qp``: any process gives the same result."""
+    start = time.perf_counter()
+    hess, grad, uff, u_max = qp.hess, qp.grad, qp.shift, qp.u_max
+    free = -np.linalg.solve(hess, grad)
+    if qp.a_in is None or qp.upper is None or qp.lower is None:
+        if np.abs(free if uff is None else free + uff).max() <= u_max:
+            return free, False, time.perf_counter() - start
+        return _box_qp(hess, grad, u_max, free, shift=uff), False, time.perf_counter() - start
+    if math.isfinite(u_max):
+        nv = grad.size
+        box_up, box_lo = np.full(nv, u_max), np.full(nv, -u_max)
+        if uff is not None:
+            box_up, box_lo = box_up - uff, box_lo - uff
+        up = np.concatenate([box_up, qp.upper])
+        lo = np.concatenate([box_lo, qp.lower])
+    else:
+        up, lo = qp.upper, qp.lower
+    v, _, flag, _ = daqp.solve(hess, grad, qp.a_in, up, lo, np.zeros(up.size, dtype=np.int32))
+    if flag == 1:
+        return np.asarray(v, dtype=float), False, time.perf_counter() - start
+    if math.isfinite(u_max):
+        return _box_qp(hess, grad, u_max, free, shift=uff), True, time.perf_counter() - start
+    return free, True, time.perf_counter() - start
+
+
+def solve_rover_qps(qps: list[RoverQP]) -> list[tuple[np.ndarray, bool, float]]:
+    """:func:`solve_rover_qp` of each QP (one task of a parallel map)."""
+    return [solve_rover_qp(qp) for qp in qps]
 
 
 DELAY_MODES = ("unmodified", "corrected")
@@ -817,7 +892,7 @@ def rover_ocp(problem: FormationProblem, degree: int, p_terminal: np.ndarray) ->
     its optimum linearly, not its second derivatives, so the sweep of this OCP is the
     correction of every rover of that degree.
     """
-    q = problem.stage_q() + 0.5 * problem.w_rel * degree * (_P.T @ _P)
+    q = problem.stage_q() + problem.coupling_share * problem.w_rel * degree * (_P.T @ _P)
     box = None if not math.isfinite(problem.u_max) else np.full(2, problem.u_max)
     return OCP(
         model=double_integrator_2d(),
