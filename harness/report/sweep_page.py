@@ -35,6 +35,7 @@ __all__ = ["SUMMARY_METRICS", "WIN_METRICS", "write_sweep_page"]
 REPORT_NAME = "report.html"
 SUMMARY_METRICS = (
     "final_error",
+    "steady_state_error",
     "integrated_cost",
     "ultimate_bound",
     "bh",
@@ -45,6 +46,9 @@ SUMMARY_METRICS = (
     "deadline_misses",
     "fallback_count",
     "t_end",
+    "g_hat_error_rms",
+    "g_hat_error_rms_tail",
+    "estimation_time_mean",
 )
 """Metrics shown in the summary table (when the records hold them); every metric of every run
 is in ``summary.csv``."""

@@ -169,6 +169,43 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], digits: int = 3) -> str:
     return tables.markdown_table(cols, [[row[c] for c in cols] for row in rows], cell=fmt)
 
 
+ESTIMATOR_METRICS = (
+    "steady_state_error",
+    "g_hat_error_rms",
+    "g_hat_error_rms_tail",
+    "estimation_time_mean",
+)
+"""The disturbance observer's record metrics (``harness.metrics.summarize``): the steady-state
+error, the estimate's RMS error against the plant's ``g`` over the run and its steady-state
+window (state-derivative units), and the mean per-period ``estimation_time`` (s, wall clock)."""
+
+
+def estimator_table(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Per mode whose ok records hold ``g_hat_error_rms`` (the observer modes), and per metric
+    of :data:`ESTIMATOR_METRICS`: ``n``, median, p90 and max over the runs."""
+    rows: list[dict[str, Any]] = []
+    ok = ok_records(records)
+    for mode in sorted({r["mode"] for r in ok}):
+        sel = [r for r in ok if r["mode"] == mode]
+        if not any(math.isfinite(metric_value(r, "g_hat_error_rms")) for r in sel):
+            continue
+        for metric in ESTIMATOR_METRICS:
+            v = np.array([metric_value(r, metric) for r in sel])
+            v = v[np.isfinite(v)]
+            if v.size:
+                rows.append(
+                    {
+                        "mode": mode,
+                        "metric": metric,
+                        "n": int(v.size),
+                        "median": float(np.median(v)),
+                        "p90": float(np.percentile(v, 90)),
+                        "max": float(np.max(v)),
+                    }
+                )
+    return rows
+
+
 # --------------------------------------------------------------------------------------------
 # campaign figures
 # --------------------------------------------------------------------------------------------
@@ -268,7 +305,8 @@ def campaign_report(
     pool: bool = False,
 ) -> str:
     """Markdown: status counts, the win tables (final error, cost, and the steady-state error
-    when recorded) of each ``(a, b)`` mode pair, and the ``B_r`` table. ``pool=True`` pools
+    when recorded) of each ``(a, b)`` mode pair, the observer modes' estimator table
+    (:func:`estimator_table`) and the ``B_r`` table. ``pool=True`` pools
     every parameter point into one row (a sweep of random draws has one point per draw)."""
     status: dict[str, int] = {}
     for rec in records:
@@ -291,6 +329,9 @@ def campaign_report(
             rows = win_table(records, metric, [] if pool else None, a, b)
             if rows:
                 parts.append(f"\n{a} beats {b} on {metric}:\n\n{markdown_table(rows)}")
+    estimator = estimator_table(records)
+    if estimator:
+        parts.append(f"\nthe disturbance observer, per mode:\n\n{markdown_table(estimator)}")
     balls = ball_table(records)
     if balls:
         parts.append(
