@@ -42,6 +42,7 @@ from harness.typed_toml import (
 )
 from rhc.formation import (
     GRAPHS,
+    ORDERS,
     CentralisedFormationRHC,
     DistributedFormationRHC,
     FormationProblem,
@@ -119,6 +120,9 @@ class FormationSpec:
     w_col: float = 2000.0
     compat: float = math.inf
     """Compatibility bound in m of the distributed rovers (inf: none)."""
+    update_order: str = "synchronous"
+    """The distributed rovers' update order: ``synchronous`` or ``sequential`` (see
+    :class:`rhc.formation.DistributedFormationRHC`)."""
     coupling_share: float = 0.5
     """Share of each edge and collision term in a distributed rover's OCP, 0.5 (the even
     split) to 1 (each rover holds the whole term); see :class:`rhc.formation.FormationProblem`."""
@@ -142,6 +146,7 @@ class FormationSpec:
             ("comm_graph", GRAPHS),
             ("start", STARTS),
             ("path", PATHS),
+            ("update_order", ORDERS),
         ):
             if getattr(self, name) not in known:
                 raise InvalidField(name, repr(getattr(self, name)), f"one of {', '.join(known)}")
@@ -488,7 +493,9 @@ def run_formation(
     else:
         net = NetworkSpec() if mode == "distributed_ideal" else scenario.network
         comm = neighbour_graph(spec.comm_graph, spec.n_rovers)
-        ctrl = DistributedFormationRHC(problem, net.network(comm, net_rng), executor, chunks)
+        ctrl = DistributedFormationRHC(
+            problem, net.network(comm, net_rng), executor, chunks, spec.update_order
+        )
         if mode in ("distributed_unmodified", "distributed_corrected"):
             delayed = PredictAheadFormationRHC(ctrl, mode.removeprefix("distributed_"), steps)
     n = spec.n_rovers

@@ -572,6 +572,10 @@ class Network:
         return [(i, j, s, plan) for _, i, j, s, plan in due]
 
 
+ORDERS = ("synchronous", "sequential")
+"""Update orders of the distributed rovers (:class:`DistributedFormationRHC`)."""
+
+
 class DistributedFormationRHC:
     """Distributed RHC after Dunbar and Murray: one OCP per rover, neighbours' assumed plans.
 
@@ -583,6 +587,13 @@ class DistributedFormationRHC:
             ``concurrent.futures`` executor (processes) or a Dask ``Client.get_executor()``;
             None: in this process. The results are the serial ones bit for bit.
         chunks: Groups of QPs per period given to ``executor`` (its workers).
+        order: ``"synchronous"`` (Dunbar and Murray: every rover solves against the plans
+            received by the start of the period) or ``"sequential"`` (after the synchronous
+            solve, rovers ``1 .. N-1`` solve again in turn, each against the plans its
+            communication neighbours earlier in the order made in this period; those reach
+            it within the period, before the network's delay and loss apply to the
+            broadcast: a priority order, as in sequential distributed MPC). Sequential
+            solves are not mapped over ``executor``.
     """
 
     name = "distributed"
@@ -593,10 +604,13 @@ class DistributedFormationRHC:
         network: Network | None = None,
         executor: Any | None = None,
         chunks: int = 2,
+        order: str = "synchronous",
     ) -> None:
         if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
             raise ValueError(f"chunks must be an integer >= 1, got {chunks!r}")
-        self.executor, self.chunks = executor, chunks
+        if order not in ORDERS:
+            raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+        self.executor, self.chunks, self.order = executor, chunks, order
         self.problem = p = problem
         n, h, hz = p.n_rovers, p.period, p.horizon
         self.network = Network(p.adjacency) if network is None else network
@@ -708,6 +722,8 @@ class DistributedFormationRHC:
             if ew is not None:
                 e[i] += ew
             solve_time[i] += seconds + time.perf_counter() - t_i
+        if self.order == "sequential":
+            self._sequential(e0, e, u, nb_sum, ew, uff_flat, solve_time, relaxed)
         if uff_flat is not None:
             u = u + uff_flat
         self._own = self._extend(e, np.arange(n), 1)
@@ -733,6 +749,58 @@ class DistributedFormationRHC:
         for g, results in enumerate(done):
             out[g::k] = results
         return out
+
+    def _sequential(
+        self,
+        e0: np.ndarray,
+        e: np.ndarray,
+        u: np.ndarray,
+        nb_sum: np.ndarray,
+        ew: np.ndarray | None,
+        uff: np.ndarray | None,
+        solve_time: np.ndarray,
+        relaxed: np.ndarray,
+    ) -> None:
+        """The sequential order: rovers ``1 .. N-1`` in turn solve again against this
+        period's plans ``e (N, H+1, 4)`` of their communication neighbours before them;
+        ``e``, ``u`` (``v`` with a moving centre), ``nb_sum``, ``solve_time`` and
+        ``relaxed`` are updated in place."""
+        p = self.problem
+        hz = p.horizon
+        comm, cost_adj = self.network.adjacency, p.adjacency.astype(float)
+        assert self._assumed is not None  # set at the start of the solve
+        for i in range(1, p.n_rovers):
+            earlier = np.flatnonzero(comm[i, :i])
+            if earlier.size == 0:
+                continue
+            t_i = time.perf_counter()
+            self._assumed[i, earlier] = e[earlier]
+            self._sent[i, earlier] = self._period
+            nb_sum[i] = np.einsum("j,jkl->kl", cost_adj[i], self._assumed[i])
+            ui = -self._gain_e0[i] @ e0[i] + self._gain_nb[i] @ nb_sum[i].reshape(-1)
+            if ew is not None:
+                ui = ui - self._gain_q[i] @ ew.reshape(-1)
+            ei = (self.phi @ e0[i] + self.gamma @ ui).reshape(hz + 1, 4)
+            if ew is not None:
+                ei = ei + ew
+            if self._is_special(i, ei, ui if uff is None else ui + uff):
+                ui, relaxed[i], _ = solve_rover_qp(self._rover_qp(i, e0[i], nb_sum[i], ei, ew, uff))
+                ei = (self.phi @ e0[i] + self.gamma @ ui).reshape(hz + 1, 4)
+                if ew is not None:
+                    ei = ei + ew
+            u[i], e[i] = ui, ei
+            solve_time[i] += time.perf_counter() - t_i
+
+    def _is_special(self, i: int, e_i: np.ndarray, u_i: np.ndarray) -> bool:
+        """:meth:`_special_rovers` for rover ``i`` alone: plan ``e_i (H+1, 4)``, ``u_i (2H,)``."""
+        p = self.problem
+        if math.isfinite(p.u_max) and np.abs(u_i).max() > p.u_max:
+            return True
+        if p.safe_distance > 0 and self._collision_rows(i, e_i) is not None:
+            return True
+        if self._own is not None and math.isfinite(p.compat):
+            return bool(np.abs((e_i[1:] - self._own[i, 1:])[:, [0, 2]]).max() > p.compat)
+        return False
 
     def _special_rovers(self, e: np.ndarray, u: np.ndarray) -> list[int]:
         """Rovers whose batched plan ``e (N, H+1, 4)``, ``u (N, 2H)`` has an active collision

@@ -6,14 +6,29 @@ MuJoCo world, ``loop_duration`` s simulated, no rendering: real-time factor, wal
 physics step (controller included) and per rover, the controller's time per period, and a bare
 ``mj_step`` of the same world (the physics floor). ``N = 1`` is the one-rover plant under the
 same per-rover LQ. Target: ``N = 16`` at least 5x real time.
+
+Parallel rows, one per ``N`` in :data:`PARALLEL_NS` (:func:`parallel_rows`): ``N`` rovers
+swapping places through the centre of a circle (complete graphs, collision penalty, so most
+rovers solve their own QP every period once they close in), ``loop_duration`` s, the rovers'
+QPs in this process and in :data:`PARALLEL_WORKERS` processes: real-time factors, the
+controller's wall time per period of each, QPs per period, and whether the two logs are equal
+bit for bit.
 """
 
 from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
 
 from harness.bench.results import Results
 
 FORMATION_NS = (1, 2, 4, 8, 16, 32)
 """Numbers of rovers of the scaling rows."""
+PARALLEL_NS = (8, 16, 32)
+"""Numbers of rovers of the parallel rows."""
+PARALLEL_WORKERS = 2
+"""Processes of the parallel rows."""
 TARGET_N = 16
 TARGET_RTF = 5.0
 
@@ -23,12 +38,87 @@ def row_name(n: int) -> str:
     return f"formation distributed closed loop, N = {n} (dt = 0.002 s, h = 0.1 s)"
 
 
+def parallel_name(n: int) -> str:
+    """The parallel row of ``N = n`` rovers."""
+    return f"formation swap, rovers' QPs serial vs {PARALLEL_WORKERS} processes, N = {n}"
+
+
+def swap_scenario(n_rovers: int, duration: float) -> Any:
+    """``N`` rovers on a circle of ``0.3 N`` m (at least 3 m) swapping to the antipodes:
+    the library's ``formation_swap_v1`` weights, complete graphs, ideal network."""
+    from harness.formation import parse_formation
+
+    radius = max(3.0, 0.3 * n_rovers)
+    return parse_formation(
+        {
+            "name": f"formation_swap_bench_{n_rovers}_v1",
+            "formation": {
+                "n_rovers": n_rovers,
+                "shape": "swap",
+                "spacing": radius,
+                "graph": "complete",
+                "start": "circle",
+                "start_radius": radius,
+                "start_jitter": 0.1,
+                "w_rel": 0.1,
+                "r": 5.0,
+                "safe_distance": 1.5,
+            },
+            "plant": {"dt": 0.002},
+            "run": {"duration": duration, "seeds": [0], "modes": ["distributed"]},
+        },
+        f"parallel benchmark N = {n_rovers}",
+    )
+
+
+def _ms_per_period(log: Any) -> float:
+    """The loop's wall time per control period in ms (controller and plant)."""
+    return float(log.wall_time / max(1, len(log.t) - 1)) * 1e3
+
+
+def parallel_rows(ns: tuple[int, ...], duration: float) -> list[dict[str, float]]:
+    """Serial against parallel QPs of the swap formation for each ``N`` in ``ns``.
+
+    Each row: ``n_rovers``, ``rtf_serial`` and ``rtf_parallel`` (simulated / wall time of the
+    loop), ``ms_per_period_serial`` and ``ms_per_period_parallel`` (the loop's wall time per
+    control period, plant included: the same plant in both), ``qps_per_period`` (rovers
+    solving their own QP, mean) and ``identical`` (1 when the two logs' states and inputs are
+    equal bit for bit).
+    """
+    from harness.formation import formation_executor, run_formation
+
+    rows = []
+    with formation_executor(workers=PARALLEL_WORKERS) as (executor, chunks):
+        for n in ns:
+            sc = swap_scenario(n, duration)
+            run_formation(sc, "distributed", 0, executor=executor, chunks=chunks)  # warm up
+            serial = run_formation(sc, "distributed", 0)
+            parallel = run_formation(sc, "distributed", 0, executor=executor, chunks=chunks)
+            batch = serial.solve_time.min(axis=1, keepdims=True)
+            qps = float((serial.solve_time > 3 * batch).sum(axis=1).mean())
+            same = np.array_equal(serial.x, parallel.x) and np.array_equal(serial.u, parallel.u)
+            rows.append(
+                {
+                    "n_rovers": float(n),
+                    "rtf_serial": float(serial.t[-1] / serial.wall_time),
+                    "rtf_parallel": float(parallel.t[-1] / parallel.wall_time),
+                    "ms_per_period_serial": _ms_per_period(serial),
+                    "ms_per_period_parallel": _ms_per_period(parallel),
+                    "qps_per_period": qps,
+                    "identical": 1.0 if same else 0.0,
+                }
+            )
+    return rows
+
+
 def bench_formation(cfg: object, res: Results) -> None:
-    """Add the scaling rows and the ``N = 16`` real-time target to ``res``."""
+    """Add the scaling rows, the ``N = 16`` real-time target and the parallel rows to
+    ``res``."""
     from harness.formation import scaling_rows
 
     sec = "formation"
-    for row in scaling_rows(FORMATION_NS, float(cfg.loop_duration)):
+    duration = float(cfg.loop_duration)  # type: ignore[attr-defined]
+    for row in scaling_rows(FORMATION_NS, duration):
         n = int(row.pop("n_rovers"))
         res.add(sec, row_name(n), None, **row)
     target = res.row(sec, row_name(TARGET_N))
@@ -39,3 +129,6 @@ def bench_formation(cfg: object, res: Results) -> None:
         ">=",
         "x",
     )
+    for row in parallel_rows(PARALLEL_NS, duration):
+        n = int(row.pop("n_rovers"))
+        res.add(sec, parallel_name(n), None, **row)
