@@ -439,6 +439,8 @@ class FormationLog:
     wall_time: float = 0.0
     cost: float = 0.0
     slot_states: np.ndarray | None = None
+    cpu_time: float = 0.0
+    """CPU seconds of this process over the loop (``time.process_time``)."""
 
 
 def build_formation_plant(scenario: FormationScenario, seed: int) -> Any:
@@ -506,7 +508,7 @@ def run_formation(
     ts, xs, us, sep, contacts, solve, relaxed = [0.0], [plant.measure()], [], [], [], [], []
     failure = None
     cost = 0.0
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for _ in range(periods):
         x, t = xs[-1], ts[-1]
         if delayed is None:
@@ -531,6 +533,7 @@ def run_formation(
             failure = f"t = {seg.failure.time:.3f} s: {seg.failure.cause}"
             break
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     net = getattr(ctrl, "network", None)
     return FormationLog(
         mode=mode,
@@ -551,6 +554,7 @@ def run_formation(
         wall_time=wall,
         cost=cost,
         slot_states=np.array([problem.slots_at(t) for t in ts]),
+        cpu_time=cpu,
     )
 
 
@@ -629,7 +633,9 @@ def scaling_rows(
 ) -> list[dict[str, float]]:
     """Closed-loop real-time factor and cost per physics step for each ``N`` in ``ns``.
 
-    Each row: ``n_rovers``, ``rtf`` (simulated / wall time of the loop), ``us_per_physics_step``
+    Each row: ``n_rovers``, ``rtf`` (simulated / wall time of the loop), ``rtf_cpu`` (simulated
+    time / this process's CPU time over the loop: less sensitive to other jobs on the
+    machine), ``us_per_physics_step``
     (wall time per physics step, controller included), ``us_per_rover_step`` (that / N),
     ``solve_ms_per_period`` (all rovers' controller time per period) and
     ``mj_step_us`` (a bare ``mj_step`` of the same world, the physics floor). ``N = 1`` is
@@ -655,6 +661,7 @@ def scaling_rows(
             {
                 "n_rovers": float(n),
                 "rtf": float(log.t[-1] / log.wall_time),
+                "rtf_cpu": float(log.t[-1] / log.cpu_time) if log.cpu_time > 0 else math.nan,
                 "us_per_physics_step": log.wall_time / steps * 1e6,
                 "us_per_rover_step": log.wall_time / steps / n * 1e6,
                 "solve_ms_per_period": float(log.solve_time.sum(axis=1).mean() * 1e3),
@@ -679,11 +686,12 @@ def _single_rover_row(duration: float) -> dict[str, float]:
     steps = int(round(problem.period / plant.dt))
     periods = int(round(duration / problem.period))
     x = plant.measure()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for _ in range(periods):
         u = np.clip(ctrl.solve(x).u[0], -2.0, 2.0)
         x = plant.advance(ConstantInput(u), steps).x[-1]
     wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     t0 = time.perf_counter()
     for _ in range(500):
         mujoco.mj_step(plant.model, plant.data)
@@ -691,6 +699,7 @@ def _single_rover_row(duration: float) -> dict[str, float]:
     return {
         "n_rovers": 1.0,
         "rtf": periods * problem.period / wall,
+        "rtf_cpu": periods * problem.period / cpu if cpu > 0 else math.nan,
         "us_per_physics_step": wall / (periods * steps) * 1e6,
         "us_per_rover_step": wall / (periods * steps) * 1e6,
         "solve_ms_per_period": math.nan,

@@ -132,3 +132,81 @@ def bench_formation(cfg: object, res: Results) -> None:
     for row in parallel_rows(PARALLEL_NS, duration):
         n = int(row.pop("n_rovers"))
         res.add(sec, parallel_name(n), None, **row)
+
+
+def plot_scaling(
+    distributed: list[dict[str, float]], centralised: list[dict[str, float]], path: str
+) -> None:
+    """The scaling figure: real-time factor (wall and CPU) and wall time per physics step
+    against ``N``, distributed and centralised, with the bare ``mj_step`` and the 5x target.
+
+    Args:
+        distributed, centralised: :func:`harness.formation.scaling_rows` of each mode.
+        path: The PNG to write.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def col(rows: list[dict[str, float]], key: str) -> tuple[np.ndarray, np.ndarray]:
+        return np.array([r["n_rovers"] for r in rows]), np.array([r[key] for r in rows])
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    for rows, label, style in (
+        (distributed, "distributed", "o-"),
+        (centralised, "centralised", "s-"),
+    ):
+        n, rtf = col(rows, "rtf")
+        ax1.plot(n, rtf, style, label=f"{label}, wall")
+        n, rtf = col(rows, "rtf_cpu")
+        ax1.plot(n, rtf, style, alpha=0.45, label=f"{label}, CPU")
+        n, us = col(rows, "us_per_physics_step")
+        ax2.plot(n, us, style, label=label)
+    n, bare = col(distributed, "mj_step_us")
+    ax2.plot(n, bare, "k:", label="bare mj_step")
+    ax1.axhline(
+        TARGET_RTF, color="r", lw=0.8, ls="--", label=f"target {TARGET_RTF:g}x at N = {TARGET_N}"
+    )
+    for ax in (ax1, ax2):
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("rovers N")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    ax1.set_ylabel("real-time factor (simulated / elapsed)")
+    ax2.set_ylabel("us per physics step (dt = 2 ms), controller included")
+    fig.suptitle("N-rover formation closed loop, h = 0.1 s, 10 s simulated, no rendering")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m harness.bench.formation [--duration S] [--figure PNG] [--no-parallel]``:
+    the scaling rows of both modes and the parallel rows, as JSON; the scaling figure."""
+    import argparse
+    import json
+
+    from harness.formation import scaling_rows
+
+    parser = argparse.ArgumentParser(prog="python -m harness.bench.formation")
+    parser.add_argument("--duration", type=float, default=10.0, help="simulated s per run")
+    parser.add_argument("--figure", default=None, help="write the scaling figure here (PNG)")
+    parser.add_argument("--no-parallel", action="store_true", help="skip the parallel rows")
+    args = parser.parse_args(argv)
+    if not args.duration > 0:
+        parser.error(f"--duration: found {args.duration}; expected a number > 0 s")
+    dist = scaling_rows(FORMATION_NS, args.duration)
+    cent = scaling_rows(FORMATION_NS[1:], args.duration, mode="centralised")
+    out: dict[str, Any] = {"distributed": dist, "centralised": cent}
+    if not args.no_parallel:
+        out["parallel"] = parallel_rows(PARALLEL_NS, min(args.duration, 4.0))
+    print(json.dumps(out, indent=1))
+    if args.figure:
+        plot_scaling(dist, cent, args.figure)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
