@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from harness import metrics, plugins, regress, tables
+from harness import formation_commands, metrics, plugins, regress, tables
 from harness.artifacts import OutputError, check_output_folder, write_run_folder
 from harness.experiment import (
     build_setup,
@@ -48,6 +48,7 @@ from harness.experiment import (
     robustness_certificate,
     run_scenario,
 )
+from harness.formation import FormationScenarioError
 from harness.metrics import tail_metrics
 from harness.regress import scenarios_with_goldens
 from harness.scenario import (
@@ -76,6 +77,12 @@ RUN_OPTIONS: tuple[str, ...] = ("harness.video.cli", "harness.report.cli")
 """Modules whose ``add_options(parser)`` extends ``run`` / ``compare`` and whose
 ``after_run(args, scenario, logs, out_dir)`` acts on the finished run folder, in this order
 (the report links the video written before it)."""
+
+FORMATION_OPTIONS: tuple[str, ...] = ("harness.video.formation_cli",)
+"""Modules whose ``check_formation_options(args, scenario)`` and
+``after_formation(args, scenario, records, out_dir)`` honour the filming options of
+:data:`RUN_OPTIONS` on a formation scenario's ``run`` / ``compare``
+(:mod:`harness.formation_commands`)."""
 
 OVERLAY_OPTIONS: tuple[str, ...] = ("harness.report.cli",)
 """Modules whose ``add_overlay_options(parser)`` extends ``overlay`` and whose
@@ -300,6 +307,8 @@ def _cmd_list(args: argparse.Namespace) -> int:
             summary, kind = f"INVALID: {err}", "?"
         mark = "golden" if name in goldens else ""
         print(f"{name:<{width}}  {kind:<12} {mark:<6}  {summary}")
+    for name, kind, mark, summary in formation_commands.list_rows():
+        print(f"{name:<{width}}  {kind:<12} {mark:<6}  {summary}")
     return EXIT_OK
 
 
@@ -317,6 +326,8 @@ def _list_plugins() -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
+    if formation_commands.is_formation(args.scenario):
+        return formation_commands.show(args)
     scenario = _load(args.scenario, args)
     sys.stdout.write(scenario.to_toml())
     sys.stdout.write("\n" + "".join(f"# {line}\n" for line in describe_setup(scenario)))
@@ -332,7 +343,14 @@ def _check_run_options(args: argparse.Namespace, scenario: Scenario) -> None:
             raise UsageError(problem)
 
 
+def _formation_hooks() -> list[Any]:
+    return [importlib.import_module(name) for name in FORMATION_OPTIONS]
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
+    if formation_commands.is_formation(args.scenario):
+        modes = [args.mode] if args.mode else None
+        return formation_commands.run(args, modes, _formation_hooks())
     scenario = _load(args.scenario, args)
     mode = args.mode or scenario.modes[0]
     seed = scenario.seed if args.seed is None else args.seed
@@ -346,6 +364,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    if formation_commands.is_formation(args.scenario):
+        return formation_commands.run(args, _parse_modes(args.modes), _formation_hooks())
     scenario = _load(args.scenario, args)
     modes = _parse_modes(args.modes) or scenario.modes
     seed = scenario.seed if args.seed is None else args.seed
@@ -445,11 +465,17 @@ def _register_overlay(subparsers: Any) -> None:
 
 def _cmd_regress(args: argparse.Namespace) -> int:
     goldens_dir = Path(args.goldens) if args.goldens else regress.GOLDENS_DIR
-    names = list(args.scenarios) or regress.scenarios_with_goldens(goldens_dir)
-    if not names:
+    if args.scenarios:
+        formations = [n for n in args.scenarios if formation_commands.is_formation(n)]
+        names = [n for n in args.scenarios if n not in formations]
+    else:
+        names = regress.scenarios_with_goldens(goldens_dir)
+        formations = regress.formation_names_with_goldens(goldens_dir)
+    if not names and not formations:
         _err(f"no goldens in {goldens_dir}; bless scenarios with: {PROG} regress --bless NAME")
         return EXIT_USAGE
     scenarios = [_load(name) for name in names]  # every file validated before any run
+    formation_scenarios = formation_commands.load_all(formations)
     code = EXIT_OK
     for scenario in scenarios:
         if args.bless:
@@ -475,6 +501,11 @@ def _cmd_regress(args: argparse.Namespace) -> int:
             print(f"  {comparison.describe()}")
         if not report.ok:
             code = EXIT_FAILED
+    if formation_scenarios:
+        code = max(
+            code,
+            formation_commands.regress_formations(formation_scenarios, args.bless, goldens_dir),
+        )
     return code
 
 
@@ -608,7 +639,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted; no partial run folder was written", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except ScenarioError as err:
+    except (ScenarioError, FormationScenarioError) as err:
         _err(str(err))
         return EXIT_USAGE
     except UsageError as err:

@@ -95,8 +95,10 @@ class Golden:
         return json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
     @classmethod
-    def from_json(cls, text: str, source: str = "<string>") -> Golden:
-        """Parse and validate a golden file.
+    def from_json(
+        cls, text: str, source: str = "<string>", quantities: Sequence[str] = QUANTITIES
+    ) -> Golden:
+        """Parse and validate a golden file (each mode holding exactly ``quantities``).
 
         Raises:
             GoldenFileError: not JSON, or a field missing, of the wrong type or not finite;
@@ -142,9 +144,9 @@ class Golden:
             raise bad("modes", modes, "a non-empty object {mode: {quantity: value}}")
         values: dict[str, dict[str, float]] = {}
         for mode, vals in modes.items():
-            if not isinstance(vals, dict) or set(vals) != set(QUANTITIES):
+            if not isinstance(vals, dict) or set(vals) != set(quantities):
                 found = sorted(vals) if isinstance(vals, dict) else vals
-                raise bad(f"modes.{mode}", found, f"exactly the quantities {list(QUANTITIES)}")
+                raise bad(f"modes.{mode}", found, f"exactly the quantities {list(quantities)}")
             for quantity, value in vals.items():
                 if not _is_finite_number(value):
                     raise bad(f"modes.{mode}.{quantity}", value, "a finite number")
@@ -227,8 +229,10 @@ def scenarios_with_goldens(goldens_dir: Path | str = GOLDENS_DIR) -> list[str]:
     return sorted(p.stem for p in Path(goldens_dir).glob("*.json"))
 
 
-def load_golden(name: str, goldens_dir: Path | str = GOLDENS_DIR) -> Golden:
-    """Read the golden of scenario ``name``.
+def load_golden(
+    name: str, goldens_dir: Path | str = GOLDENS_DIR, quantities: Sequence[str] = QUANTITIES
+) -> Golden:
+    """Read the golden of scenario ``name`` (each mode holding exactly ``quantities``).
 
     Raises:
         FileNotFoundError: the scenario has no golden file.
@@ -241,7 +245,7 @@ def load_golden(name: str, goldens_dir: Path | str = GOLDENS_DIR) -> Golden:
         raise
     except (OSError, UnicodeDecodeError) as err:
         raise GoldenFileError(f"{path}: unreadable golden file: {err}") from None
-    return Golden.from_json(text, source=str(path))
+    return Golden.from_json(text, source=str(path), quantities=quantities)
 
 
 def measure(
@@ -273,12 +277,19 @@ def bless(
         values=values,
         failed=failed,
     )
-    path = golden_path(scenario.name, goldens_dir)
+    write_golden(golden, goldens_dir)
+    return golden
+
+
+def write_golden(golden: Golden, goldens_dir: Path | str = GOLDENS_DIR) -> Path:
+    """Write ``golden`` to its file in ``goldens_dir`` through a temporary sibling and a
+    rename, so it is never half-written; returns the path."""
+    path = golden_path(golden.scenario, goldens_dir)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(golden.to_json(), encoding="utf-8")
     tmp.replace(path)
-    return golden
+    return path
 
 
 def compare(
@@ -366,3 +377,77 @@ def check(
         )
     values, failed = measure(scenario, golden.seed, run_modes)
     return compare(golden, values, failed, band=scenario.goldens)
+
+
+# ------------------------------------------------------------------------------ formations
+
+FORMATION_GOLDENS_DIR = GOLDENS_DIR / "formations"
+"""Folder of the formation scenarios' golden files (``<name>.json``, the same layout)."""
+
+FORMATION_QUANTITIES = ("cost", "final_error_max", "formation_error", "min_separation")
+"""What a formation golden stores per mode (:func:`harness.formation.formation_metrics`)."""
+
+FORMATION_BAND = GoldenSpec(rel=1e-6, abs=1e-9)
+"""The formation goldens' band ``|got - want| <= abs + rel |want|`` (a formation scenario has
+no ``[goldens]`` table). Measured 2026-12-15 on the three library formations' golden seeds:
+the starts scaled by 1 +- 1e-13 (a stand-in for another platform's round-off) move the values
+by at most 2.8e-10 relative (square and wedge; 5.7e-12 for the swap), 1 + 1e-16 not at all,
+and repeated runs are bit-identical (``tests/test_formation_cli.py``); rel = 1e-6 leaves a
+factor 3600 over that; abs = 1e-9 only widens the band of values near zero."""
+
+
+def formation_golden_dir(goldens_dir: Path | str = GOLDENS_DIR) -> Path:
+    """The formation goldens' folder under ``goldens_dir``."""
+    return Path(goldens_dir) / "formations"
+
+
+def formation_names_with_goldens(goldens_dir: Path | str = GOLDENS_DIR) -> list[str]:
+    """Formation scenario names that have a golden file, sorted."""
+    return scenarios_with_goldens(formation_golden_dir(goldens_dir))
+
+
+def measure_formation(
+    scenario: Any, seed: int, modes: Sequence[str] | None = None
+) -> tuple[dict[str, dict[str, float]], tuple[str, ...]]:
+    """Run a formation scenario's modes on one seed; ``({mode: quantities}, failed modes)``."""
+    from harness.formation import compare_formation, formation_metrics
+
+    logs = compare_formation(scenario, seed, modes)
+    values = {}
+    for mode, log in logs.items():
+        m = formation_metrics(log)
+        values[mode] = {q: m[q] for q in FORMATION_QUANTITIES}
+    failed = tuple(mode for mode, log in logs.items() if log.failure is not None)
+    return values, failed
+
+
+def bless_formation(scenario: Any, goldens_dir: Path | str = GOLDENS_DIR) -> Golden:
+    """Run every mode of a formation scenario on its first seed and write its golden."""
+    seed = scenario.run.seeds[0]
+    values, failed = measure_formation(scenario, seed)
+    golden = Golden(scenario.name, seed, FORMATION_BAND.rel, FORMATION_BAND.abs, values, failed)
+    write_golden(golden, formation_golden_dir(goldens_dir))
+    return golden
+
+
+def check_formation(scenario: Any, goldens_dir: Path | str = GOLDENS_DIR) -> Report:
+    """Re-run a formation scenario's modes on its golden's seed and compare in
+    :data:`FORMATION_BAND` (a malformed golden: a report with that one problem).
+
+    Raises:
+        FileNotFoundError: the scenario has no golden.
+    """
+    folder = formation_golden_dir(goldens_dir)
+    try:
+        golden = load_golden(scenario.name, folder, FORMATION_QUANTITIES)
+    except GoldenFileError as err:
+        return Report(scenario.name, (), (str(err),))
+    if golden.scenario != scenario.name:
+        path = golden_path(scenario.name, folder)
+        return Report(
+            scenario.name,
+            (),
+            (f"{path}: golden file is for scenario {golden.scenario!r}, not {scenario.name!r}",),
+        )
+    values, failed = measure_formation(scenario, golden.seed)
+    return compare(golden, values, failed, band=FORMATION_BAND)
