@@ -45,7 +45,7 @@ import numpy as np
 from rhc import extremal
 from rhc.plan import Plan
 from rhc.solvers.base import OCPSolver, TimedOCPSolver
-from rhc.solvers.settings import check_int
+from rhc.solvers.settings import check_choice, check_int
 
 InputSchedule = Callable[[float], np.ndarray]
 """``u(tau)`` ``(nu,)`` for ``tau`` in s since the period start, ``0 <= tau < h``."""
@@ -142,6 +142,9 @@ class ControllerSettings:
             sampled at each step start and held over the step, like the runner's plants do
             (choose ``h / dt`` to match a plant's physics step ``dt``).
         sweep_max_step: Longest substep in s of the sweep and of the on-line forward part.
+        sweep_method: Integrator of the sweep, ``"rk4"`` (explicit; the step must resolve the
+            Riccati equation's fastest rate) or ``"magnus"`` (transition-matrix form, stable
+            at any step), see :mod:`rhc.extremal`.
         active_tol: Distance to a bound (input units) under which a nominal input counts as
             active (``"active_set"``).
         delayed_alignment: ``"start"`` or ``"time_aligned"`` (``delayed`` mode only).
@@ -158,6 +161,7 @@ class ControllerSettings:
     active_tol: float = 1e-6
     delayed_alignment: str = "start"
     warm_start: bool = True
+    sweep_method: str = "rk4"
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
@@ -177,6 +181,7 @@ class ControllerSettings:
         if not self.period > 0:
             raise ValueError(f"ControllerSettings.period must be > 0 s, got {self.period}")
         check_int(self, "prediction_steps", 1, PREDICTION_MAX_STEPS)
+        check_choice(self, "sweep_method", extremal.METHODS)
         for name in ("correction_enabled", "warm_start"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(
@@ -196,7 +201,10 @@ class ControllerSettings:
     def sweep_settings(self) -> extremal.SweepSettings:
         """The :class:`rhc.extremal.SweepSettings` these settings imply."""
         return extremal.SweepSettings(
-            variant=self.correction, max_step=self.sweep_max_step, active_tol=self.active_tol
+            variant=self.correction,
+            max_step=self.sweep_max_step,
+            active_tol=self.active_tol,
+            method=self.sweep_method,
         )
 
 
@@ -312,11 +320,12 @@ class PlanInput:
 
 
 class CorrectedInput:
-    """``u(tau) = u*(tau) + du(tau)`` (clipped for the bound-aware variants).
+    """``u(tau) = u*(tau) + du(tau)`` (clipped for the bound-aware variants, and held to the
+    OCP's input-only rows by ``"active_set"``).
 
     Evaluates exactly :meth:`rhc.extremal.Correction.u_at` (the nominal input, plus the
-    correction interpolated on its nodes, then the clip), through :func:`_interp_rows` when the
-    plan is linearly interpolated.
+    correction interpolated on its nodes, then the clip and the rows), through
+    :func:`_interp_rows` when the plan is linearly interpolated.
     """
 
     def __init__(self, correction: extremal.Correction) -> None:
@@ -331,6 +340,7 @@ class CorrectedInput:
             if len(self._t) == 1:  # a zero-length span: du is held at its one node
                 self._t, self._du = self._t * 2, self._du * 2
             self._clip = correction.data.variant != "unconstrained"
+        self._rows = correction.data.row_u.shape[0] > 0
 
     def __call__(self, tau: float) -> np.ndarray:
         if not self._fast:
@@ -341,6 +351,9 @@ class CorrectedInput:
         u = u_nom + _interp_rows(self._t, self._du, tau)
         if self._clip:
             u = np.clip(u, self.correction.data.u_lb, self.correction.data.u_ub)
+        if self._rows:
+            data = self.correction.data
+            u = extremal.hold_rows(u_nom[None], u[None], data.row_u, data.row_g)[0]
         return u
 
     def sample(self, taus: np.ndarray) -> np.ndarray:
@@ -357,9 +370,12 @@ class CorrectedInput:
             return u
         t = corr.t if len(corr.t) >= 2 else np.repeat(corr.t, 2)
         du = corr.du if len(corr.t) >= 2 else np.repeat(corr.du, 2, axis=0)
+        u_nom = u
         u = u + _interp_rows_many(t, du, s)
         if self._clip:
             u = np.clip(u, corr.data.u_lb, corr.data.u_ub)
+        if self._rows:
+            u = extremal.hold_rows(u_nom, u, corr.data.row_u, corr.data.row_g)
         return u
 
 
@@ -592,7 +608,9 @@ class PredictAheadController(_DeferredController):
         if self.hamiltonian is not None and plan.success:  # set exactly when correcting
             start = time.perf_counter()
             try:
-                data = extremal.prepare(plan, self.hamiltonian, self._sweep_settings)
+                data = extremal.prepare(
+                    plan, self.hamiltonian, self._sweep_settings, t0=t + self.period
+                )
             except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
                 sweep_error = f"{type(exc).__name__}: {exc}"
             info["sweep_time"] = time.perf_counter() - start

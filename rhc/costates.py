@@ -7,6 +7,7 @@ no factor 1/2, so along an optimum ``lam = dJ*/dx`` and
 
 where ``psi(x(T)) = 0`` is the optional terminal equality with multiplier ``nu`` (the cost is
 augmented by ``nu' psi``). ``f_x`` comes from the model's automatic-differentiation Jacobian.
+With a tracking reference (``OCP.reference``) ``x`` is ``x - x_r(t0 + t)`` in both cost terms.
 
 Solvers whose method yields no costates (B-spline parametrisation, the LQ oracle checks)
 and the neighbouring-extremal correction use this function.
@@ -55,6 +56,7 @@ def costates_by_adjoint(
     u: np.ndarray,
     u_interp: str,
     nu: np.ndarray | None = None,
+    t0: float = 0.0,
 ) -> np.ndarray:
     """Integrate the adjoint equation backward along a trajectory.
 
@@ -67,6 +69,7 @@ def costates_by_adjoint(
         u: Inputs ``(K, nu)`` on ``t``; interpolated as ``u_interp`` says.
         u_interp: ``"linear"`` or ``"zoh"`` (``u[i]`` held on ``[t[i], t[i+1])``).
         nu: Terminal-equality multiplier ``(m,)`` or None.
+        t0: Absolute time in s of ``t = 0`` on the reference's clock (only with a reference).
 
     Returns:
         Costates ``lam`` ``(K, nx)`` on ``t`` (units: cost per state unit).
@@ -85,6 +88,11 @@ def costates_by_adjoint(
         raise ValueError(f"u_interp must be 'linear' or 'zoh', got {u_interp!r}")
 
     x_of = _hermite_states(ocp, t, x, u, u_interp)
+    reference = ocp.reference
+
+    def error(s: float, xs: np.ndarray) -> np.ndarray:
+        """The state in the cost terms at plan time ``s``: ``x``, or ``x - x_r(t0 + s)``."""
+        return xs if reference is None else xs - reference.at(t0 + s)[0]
 
     def u_of(s: float) -> np.ndarray:
         if u_interp == "zoh":
@@ -99,9 +107,11 @@ def costates_by_adjoint(
     def rhs(s: float, lam: np.ndarray) -> np.ndarray:
         xs = x_of(s)
         a = a_const if a_const is not None else model.linearize(xs, u_of(s))[0]
-        return -(q2 @ xs + a.T @ lam)
+        return -(q2 @ error(s, xs) + a.T @ lam)
 
     lam_end = terminal_costate(ocp, x[-1], nu)
+    if reference is not None:
+        lam_end = lam_end - 2.0 * ocp.P @ reference.at(t0 + t[-1])[0]
     # Piecewise-constant inputs make f_x discontinuous at the grid points for input-dependent
     # Jacobians; integrating interval by interval keeps the tolerance honest there.
     if u_interp == "zoh" and not model.is_linear:
@@ -112,7 +122,7 @@ def costates_by_adjoint(
 
             def rhs_i(s: float, lam: np.ndarray, u_i: np.ndarray = u_i) -> np.ndarray:
                 xs = x_of(s)
-                return -(q2 @ xs + model.linearize(xs, u_i)[0].T @ lam)
+                return -(q2 @ error(s, xs) + model.linearize(xs, u_i)[0].T @ lam)
 
             sol = solve_ivp(
                 rhs_i,

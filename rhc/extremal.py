@@ -25,14 +25,32 @@ The work is split as the thesis's Algorithm 1 needs it:
 
 Numerics: every plan interval is split into substeps no longer than
 ``SweepSettings.max_step``. States and costates inside an interval are interpolated by cubic
-Hermite polynomials (their derivatives ``f`` and ``-H_x`` come from the model), inputs by the
-plan's own rule (linear or zero-order hold). The sweep is classical RK4 on those substeps with
-the coefficient matrices evaluated at substep ends and midpoints, global error ``O(max_step^4)``
-for smooth coefficients (exact coefficients for linear models; for the double integrator with
-``T = 5`` and ``max_step = 0.02`` the relative error of ``S(0)`` is below ``1e-9``). The forward
-part uses the same RK4 scheme; because the variational equation is linear, the RK4 step is a
-matrix ``M_j`` computed off-line, so on-line ``dx_j = Phi_j dx0`` reproduces RK4 (to
-round-off).
+Hermite polynomials (their derivatives ``f`` and ``-H_x`` come from the model, ``H_x`` with the
+reference term ``-2 Q x_r`` of a tracking OCP), inputs by the plan's own rule (linear or
+zero-order hold; a held input's interval uses its own input at both ends). The coefficient
+matrices are evaluated at substep starts, midpoints and ends. Two methods,
+``SweepSettings.method``:
+
+* ``"rk4"`` (default): classical RK4 of the Riccati equation on the substeps, global error
+  ``O(max_step^4)`` for smooth coefficients (exact coefficients for linear models; for the
+  double integrator with ``T = 5`` and ``max_step = 0.02`` the relative error of ``S(0)`` is
+  below ``1e-9``). The forward part uses the same RK4 scheme; because the variational
+  equation is linear, the RK4 step is a matrix ``M_j`` computed off-line, so on-line
+  ``dx_j = Phi_j dx0`` reproduces RK4 (to round-off). Explicit: the step must resolve the
+  Riccati equation's fastest rate (``2 |B S|`` near ``T``), or the sweep overflows.
+* ``"magnus"``: the sweep done on the transition matrix of the linear Hamiltonian system
+  ``d/dt [dx; dlam] = [[A, -B], [-C, -A']] [dx; dlam]`` (``dlam = S dx``). Each substep's
+  backward transition is ``exp(-Omega)`` with the fourth-order Magnus exponent
+  ``Omega = h/6 (H_0 + 4 H_m + H_1) - h^2/12 [H_0, H_1]`` (batched Taylor exponential with
+  scaling and squaring); ``S`` follows by the Moebius map
+  ``S_j = (Psi_21 + Psi_22 S_e)(Psi_11 + Psi_12 S_e)^-1`` from a later node ``e`` with
+  ``Psi`` the product of the substep transitions in between (Davison-Maki, restarted every
+  ``k`` substeps so that the blocks stay well conditioned, :data:`MOBIUS_MAX_COND`; the
+  sequential part is then a few dozen small steps), and the forward transition from the same
+  blocks: ``dx_j = X_j dx_e`` with ``X_j = Psi_11 + Psi_12 S_e``. Exact for piecewise-constant
+  coefficients at any step length, fourth order otherwise, and stable however stiff the
+  Riccati equation is: the step is chosen for the accuracy of the coefficients and of the
+  nodes the correction is interpolated on, not for stability.
 
 Input bounds (beyond the thesis, whose Assumption 2 excludes them), ``SweepSettings.variant``:
 
@@ -44,10 +62,19 @@ Input bounds (beyond the thesis, whose Assumption 2 excludes them), ``SweepSetti
   inputs at each time. This is the first-order sensitivity of the constrained optimum under
   strict complementarity (the active set does not change for small ``dx0``); the result is
   clipped to the box as a safeguard for free inputs pushed past a bound.
+  The OCP's input-only linear rows ``G_u u <= g`` (``OCP.G`` rows without a state part, e.g.
+  the wheel torques of :func:`rhc.ocp.differential_drive_rows`) are treated the same way: a
+  row active in the nominal plan (within ``active_tol``) is an equality of the correction,
+  ``G_A du = 0``, so with the active bounds ``C_A du = 0`` and ``Huu^-1`` becomes
+  ``Z (Z' Huu Z)^-1 Z'`` with ``Z`` a null-space basis of ``C_A``. The safeguard then also holds
+  the rows: the step from ``u*`` to the clipped input is shortened until no row is exceeded
+  (``u*`` itself satisfies them). Rows with a state part (wheel speeds) are state constraints
+  and are not part of the correction.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +88,12 @@ from rhc.plan import Plan, SolveStatus
 
 VARIANTS = ("unconstrained", "saturate", "active_set")
 """Correction variants; see the module docstring."""
+METHODS = ("rk4", "magnus")
+"""Integrators of the sweep; see the module docstring."""
+MOBIUS_MAX_COND = 1e5
+"""``"magnus"``: the Moebius map restarts from the current ``S`` every ``k`` substeps,
+``k = isqrt(M)`` first, divided by 4 while a block ``X_j`` has a 1-norm condition number
+above this (the map then loses at most about 5 of its 16 digits)."""
 
 
 @dataclass(frozen=True)
@@ -69,20 +102,25 @@ class SweepSettings:
 
     Attributes:
         variant: One of :data:`VARIANTS`.
-        max_step: Longest RK4 substep of the sweep and of the forward part, in s.
+        max_step: Longest substep of the sweep and of the forward part, in s (the correction's
+            nodes are the substep ends).
         active_tol: An input within this distance of a finite bound (input units) counts as
             active in the nominal plan (``"active_set"`` only).
+        method: Integrator of the sweep, one of :data:`METHODS`.
     """
 
     variant: str = "unconstrained"
     max_step: float = 0.02
     active_tol: float = 1e-6
+    method: str = "rk4"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(
                 f"SweepSettings.variant must be one of {VARIANTS}, got {self.variant!r}"
             )
+        if self.method not in METHODS:
+            raise ValueError(f"SweepSettings.method must be one of {METHODS}, got {self.method!r}")
         if not self.max_step > 0:
             raise ValueError(f"SweepSettings.max_step must be > 0 s, got {self.max_step}")
         if not self.active_tol >= 0:
@@ -131,9 +169,10 @@ class Hamiltonian:
         second = ca.vertcat(*[ca.vec(o) for o in outs[4:]])
         self.needs_costates = bool(ca.depends_on(second, lam))
         """True when the second derivatives depend on ``lam`` (nonlinear ``f``)."""
-        self._mapped: dict[int, ca.Function] = {}
-        self._sweep_memo: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]] | None = None
-        """Last sweep's coefficients and results (see :func:`prepare`)."""
+        self._mapped: dict[int, tuple[ca.Function, list[tuple[tuple[int, int], np.ndarray]]]] = {}
+        self._sweep_memo: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], str] | None = None
+        """Last sweep's coefficients, results and method (see :func:`prepare`)."""
+        self._reference_map: dict[int, ca.Function] = {}
         self._data_memo: dict[tuple[Any, ...], dict[str, Any]] = {}
         """Constant-coefficient case: :func:`prepare`'s arrays by (plan grid, settings, free
         masks); see :func:`prepare`."""
@@ -145,10 +184,25 @@ class Hamiltonian:
         ``Hxx (N, nx, nx)``, ``Hxu (N, nx, nu)``, ``Huu (N, nu, nu)``.
         """
         n = x.shape[0]
-        fn = self._mapped.get(n)
-        if fn is None:
+        mapped = self._mapped.get(n)
+        if mapped is None:
             fn = self.derivs.map(n)
-            self._mapped[n] = fn
+            # Where each output's structural nonzeros go in its dense column-major array: the
+            # DM -> NumPy conversion then copies only the nonzeros (the same values, and exact
+            # zeros elsewhere, as a dense conversion; several times faster on a long grid).
+            places = []
+            for i in range(fn.n_out()):
+                sp = fn.sparsity_out(i)
+                rows, cols = sp.get_triplet()
+                flat = np.ravel_multi_index(
+                    (np.asarray(rows, dtype=np.intp), np.asarray(cols, dtype=np.intp)),
+                    sp.shape,
+                    order="F",
+                )
+                places.append((sp.shape, flat))
+            mapped = (fn, places)
+            self._mapped[n] = mapped
+        fn, places = mapped
         res = fn(x.T, u.T, lam.T)
         nx, nu = self.ocp.model.nx, self.ocp.model.nu
         shapes = {
@@ -161,8 +215,10 @@ class Hamiltonian:
             "Huu": (nu, nu),
         }
         out = {}
-        for name, val in zip(shapes, res, strict=True):
-            arr = np.asarray(val, dtype=float)
+        for name, val, (shape, flat) in zip(shapes, res, places, strict=True):
+            arr = np.zeros(shape[0] * shape[1])
+            arr[flat] = val.nonzeros()
+            arr = arr.reshape(shape, order="F")
             shp = shapes[name]
             # CasADi stacks mapped matrix outputs horizontally: (rows, n * cols), column-major.
             cols = shp[1] if len(shp) == 2 else 1
@@ -188,6 +244,10 @@ class CorrectionData:
         u_lb: Lower input bound ``(nu,)`` (``-inf`` where none).
         u_ub: Upper input bound ``(nu,)``.
         sweep_time: Wall time of :func:`prepare` in s.
+        row_u: Input-only rows ``G_u (r, nu)`` the corrected input is held to (``"active_set"``
+            on an OCP with such rows; ``(0, nu)`` otherwise).
+        row_g: Their bounds ``g (r,)``.
+        active_rows: Masks ``(M+1, r)`` at ``t`` of the rows active in the nominal plan.
     """
 
     plan: Plan
@@ -202,6 +262,9 @@ class CorrectionData:
     u_lb: np.ndarray
     u_ub: np.ndarray
     sweep_time: float
+    row_u: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    row_g: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    active_rows: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
 
     def nodes_until(self, h: float) -> int:
         """Index of the first node at or after plan time ``h`` (clamped to the last node)."""
@@ -248,7 +311,33 @@ class Correction:
         u = u_nom + self.du_at(tau)
         if self.data.variant != "unconstrained":
             u = np.clip(u, self.data.u_lb, self.data.u_ub)
+        if self.data.row_u.shape[0]:
+            u = hold_rows(u_nom[None], u[None], self.data.row_u, self.data.row_g)[0]
         return u
+
+
+def input_rows(ocp: OCP) -> tuple[np.ndarray, np.ndarray]:
+    """The OCP's input-only linear rows: ``(G_u (r, nu), g (r,))`` of the rows of ``OCP.G``
+    without a state part (``r = 0`` when there are none)."""
+    nx, nu = ocp.model.nx, ocp.model.nu
+    if ocp.G is None or ocp.g is None:
+        return np.zeros((0, nu)), np.zeros(0)
+    sel = ~np.any(ocp.G[:, :nx] != 0, axis=1) & np.any(ocp.G[:, nx:] != 0, axis=1)
+    return np.array(ocp.G[sel, nx:]), np.array(ocp.g[sel])
+
+
+def hold_rows(u_nom: np.ndarray, u: np.ndarray, row_u: np.ndarray, row_g: np.ndarray) -> np.ndarray:
+    """``u* + s (u - u*)`` with the largest ``s`` in ``[0, 1]`` that keeps ``G_u u <= g``,
+    row by row of ``u_nom, u (n, nu)`` (``row_u (r, nu)``, ``row_g (r,)``). A convex
+    combination of ``u*`` and ``u``: a box both satisfy still holds. Elementwise arithmetic
+    only, so one row gives bit for bit what it gives inside a stack."""
+    step = u - u_nom
+    slack = row_g[None, :] - (u_nom[:, None, :] * row_u[None]).sum(axis=-1)  # (n, r)
+    rise = (step[:, None, :] * row_u[None]).sum(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(rise > 0, np.maximum(slack, 0.0) / rise, np.inf)
+    scale = np.minimum(1.0, ratio.min(axis=1, initial=np.inf))
+    return np.where((scale < 1.0)[:, None], u_nom + scale[:, None] * step, u)
 
 
 def _hermite(
@@ -265,13 +354,33 @@ def _hermite(
     return h00 * y0 + h10 * dt * d0 + h01 * y1 + h11 * dt * d1
 
 
-def _plan_costates(plan: Plan, ham: Hamiltonian) -> np.ndarray:
+def _plan_costates(plan: Plan, ham: Hamiltonian, t0: float) -> np.ndarray:
     if plan.lam is not None:
         return np.asarray(plan.lam, dtype=float)
     if not ham.needs_costates:
         # Linear model: the second derivatives of H do not depend on lam.
         return np.zeros_like(plan.x)
-    return costates_by_adjoint(ham.ocp, plan.t, plan.x, plan.u, plan.u_interp)
+    return costates_by_adjoint(ham.ocp, plan.t, plan.x, plan.u, plan.u_interp, t0=t0)
+
+
+def _slopes(
+    ham: Hamiltonian, t: np.ndarray, x: np.ndarray, u: np.ndarray, lam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(x', lam')`` ``(N, nx)`` each at ``N`` points of absolute times ``t (N,)`` in s:
+    ``f`` and ``-H_x``, the latter with ``+ 2 Q x_r(t)`` of a tracking OCP (``H`` of
+    :class:`Hamiltonian` is the regulation one; the reference shifts only ``H_x``, ``H_u``)."""
+    ev = ham.evaluate(x, u, lam)
+    lamdot = -ev["Hx"]
+    reference = ham.ocp.reference
+    if reference is not None:
+        n = len(t)
+        fn = ham._reference_map.get(n)
+        if fn is None:
+            fn = reference.fn.map(n)
+            ham._reference_map[n] = fn
+        x_ref = np.asarray(fn(np.asarray(t, dtype=float).reshape(1, -1))[0], dtype=float).T
+        lamdot = lamdot + 2.0 * x_ref @ np.asarray(ham.ocp.Q)
+    return ev["f"], lamdot
 
 
 def _masked_inverse(huu: np.ndarray, free: np.ndarray) -> np.ndarray:
@@ -290,6 +399,36 @@ def _masked_inverse(huu: np.ndarray, free: np.ndarray) -> np.ndarray:
         block = np.zeros((rows.size, huu.shape[1], huu.shape[2]))
         block[:, idx[:, None], idx[None, :]] = inv
         out[rows] = block
+    return out
+
+
+def _projected_inverse(
+    huu: np.ndarray, free: np.ndarray, active_rows: np.ndarray, row_u: np.ndarray
+) -> np.ndarray:
+    """``Z (Z' Huu Z)^-1 Z'`` per point, ``Z`` a null-space basis of the active constraints
+    (the unit rows of the inputs not ``free`` and the rows ``row_u (r, nu)`` marked in
+    ``active_rows (N, r)``); ``huu (N, nu, nu)``, ``free (N, nu)``. Without an active row it is
+    :func:`_masked_inverse`."""
+    if not active_rows.any():
+        return _masked_inverse(huu, free)
+    nu = huu.shape[1]
+    out = np.zeros_like(huu)
+    patterns, inverse = np.unique(
+        np.concatenate([free, active_rows], axis=1), axis=0, return_inverse=True
+    )
+    for k, pat in enumerate(patterns):
+        rows = np.flatnonzero(inverse.reshape(-1) == k)
+        held = np.concatenate([np.eye(nu)[~pat[:nu]], row_u[pat[nu:]]])
+        if held.shape[0] == 0:
+            out[rows] = np.linalg.inv(huu[rows])
+            continue
+        _, sing, vt = np.linalg.svd(held)
+        rank = int(np.sum(sing > 1e-12 * sing.max()))
+        z = vt[rank:].T  # (nu, nu - rank)
+        if z.shape[1] == 0:
+            continue  # every input held: du = 0
+        reduced = np.linalg.inv(z.T @ huu[rows] @ z)
+        out[rows] = z @ reduced @ z.T
     return out
 
 
@@ -352,7 +491,116 @@ def _sweep(
     return s_nodes, propagator, transition
 
 
-def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None) -> CorrectionData:
+EXPM_THETA = 0.25
+"""Batched exponential: matrices are scaled by ``2^-s`` to a 1-norm of at most this."""
+EXPM_DEGREE = 10
+"""Degree of the Taylor polynomial of the scaled exponential (truncation below ``1e-14``)."""
+
+
+def _expm_batch(a: np.ndarray) -> np.ndarray:
+    """``exp(a_i)`` for a stack ``a (n, k, k)``: Taylor polynomial of degree
+    :data:`EXPM_DEGREE` (Horner) of ``a / 2^s``, then ``s`` squarings, one ``s`` for the stack
+    (the largest 1-norm scaled to :data:`EXPM_THETA`); only matrix products, no solves."""
+    norm = float(np.abs(a).sum(axis=-2).max()) if a.size else 0.0
+    s = int(np.ceil(np.log2(norm / EXPM_THETA))) if norm > EXPM_THETA else 0
+    scaled = a / 2.0**s
+    eye = np.eye(a.shape[-1])
+    r = eye + scaled / EXPM_DEGREE
+    for d in range(EXPM_DEGREE - 1, 0, -1):
+        r = eye + (scaled @ r) / d
+    for _ in range(s):
+        r = r @ r
+    return r
+
+
+def _hamiltonian_matrix(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``[[A, -B], [-C, -A']]`` ``(n, 2nx, 2nx)`` from stacks ``(n, nx, nx)``."""
+    n, nx = a.shape[0], a.shape[1]
+    out = np.empty((n, 2 * nx, 2 * nx))
+    out[:, :nx, :nx] = a
+    np.negative(b, out=out[:, :nx, nx:])
+    np.negative(c, out=out[:, nx:, :nx])
+    np.negative(np.transpose(a, (0, 2, 1)), out=out[:, nx:, nx:])
+    return out
+
+
+def _sweep_magnus(
+    coefficients: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    p: np.ndarray,
+    nx: int,
+    m: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``"magnus"`` sweep (module docstring): same arguments and results as :func:`_sweep`
+    (``S (m+1, nx, nx)``, one-substep transitions ``(m, nx, nx)`` of ``dx``, their products
+    ``Phi (m+1, nx, nx)``), from the Hamiltonian system's transition matrices."""
+    a_mat, b_mat, c_mat, hsub = coefficients
+    ham = _hamiltonian_matrix(a_mat, b_mat, c_mat)
+    h0, hm, h1 = ham[:m], ham[m : 2 * m], ham[2 * m :]
+    hs = hsub[:, None, None]
+    omega = hs / 6.0 * (h0 + 4.0 * hm + h1) - hs**2 / 12.0 * (h0 @ h1 - h1 @ h0)
+    # psi[i]: [dx; dlam](t_i) = psi[i] [dx; dlam](t_{i+1}), the backward substep transition.
+    psi = _expm_batch(-omega)
+    k = max(1, math.isqrt(m))
+    while True:
+        out, cond = _mobius_groups(psi, p, nx, m, k)
+        if cond <= MOBIUS_MAX_COND or k == 1:
+            return out
+        k = max(1, k // 4)
+
+
+def _mobius_groups(
+    psi: np.ndarray, p: np.ndarray, nx: int, m: int, k: int
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], float]:
+    """:func:`_sweep_magnus`'s results from the substep transitions ``psi (m, 2nx, 2nx)``,
+    the Moebius map restarted every ``k`` substeps; also the largest 1-norm condition number
+    of the blocks ``X`` at the group starts (the farthest from their group's end)."""
+    n_groups = -(-m // k)
+    eye2 = np.eye(2 * nx)
+    # Groups of k substeps, the last one padded with identities (its extra nodes repeat t_M).
+    pad = np.broadcast_to(eye2, (n_groups * k - m, 2 * nx, 2 * nx))
+    grouped = np.concatenate([psi, pad]).reshape(n_groups, k, 2 * nx, 2 * nx)
+    # prod[g, r]: from the group's end node (g + 1) k back to its node g k + r.
+    prod = np.empty((n_groups, k + 1, 2 * nx, 2 * nx))
+    prod[:, k] = eye2
+    for r in range(k - 1, -1, -1):
+        prod[:, r] = grouped[:, r] @ prod[:, r + 1]
+    p11, p12 = prod[:, :, :nx, :nx], prod[:, :, :nx, nx:]
+    p21, p22 = prod[:, :, nx:, :nx], prod[:, :, nx:, nx:]
+    # Sequential part: S at the group ends, S(T) = 2P.
+    s_end = np.empty((n_groups, nx, nx))
+    s_next = 2.0 * p
+    for g in range(n_groups - 1, -1, -1):
+        s_end[g] = s_next
+        x0 = p11[g, 0] + p12[g, 0] @ s_next
+        s0 = (p21[g, 0] + p22[g, 0] @ s_next) @ np.linalg.inv(x0)
+        s_next = 0.5 * (s0 + s0.T)
+    # Every node at once: X = dx(node) / dx(group end), S = Y X^-1.
+    x_blk = p11 + p12 @ s_end[:, None]
+    x_inv = np.linalg.inv(x_blk)
+    cond = float(
+        np.max(np.abs(x_blk[:, 0]).sum(axis=-2).max(-1) * np.abs(x_inv[:, 0]).sum(axis=-2).max(-1))
+    )
+    s_blk = (p21 + p22 @ s_end[:, None]) @ x_inv
+    s_blk = 0.5 * (s_blk + np.transpose(s_blk, (0, 1, 3, 2)))
+    # Forward: dx(g k + r) = X[g, r] X[g, 0]^-1 dx(g k); across a group X[g, k] = I.
+    phi_start = np.empty((n_groups, nx, nx))
+    phi_start[0] = np.eye(nx)
+    for g in range(n_groups - 1):
+        phi_start[g + 1] = x_inv[g, 0] @ phi_start[g]
+    phi_blk = x_blk @ (x_inv[:, :1] @ phi_start[:, None])
+    step_blk = x_blk[:, 1:] @ x_inv[:, :-1]
+
+    def nodes(blk: np.ndarray) -> np.ndarray:  # (groups, k + 1, ...) -> nodes 0..m
+        return np.concatenate([blk[:, :k].reshape(-1, nx, nx), blk[-1, k:]])[: m + 1]
+
+    s_nodes = nodes(s_blk)
+    s_nodes[m] = 2.0 * p
+    return (s_nodes, step_blk.reshape(-1, nx, nx)[:m].copy(), nodes(phi_blk)), cond
+
+
+def prepare(
+    plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None, t0: float = 0.0
+) -> CorrectionData:
     """Off-line part: Hamiltonian derivatives along ``plan``, backward sweep, gains, propagators.
 
     Args:
@@ -360,6 +608,9 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
             from ``plan.lam``; for a linear model they are not needed.
         ham: Hamiltonian derivatives of the plan's OCP (build once, reuse).
         settings: Variant and numerics.
+        t0: Absolute time in s of the plan's start, the reference's clock (used only when
+            ``ham.ocp`` has a reference: the costates' slope ``-H_x`` has the term
+            ``2 Q x_r(t0 + t)``).
 
     Returns:
         The data :func:`correct` needs; ``sweep_time`` is this call's wall time in s.
@@ -391,10 +642,12 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     # same at every point of every plan; it is evaluated once, not along the refined grid.
     constant = ocp.model.is_linear and not ham.needs_costates
     if not constant:
-        lam = _plan_costates(plan, ham)
-        # Node derivatives for the Hermite interpolation of x and lam.
-        node = ham.evaluate(x, u, lam)
-        xdot, lamdot = node["f"], -node["Hx"]
+        lam = _plan_costates(plan, ham, t0)
+        # Node derivatives for the Hermite interpolation of x and lam: at the start and the end
+        # of each interval (a held input is the interval's own at both ends).
+        xdot0, lamdot0 = _slopes(ham, t0 + t[:-1], x[:-1], u[:-1], lam[:-1])
+        u_right = u[:-1] if plan.u_interp == "zoh" else u[1:]
+        xdot1, lamdot1 = _slopes(ham, t0 + t[1:], x[1:], u_right, lam[1:])
 
     # Substeps: plan interval i is split into n_i equal parts.
     dts = np.diff(t)
@@ -415,15 +668,19 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     else:
         ue = u[iv] + fr[:, None] * (u[iv + 1] - u[iv])
     lb, ub = ocp.lower_bound(), ocp.upper_bound()
+    row_u, row_g = input_rows(ocp)
     if settings.variant == "active_set":
         at_bound = (ue <= lb + settings.active_tol) | (ue >= ub - settings.active_tol)
         free = ~at_bound
+        active = ue @ row_u.T >= row_g - settings.active_tol  # (3m, r)
     else:
         free = np.ones_like(ue, dtype=bool)
+        row_u, row_g = row_u[:0], row_g[:0]
+        active = np.zeros((ue.shape[0], 0), dtype=bool)
     # Constant coefficients: everything below is a function of the plan grid, the settings and
-    # the free masks alone (the bounds, P and the derivatives are fixed on ``ham``), so equal
-    # inputs give the arrays of the earlier call, bit for bit.
-    memo_key = (t.tobytes(), settings, free.tobytes()) if constant else None
+    # the free and active-row masks alone (the bounds, rows, P and the derivatives are fixed on
+    # ``ham``), so equal inputs give the arrays of the earlier call, bit for bit.
+    memo_key = (t.tobytes(), settings, free.tobytes(), active.tobytes()) if constant else None
     kept = ham._data_memo.get(memo_key) if memo_key is not None else None
     if kept is not None:
         return CorrectionData(plan=plan, **kept, sweep_time=time.perf_counter() - start)
@@ -432,10 +689,10 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
         one = ham.evaluate(np.zeros((1, nx)), np.zeros((1, nu)), np.zeros((1, nx)))
         ev = {k: np.broadcast_to(v, (iv.size, *v.shape[1:])) for k, v in one.items()}
     else:
-        xe = _hermite(x[iv], x[iv + 1], xdot[iv], xdot[iv + 1], dts[iv], fr)
-        le = _hermite(lam[iv], lam[iv + 1], lamdot[iv], lamdot[iv + 1], dts[iv], fr)
+        xe = _hermite(x[iv], x[iv + 1], xdot0[iv], xdot1[iv], dts[iv], fr)
+        le = _hermite(lam[iv], lam[iv + 1], lamdot0[iv], lamdot1[iv], dts[iv], fr)
         ev = ham.evaluate(xe, ue, le)
-    w = _masked_inverse(ev["Huu"], free)
+    w = _projected_inverse(ev["Huu"], free, active, row_u)
     fu, hxu = ev["fu"], ev["Hxu"]
     hux = np.transpose(hxu, (0, 2, 1))
     a_mat = ev["fx"] - fu @ w @ hux
@@ -449,15 +706,25 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     # result is kept on ``ham`` and reused when the coefficients are bitwise equal.
     key = (a_mat, b_mat, c_mat, hsub)
     memo = ham._sweep_memo
-    if memo is not None and all(
-        k.shape == m_.shape and np.array_equal(k, m_) for k, m_ in zip(key, memo[0], strict=True)
+    if (
+        memo is not None
+        and memo[2] == settings.method
+        and all(
+            k.shape == m_.shape and np.array_equal(k, m_)
+            for k, m_ in zip(key, memo[0], strict=True)
+        )
     ):
         s_nodes, propagator, transition = memo[1]
     else:
-        s_nodes, propagator, transition = _sweep(key, np.asarray(ocp.P, dtype=float), nx, m)
+        sweep = _sweep if settings.method == "rk4" else _sweep_magnus
+        s_nodes, propagator, transition = sweep(key, np.asarray(ocp.P, dtype=float), nx, m)
         for arr in (s_nodes, propagator, transition):
             arr.setflags(write=False)
-        ham._sweep_memo = (tuple(np.array(k) for k in key), (s_nodes, propagator, transition))
+        ham._sweep_memo = (
+            tuple(np.array(k) for k in key),
+            (s_nodes, propagator, transition),
+            settings.method,
+        )
 
     # Gains at the nodes: node j < M uses the substep-start coefficients, node M the end.
     w_n = np.concatenate([w[:m], w[2 * m + m - 1 : 2 * m + m]])
@@ -465,6 +732,7 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
     hux_n = np.concatenate([hux[:m], hux[3 * m - 1 : 3 * m]])
     gain = w_n @ (hux_n + np.transpose(fu_n, (0, 2, 1)) @ s_nodes)
     free_n = np.concatenate([free[:m], free[3 * m - 1 : 3 * m]])
+    active_n = np.concatenate([active[:m], active[3 * m - 1 : 3 * m]])
     t_nodes = np.concatenate([t[interval] + frac0 * dts[interval], [t[-1]]])
 
     gain_transition = gain @ transition
@@ -474,7 +742,7 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
             "positive enough there); no neighbouring-extremal correction exists"
         )
 
-    for arr in (t_nodes, gain, free_n, gain_transition, lb, ub):
+    for arr in (t_nodes, gain, free_n, gain_transition, lb, ub, row_u, row_g, active_n):
         arr.setflags(write=False)
     fields = {
         "variant": settings.variant,
@@ -487,6 +755,9 @@ def prepare(plan: Plan, ham: Hamiltonian, settings: SweepSettings | None = None)
         "gain_transition": gain_transition,
         "u_lb": lb,
         "u_ub": ub,
+        "row_u": row_u,
+        "row_g": row_g,
+        "active_rows": active_n,
     }
     if memo_key is not None:
         if len(ham._data_memo) >= DATA_MEMO_SIZE:
