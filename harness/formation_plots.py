@@ -1,8 +1,8 @@
 """matplotlib figures of formation runs (the PNGs of a formation run folder).
 
 * ``formation_paths``: one panel per mode, every rover's off-axis point path in the plant's
-  rover colour from its start (dot) to its end (cross), the slots as rings and the desired
-  shape's polygon;
+  rover colour from its start (dot) to its end (cross), the slots at the end as rings (and
+  their paths dotted when the formation centre moves) and the desired shape's polygon;
 * ``formation_error``: the formation error (RMS over rover pairs, m) per period, one line per
   mode;
 * ``separation``: the smallest distance between two off-axis points per physics step (m), one
@@ -14,7 +14,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from harness.formation_runs import formation_error_series, shape_order
+import numpy as np
+
+from harness.formation_runs import formation_error_series, shape_order, slot_path
 
 MODE_STYLES = {"centralised": "-", "distributed": "--", "distributed_ideal": ":"}
 """Line style per mode in the time-history figures."""
@@ -32,7 +34,7 @@ def formation_figures(records: Mapping[str, Any], safe_distance: float = 0.0) ->
     first = next(iter(records.values()))
     n = first.n_rovers
     colors = rover_colors(n)
-    slots = first.log.slots.reshape(n, 4)[:, [0, 2]]
+    slots = slot_path(first.log)[-1]  # where the shape is at the end
     order = list(shape_order(slots))
     order.append(order[0])
     figs: dict[str, Any] = {}
@@ -40,7 +42,10 @@ def formation_figures(records: Mapping[str, Any], safe_distance: float = 0.0) ->
     fig, axes = plt.subplots(1, len(records), figsize=(4.5 * len(records), 4.5), squeeze=False)
     for ax, (mode, rec) in zip(axes[0], records.items(), strict=True):
         ax.plot(slots[order, 0], slots[order, 1], color="0.6", lw=0.8)
+        path = slot_path(rec.log)
         for i in range(n):
+            if np.ptp(path[:, i], axis=0).max() > 1e-9:  # a moving slot: its path, dotted
+                ax.plot(path[:, i, 0], path[:, i, 1], ":", color=colors[i], lw=0.8)
             px, py = rec.x[:, 4 * i], rec.x[:, 4 * i + 2]
             ax.plot(px, py, color=colors[i], lw=1.2)
             ax.plot(px[0], py[0], "o", color=colors[i], ms=4)

@@ -195,8 +195,8 @@ class FormationRecord:
 
     def save_npz(self, path: str | Path) -> None:
         """Every array of the run into one ``.npz`` (names as the attributes; the log's
-        period samples as ``t_period``, ``x_period``, ``u_period``; collisions ``(k, 3)``
-        rows ``(t s, i, j)``)."""
+        period samples as ``t_period``, ``x_period``, ``u_period``, the slots' positions then
+        as ``slot_path`` ``(K+1, N, 2)``; collisions ``(k, 3)`` rows ``(t s, i, j)``)."""
         lg = self.log
         np.savez_compressed(
             path,
@@ -208,6 +208,7 @@ class FormationRecord:
             x_period=lg.x,
             u_period=lg.u,
             slots=lg.slots,
+            slot_path=slot_path(lg),
             offsets=lg.offsets,
             min_separation=lg.min_separation,
             rover_contacts=lg.rover_contacts,
@@ -237,6 +238,16 @@ class FormationRecord:
             row.append(float(err[k]))
             rows.append(tuple(row))
         return StepTable(tuple(columns), tuple(rows))
+
+
+def slot_path(log: FormationLog) -> np.ndarray:
+    """The slots' positions ``(K+1, N, 2)`` m at the log's period starts ``log.t``: moving with
+    the formation centre's path (``log.slot_states``), or the fixed ``log.slots`` throughout."""
+    n = log.offsets.shape[0]
+    states = getattr(log, "slot_states", None)
+    if states is None:
+        states = np.tile(np.asarray(log.slots).reshape(1, 4 * n), (len(log.t), 1))
+    return np.asarray(states, dtype=float).reshape(-1, n, 4)[:, :, [0, 2]]
 
 
 def formation_error_series(x: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -278,7 +289,7 @@ def record_metrics(record: FormationRecord) -> dict[str, float]:
     out = formation_metrics(lg)
     n = record.n_rovers
     pos = lg.x[-1].reshape(n, 4)[:, [0, 2]]
-    final = np.hypot(*(pos - lg.slots.reshape(n, 4)[:, [0, 2]]).T)
+    final = np.hypot(*(pos - slot_path(lg)[-1]).T)
     for i in range(n):
         out[f"final_error_rover{i}"] = float(final[i])
         column = lg.solve_time[:, i]
@@ -344,8 +355,7 @@ def folder_files(
         f"# {title}\n\n"
         + tables.markdown_table(head, rows)
         + "\nPer rover: distance of its off-axis point from its slot at the end (m) and mean "
-        "solve time per period (s).\n\n"
-        + tables.markdown_table(rhead, rrows)
+        "solve time per period (s).\n\n" + tables.markdown_table(rhead, rrows)
     )
     files = {
         "results_table.md": md,

@@ -171,6 +171,31 @@ def test_rover_colours_sit_at_their_projected_positions(video, records):
                 np.testing.assert_allclose(got, want, atol=3.0, err_msg=f"{mode} rover{i} {index}")
 
 
+def test_the_slots_are_drawn_as_rings_in_their_rovers_colours(video, records):
+    _, path, settings = video
+    frames, _ = decode(path)
+    w, h = PANE
+    view = _view(records, settings)
+    try:
+        cam, fovy = view.camera, float(view.model.vis.global_.fovy)
+    finally:
+        view.close()
+    slots = next(iter(records.values())).log.slots.reshape(4, 4)[:, [0, 2]]
+    hues = [_hue([255 * c for c in col[:3]]) for col in rover_colors(4)]
+    angles = np.linspace(0.0, 2.0 * math.pi, 24, endpoint=False)
+    for k in range(len(records)):
+        hsv = cv2.cvtColor(frames[0][:, k * w : (k + 1) * w], cv2.COLOR_RGB2HSV).astype(float)
+        for i in range(4):
+            c = _pinhole((*slots[i], 0.0), cam.lookat, cam.distance, fovy, w, h) - 0.5
+            ring = np.round(c + 9.0 * np.column_stack([np.cos(angles), np.sin(angles)]))
+            px = hsv[ring[:, 1].astype(int), ring[:, 0].astype(int)]
+            dh = np.abs(px[:, 0] - hues[i])
+            own = (np.minimum(dh, 180 - dh) < 10) & (px[:, 1] > 100)
+            # a 9 px ring in the slot's rover colour around the projected slot (no rover
+            # stands on a slot at t = 0)
+            assert own.mean() > 0.7, (k, i, own.mean())
+
+
 def _step(rec, at: float) -> int:
     return int(np.searchsorted(rec.t, at, side="right") - 1)
 
@@ -189,6 +214,44 @@ def test_filmed_subset_draws_the_same_pixels_as_every_step(backend, records):
         lg.t.size < rec.t.size / 5 for lg, rec in zip(logs.values(), records.values(), strict=True)
     )
     pickle.loads(pickle.dumps(builder))  # plain data: it travels to render workers
+
+
+class _Frames:
+    """A frame sink that keeps copies of the raw RGB arrays (before any encoding)."""
+
+    def __init__(self, size):
+        self.size, self.frames = size, []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def write(self, frame):
+        self.frames.append(np.array(frame))
+
+
+def test_two_render_processes_draw_the_serial_frames(backend, records):
+    from harness.video.compose import frame_times
+    from harness.video.frames import render_frames
+
+    settings = VideoSettings(fps=5, size=(160, 120))
+    builder, logs = formation_builder(records, settings.fps)
+    tracks = [Track.of(m, lg) for m, lg in logs.items()]
+    times = frame_times(tracks, settings.fps)
+    sinks = []
+
+    def open_sink(size):
+        sinks.append(_Frames(size))
+        return sinks[-1]
+
+    assert render_frames(builder, tracks, settings, times, open_sink, procs=1)[1] == 1
+    assert render_frames(builder, tracks, settings, times, open_sink, procs=2)[1] == 2
+    serial, parallel = sinks
+    assert len(serial.frames) == len(parallel.frames) == 10
+    for i, (a, b) in enumerate(zip(serial.frames, parallel.frames, strict=True)):
+        assert np.array_equal(a, b), f"frame {i} differs between 1 and 2 render processes"
 
 
 def test_hud_series_are_the_recorded_formation_error_and_separation(records):
@@ -284,3 +347,15 @@ def test_chromium_plays_the_formation_video_to_the_end(video):
     assert result.get("error") is None, result
     assert "playing" in result["events"] and "ended" in result["events"]
     assert result["ended_at"] == pytest.approx(DURATION, abs=1e-3)
+
+
+def test_a_moving_formation_draws_its_slots_where_the_centre_path_has_them():
+    scenario = load_formation_with("formation_figure_eight_v1", {"run.duration": 1.0})
+    rec = record_formation(scenario, "centralised", 0)
+    _, runs = film_logs({"centralised": rec}, FPS)
+    run, states = runs["centralised"], rec.log.slot_states.reshape(-1, 4, 4)[:, :, [0, 2]]
+    assert np.ptp(states[:, 0], axis=0).max() > 0.01  # the slots do move
+    for k in (0, 3, 9):
+        np.testing.assert_array_equal(run.slots_at(rec.log.t[k]), states[k])
+        mid = 0.5 * (rec.log.t[k] + rec.log.t[k + 1])
+        np.testing.assert_allclose(run.slots_at(mid), 0.5 * (states[k] + states[k + 1]), atol=1e-12)

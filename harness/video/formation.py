@@ -3,13 +3,14 @@
 Each pane is the N-rover MuJoCo arena (:class:`harness.video.scenes.RoverReplayScene`, the
 rovers in the plant's colours, :func:`harness.plants.mujoco_formation.rover_colors`) posed
 from the run's logged ``qpos`` at the frame's simulated time and seen by the same overhead
-camera, framed on the union of all runs' off-axis points and the slots, so panes compare
+camera, framed on the union of all runs' off-axis points and slots, so panes compare
 position for position. Drawn into it:
 
 * every rover's trail (its off-axis point so far, in a darker shade of its colour, part of
   the 3-D scene as in the single-rover video);
-* the desired shape: each slot as a ring in its rover's colour with a white centre dot, and
-  the formation polygon (the slots in angular order about their centroid) in white;
+* the desired shape at the frame's time (it moves with the formation centre's path): each
+  slot as a ring in its rover's colour with a white centre dot, and the formation polygon
+  (the slots in angular order about their centroid) in white;
 * a head-up display: the mode, simulated time, the formation error then (RMS over all rover
   pairs of ``|p_i - p_j - (d_i - d_j)|``, m), the smallest distance between two off-axis
   points then and over the run so far (m), the collisions so far, and the plant failure or
@@ -37,7 +38,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from harness.formation_runs import formation_error_series, shape_order
+from harness.formation_runs import formation_error_series, shape_order, slot_path
 from harness.plants.mujoco_formation import rover_colors
 from harness.plants.rover_model import ROVER_NQ
 from harness.video.compose import (
@@ -83,6 +84,8 @@ class FilmedRun:
         separation: Smallest off-axis point distance ``(m,)`` m at each step.
         separation_so_far: Its running minimum from the start ``(m,)`` m.
         collision_times: First-contact time of each rover pair that touched, s, sorted.
+        slot_t: The period starts ``(K+1,)`` s; slot_xy: the slots there ``(K+1, N, 2)`` m
+            (moving with the formation centre's path, or fixed).
     """
 
     t: np.ndarray
@@ -90,6 +93,15 @@ class FilmedRun:
     separation: np.ndarray
     separation_so_far: np.ndarray
     collision_times: tuple[float, ...]
+    slot_t: np.ndarray
+    slot_xy: np.ndarray
+
+    def slots_at(self, at: float) -> np.ndarray:
+        """The slots ``(N, 2)`` m at ``at`` s, linear between the period starts (the centre's
+        path is smooth), held before the first and after the last."""
+        flat = self.slot_xy.reshape(self.slot_t.size, -1)
+        out = [np.interp(at, self.slot_t, flat[:, c]) for c in range(flat.shape[1])]
+        return np.array(out).reshape(-1, 2)
 
     def at(self, at: float) -> tuple[float, float, float, int]:
         """``(formation error, separation, separation so far, collisions)`` at ``at`` s
@@ -164,6 +176,8 @@ def film_logs(
             separation=sep[keep],
             separation_so_far=np.minimum.accumulate(sep)[keep],
             collision_times=tuple(sorted(float(c[0]) for c in rec.log.collisions)),
+            slot_t=np.asarray(rec.log.t, dtype=float),
+            slot_xy=slot_path(rec.log),
         )
     return logs, runs
 
@@ -173,14 +187,12 @@ class FormationViewBuilder:
     """A :class:`~harness.video.compose.ViewBuilder` of a formation comparison.
 
     Attributes:
-        slots: Slot positions ``(N, 2)`` m (rover ``i``'s slot is row ``i``).
-        runs: ``mode -> FilmedRun`` (the HUD series), the panes' labels.
+        runs: ``mode -> FilmedRun`` (the HUD series and the slots), the panes' labels.
         centre: The formation centre ``(x, y)`` m (the arena's target mark).
         arena_half_size: Floor half size in m.
         geometry: A ``RoverGeometry`` (None: the default rover).
     """
 
-    slots: np.ndarray
     runs: Mapping[str, FilmedRun]
     centre: tuple[float, float] = (0.0, 0.0)
     arena_half_size: float = 4.0
@@ -207,11 +219,10 @@ class FormationView:
         if not tracks:
             raise ValueError("need at least one run to render, got none")
         self.settings, self.tracks = settings, list(tracks)
-        self.slots = np.asarray(builder.slots, dtype=float).reshape(-1, 2)
-        self.n = self.slots.shape[0]
         missing = [tr.label for tr in self.tracks if tr.label not in builder.runs]
         if missing:
             raise ValueError(f"no HUD series for the run(s) {missing}")
+        self.n = int(builder.runs[self.tracks[0].label].slot_xy.shape[1])
         for tr in self.tracks:
             if tr.qpos.shape[1] != ROVER_NQ * self.n or tr.x.shape[1] != 4 * self.n:
                 raise ValueError(
@@ -230,9 +241,10 @@ class FormationView:
         gl.offwidth, gl.offheight = max(gl.offwidth, w), max(gl.offheight, h)
         self.t0, self.t_end = time_span(self.tracks)
         union = np.vstack([tr.x[:, c] for tr in self.tracks for c in self._xy_columns()])
+        slots = [run.slot_xy.reshape(-1, 2) for run in self.runs]
         band = min(0.6, (HUD_PX + 8) / h)
         self.camera = framing_camera(
-            self.model, np.vstack([union, self.slots]), w / h, settings.margin, band
+            self.model, np.vstack([union, *slots]), w / h, settings.margin, band
         )
         if settings.trail_radius is not None:
             self.trail_radius = float(settings.trail_radius)
@@ -251,7 +263,7 @@ class FormationView:
             reflections=settings.reflections,
         )
         self.renderer.skybox = not floor_fills_view(self.model, self.camera, w / h)
-        self.order = shape_order(self.slots)
+        self.order = shape_order(self.runs[0].slot_xy[0])
 
     def _xy_columns(self) -> list[list[int]]:
         """Per rover the state columns of its off-axis point ``(x, y)``."""
@@ -303,7 +315,7 @@ class FormationView:
 
     def _decorate(self, pane: np.ndarray, track: Track, run: FilmedRun, at: float) -> None:
         w, h = self.settings.size
-        world = np.column_stack([self.slots, np.zeros(self.n)])
+        world = np.column_stack([run.slots_at(at), np.zeros(self.n)])
         px = world_to_pixel(self.renderer.scene, w, h, world)
         draw_shape(pane, px, self.order, self.colors)
         err, sep, sep_min, hits = run.at(at)
@@ -374,11 +386,10 @@ def formation_builder(
     records: Mapping[str, Any], fps: int, keep_all: bool = False
 ) -> tuple[FormationViewBuilder, dict[str, _FilmLog]]:
     """The view builder and the filmed logs of ``records`` (mode -> FormationRecord: its
-    ``log.slots``, ``centre``, ``floor_half_size`` and ``geometry`` set the scene)."""
+    ``centre``, ``floor_half_size`` and ``geometry`` set the scene)."""
     logs, runs = film_logs(records, fps, keep_all)
     first = next(iter(records.values()))
     builder = FormationViewBuilder(
-        slots=np.asarray(first.log.slots, dtype=float).reshape(-1, 4)[:, [0, 2]],
         runs=runs,
         centre=(float(first.centre[0]), float(first.centre[1])),
         arena_half_size=float(first.floor_half_size),
