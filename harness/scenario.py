@@ -1146,24 +1146,16 @@ def _parse_estimator(
     observed = [m for m in controller.modes if offset_free.split_mode(m)[1]]
     if not observed:
         return settings
-    if not model.is_linear:
-        raise FieldError(
-            "controller.modes",
-            f"found {observed[0]!r} with the nonlinear model {model.name!r}; expected a linear "
-            "nominal model for the observer modes",
-        )
-    if ocp.u_lb is not None or ocp.u_ub is not None:
-        raise FieldError(
-            "controller.modes",
-            f"found {observed[0]!r} with ocp.u_min / ocp.u_max; expected no input box for the "
-            "observer modes (their target u_s would move it)",
-        )
-    a, b = model.linearize_origin()
+    boxed = any(b is not None and bool(np.any(np.isfinite(b))) for b in (ocp.u_lb, ocp.u_ub))
     try:
         chosen = settings or estimation.EstimatorSettings()
-        estimation.design(a, b, ocp.Q_array, ocp.R_array, controller.period, chosen)
+        offset_free.check_design(
+            model, boxed, observed, ocp.Q_array, ocp.R_array, controller.period, chosen
+        )
     except estimation.EstimatorError as err:
         where = join_path("estimator", err.field) if err.field else "estimator"
+        if not err.field and "+observer" in err.detail:  # a mode this model cannot have
+            where = "controller.modes"
         raise FieldError(where, err.detail) from None
     return settings
 

@@ -9,6 +9,9 @@ Each period the disturbance estimate ``d_k`` (:mod:`rhc.estimation`) enters
   prediction is ``F(x_k, u) + Gamma_d d_k`` (:class:`AugmentedPredictor`), which the
   neighbouring-extremal correction of ``corrected+observer`` then measures its ``dx0`` against.
 
+A nonlinear model or an OCP with an input box takes :mod:`rhc.offset_free_nl` instead (an
+extended Kalman filter, the box-aware target and an NLP of ``f(x, u + d)``).
+
 The inner controller is the thesis mode itself (:func:`rhc.controller.make_controller`), so
 timing, deadlines and fallbacks are exactly the thesis's. ``docs/methods.md`` ("Offset-free
 RHC") states how this composes with Algorithm 1.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -30,6 +34,8 @@ from rhc.controller import (
     PeriodPredictor,
     PlanInput,
 )
+from rhc.models import NominalModel
+from rhc.ocp import OCP
 from rhc.plan import Plan
 from rhc.solvers.base import OCPSolver
 
@@ -303,21 +309,63 @@ def design_for(
     return estimation.design(a, b, ocp.Q, ocp.R, period, settings)
 
 
+def needs_nonlinear_path(ocp: OCP) -> bool:
+    """Whether the observer modes of ``ocp`` take :mod:`rhc.offset_free_nl` (a nonlinear model or
+    an input box) rather than the shifted coordinates of this module."""
+    return not ocp.model.is_linear or ocp.has_input_bounds
+
+
+def check_design(
+    model: NominalModel,
+    boxed: bool,
+    modes: Sequence[str],
+    q: np.ndarray,
+    r: np.ndarray,
+    period: float,
+    settings: estimation.EstimatorSettings,
+) -> None:
+    """Design-time check of the observer ``modes`` for ``model`` (with an input box when
+    ``boxed``), weights ``q``, ``r`` and the period (what a scenario file is checked for).
+
+    Raises:
+        EstimatorError: the design fails (field of ``settings``), or a mode is not supported
+            for this model (field ``""``, the mode named).
+    """
+    if model.is_linear and not boxed:
+        a, b = model.linearize_origin()
+        estimation.design(a, b, q, r, period, settings)
+        return
+    from rhc.offset_free_nl import check_nonlinear_settings, check_operating_point
+
+    for mode in modes:
+        check_nonlinear_settings(mode, settings)
+    check_operating_point(model.f, model.linearize, period)
+
+
 def make_offset_free(
     settings: ControllerSettings,
     solver: OCPSolver,
     estimator: estimation.EstimatorSettings | None,
-) -> OffsetFreeController:
-    """The ``<mode>+observer`` controller of ``settings.mode`` (see the module docstring).
+) -> Controller:
+    """The ``<mode>+observer`` controller of ``settings.mode`` (see the module docstring); for a
+    nonlinear model or an OCP with an input box the one of
+    :func:`rhc.offset_free_nl.make_nonlinear_offset_free`.
 
     Raises:
-        ValueError: see :func:`design_for`.
+        ValueError: see :func:`design_for` and
+            :func:`rhc.offset_free_nl.make_nonlinear_offset_free`.
     """
     from rhc.controller import PredictAheadController, make_controller
 
     base, observed = split_mode(settings.mode)
     if not observed:
         raise ValueError(f"mode {settings.mode!r} is not an observer mode (…{SUFFIX})")
+    if needs_nonlinear_path(solver.ocp):
+        from rhc.offset_free_nl import make_nonlinear_offset_free
+
+        return make_nonlinear_offset_free(
+            settings, solver, estimator or estimation.EstimatorSettings()
+        )
     est_design = design_for(solver, settings.period, estimator or estimation.EstimatorSettings())
     shifted = ShiftedSolver(solver)
     inner = make_controller(dataclasses.replace(settings, mode=base), shifted)

@@ -69,7 +69,8 @@ def test_scenario_reports_a_failed_design_in_one_line():
     boxed = text.replace(
         'terminal = "lyapunov"', 'terminal = "lyapunov"\nu_min = -1.0\nu_max = 1.0'
     )
-    with pytest.raises(ScenarioError, match=r"controller\.modes: .*no input box"):
+    # with a box the observer modes take the extended Kalman filter (tests/test_offset_free_nl)
+    with pytest.raises(ScenarioError, match=r"estimator\.kind: found 'luenberger'; expected"):
         parse_scenario(boxed, "bad.toml")
 
 
