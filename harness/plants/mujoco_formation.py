@@ -212,7 +212,10 @@ def _add_sensors(scene: mjcf.RootElement, names: list[str]) -> None:
             obj = scene.find(element, f"{rover}/{target}")
             if obj is None:
                 raise ValueError(f"the rover model has no {element} named {target!r}")
-            scene.sensor.add(kind, name=f"{rover}_{name}", objtype=objtype, objname=obj)
+            if objtype is None:  # a joint sensor
+                scene.sensor.add(kind, name=f"{rover}_{name}", joint=obj)
+            else:
+                scene.sensor.add(kind, name=f"{rover}_{name}", objtype=objtype, objname=obj)
 
 
 class FormationPhysics(SteppedPhysics):
