@@ -16,9 +16,15 @@ from rhc.arrays import readonly_copy
 
 
 class SolveStatus(StrEnum):
-    """Outcome of a solve. Only ``OPTIMAL`` counts as success."""
+    """Outcome of a solve. ``OPTIMAL`` and ``ITERATE`` count as success (a plan to apply)."""
 
     OPTIMAL = "optimal"
+    """The solver's convergence test passed."""
+    ITERATE = "iterate"
+    """A usable iterate of a method that stops before convergence by design (one SQP step
+    of real-time iteration): it holds the constraints the step keeps (for ``"rti"`` the box
+    and the linear rows at the nodes) but is not shown optimal; the plan's ``multipliers``
+    say how far it moved (``"rti"``: ``step_norm``)."""
     MAX_ITER = "max_iter"
     INFEASIBLE = "infeasible"
     FAILED = "failed"
@@ -102,8 +108,8 @@ class Plan:
 
     @property
     def success(self) -> bool:
-        """True when the solver reported an optimum."""
-        return self.status is SolveStatus.OPTIMAL
+        """True when the plan is to be applied: an optimum or a usable iterate."""
+        return self.status is SolveStatus.OPTIMAL or self.status is SolveStatus.ITERATE
 
     @property
     def horizon(self) -> float:

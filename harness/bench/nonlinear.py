@@ -3,10 +3,11 @@
 Rows (all measured side by side in one process, the timed calls interleaved state by state):
 
 * full IPOPT solve (``"nmpc"``, warm-started from the shifted plan) vs one RTI period
-  (preparation + feedback) on the same NLP, and the feedback phase alone; targets: RTI at
-  least 20x faster, feedback median <= 100 us;
-* the feedback QP handed to DAQP (the RTI's choice), OSQP and qpOASES -- the measurement the
-  choice of DAQP rests on;
+  (preparation + feedback) on the same NLP, and the feedback phase alone, in CPU time of this
+  process (``clock = "cpu"``; the wall-clock medians ride along as ``wall_median_s`` and
+  ``wall_speedup_vs_ipopt``); targets: RTI at least 20x faster, feedback median <= 100 us;
+* the feedback QP handed to DAQP (the RTI's choice; from an empty working set, as in the
+  feedback), OSQP and qpOASES -- the measurement the choice of DAQP rests on;
 * the on-line part of ``corrected`` (:func:`rhc.extremal.correct`) and of ``advanced_step``
   (the sensitivity update) vs the full NMPC solve; target <= 10 %;
 * the closed loop with ``rti`` on the MuJoCo rover: real-time factor (simulated time over the
@@ -20,6 +21,7 @@ States: the nodes of an ideal NMPC closed loop on the nominal model from the sce
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -48,6 +50,14 @@ def _loop_states(setup: Any, n: int) -> list[np.ndarray]:
         plan = setup.solver.solve(x, warm_start=plan)
         x = step(x, lambda tau, p=plan: p.u_at(tau))
     return out
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
+    """``(fn(), CPU time, wall time)`` of one call, in s. The ratio rows use the CPU time of
+    this process, which a loaded machine inflates less than the wall time."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    out = fn()
+    return out, time.process_time() - cpu, time.perf_counter() - wall
 
 
 def _osqp_solver(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, up: np.ndarray):
@@ -87,24 +97,28 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
     sweep = scenario.controller.settings("corrected").sweep_settings()
     qp_opts = {"printLevel": "none", "error_on_fail": False}
     t_ipopt, t_prep, t_fb, t_daqp, t_osqp, t_qpoases, t_corr, t_as = ([] for _ in range(8))
+    wall_ipopt, wall_prep, wall_fb = [], [], []
+    cold = None  # DAQP's working set emptied before its timed solve, as in the feedback
     prev = nmpc.solve(states[0])
     prev_rti = prev
     qpoases = None
     rng = np.random.default_rng(0)
     for x in states[1:]:
-        start = time.perf_counter()
-        plan = nmpc.solve(x, warm_start=prev)
-        t_ipopt.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        rti.prepare(prev_rti, x_guess=x)
-        t_prep.append(time.perf_counter() - start)
-        fb = rti.feedback(x)
-        t_fb.append(fb.solve_time)
+        plan, cpu, wall = _timed(lambda: nmpc.solve(x, warm_start=prev))  # noqa: B023
+        t_ipopt.append(cpu)
+        wall_ipopt.append(wall)
+        _, cpu, wall = _timed(lambda: rti.prepare(prev_rti, x_guess=x))  # noqa: B023
+        t_prep.append(cpu)
+        wall_prep.append(wall)
+        fb, cpu, wall = _timed(lambda: rti.feedback(x))  # noqa: B023
+        t_fb.append(cpu)
+        wall_fb.append(wall)
         # the same feedback QP by three solvers
         hq, fq, aq, lo, up = rti.condensed_qp(x)
-        m_daqp = rti._prepared.model  # the workspace the feedback used (set up in prepare)
+        m_daqp = rti.qp_model()  # the workspace the feedback used (set up in prepare)
+        cold = np.zeros(up.size, dtype=np.intc) if cold is None else cold
         start = time.perf_counter()
-        m_daqp.update(f=fq, bupper=up, blower=lo)
+        m_daqp.update(f=fq, bupper=up, blower=lo, sense=cold)
         m_daqp.solve()
         t_daqp.append(time.perf_counter() - start)
         prob = _osqp_solver(hq, fq, aq, lo, up)
@@ -140,20 +154,36 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
     ipopt_s = summarize_samples(t_ipopt)
     per_period = summarize_samples(np.add(t_prep, t_fb))
     fb_s = summarize_samples(t_fb)
-    res.add(sec, "full NMPC solve (IPOPT, shifted warm start)", ipopt_s)
+    res.add(
+        sec,
+        "full NMPC solve (IPOPT, shifted warm start)",
+        ipopt_s,
+        clock="cpu",
+        wall_median_s=float(np.median(wall_ipopt)),
+    )
     speedup = ipopt_s.median / per_period.median
     res.add(
         sec,
         "RTI per period (preparation + feedback)",
         per_period,
+        clock="cpu",
         speedup_vs_ipopt=speedup,
+        wall_speedup_vs_ipopt=float(np.median(wall_ipopt) / np.median(np.add(wall_prep, wall_fb))),
         target_met=bool(speedup >= TARGET_RTI_SPEEDUP),
     )
-    res.add(sec, "RTI preparation phase", summarize_samples(t_prep))
+    res.add(
+        sec,
+        "RTI preparation phase",
+        summarize_samples(t_prep),
+        clock="cpu",
+        wall_median_s=float(np.median(wall_prep)),
+    )
     res.add(
         sec,
         "RTI feedback phase",
         fb_s,
+        clock="cpu",
+        wall_median_s=float(np.median(wall_fb)),
         target_met=bool(fb_s.median <= TARGET_FEEDBACK_S),
     )
     daqp_s = summarize_samples(t_daqp)

@@ -4,31 +4,55 @@ One SQP step of the :class:`~rhc.solvers.shooting.ShootingNLP` per control perio
 
 * :meth:`RTISolver.prepare` -- before the state is known (while the previous input runs):
   the linearisation point is the previous plan shifted by ``warm_start_shift`` (shift
-  initialisation); the RK4 step is linearised (``A_k``, ``B_k``, defects ``c_k``), the stage
-  cost's gradient taken by CasADi, the QP Hessian either the constant Gauss-Newton
-  ``blockdiag(2Q, 2R) h`` (``hessian = "gauss_newton"``, the default, acados' default) or the
-  stage cost's exact Hessian with each block projected onto the matrices with eigenvalues
-  ``>= hessian_min_eig`` (``"exact"``, acados' ``PROJECT`` regularisation); constraint
-  curvature is left out in both. The QP is condensed onto
-  the input steps ``du (N nu,)``:
+  initialisation). One CasADi SX function, evaluated once per period into preallocated
+  arrays (``Function.buffer``, no conversions), linearises the RK4 step of every interval
+  (``A_k``, ``B_k``, defects ``c_k``), takes the stage costs' gradients (and, for
+  ``hessian = "exact"``, their Hessians) and runs the condensing recursion
+  ``[Phi | Gam | cc]_{k+1} = A_k [Phi | Gam | cc]_k + [0 | B_k e_k | c_k]`` on the Jacobians'
+  sparsity, and forms the linear rows and bounds of the condensed QP (each pair of rows
+  ``G_j = -G_i``, as the wheel limits come, merged into one two-sided row, :func:`paired_rows`:
+  the same feasible set, half the rows for DAQP). The QP Hessian is either the constant
+  Gauss-Newton ``blockdiag(2Q, 2R) h``
+  (``"gauss_newton"``, the default, acados' default) or the stage cost's exact Hessian with
+  each block projected onto the matrices with eigenvalues ``>= hessian_min_eig``
+  (``"exact"``, acados' ``PROJECT`` regularisation); constraint curvature is left out in
+  both. NumPy then forms the condensed QP on the input steps ``du (N nu,)`` with a few dense
+  products (no loop over the stages):
   ``dx = Phi d0 + Gam du + cc``, ``min 0.5 du'Hc du + (gc0 + Gc d0)'du`` subject to the box
-  on ``U + du`` and the linear rows ``A_c du <= b0 - E d0``. The DAQP workspace is set up
-  (``Hc`` factorised) here.
+  on ``U + du`` and the linear rows ``lower - E d0 <= A_c du <= upper - E d0``, and loads it
+  into the one DAQP workspace of the solver (``Hc`` factorised; the workspace is allocated
+  once, at the first preparation, and updated in place after that, from an empty active set
+  as a fresh one would start). A plan of the solver's own grid shifted by a whole number of
+  intervals (the RTI's own plans at ``shift = h = T / N``) is shifted by index, without
+  sampling. No C compiler is needed: CasADi's SX virtual machine evaluates the function
+  (JIT-compiling it measured 75 -> 17 us per evaluation for 26 s of gcc at construction,
+  docs/results_nonlinear.md).
 * :meth:`RTISolver.feedback` -- once the state ``x0`` is measured: ``d0 = x0 - X_0``, the
-  QP's linear term and bounds updated (two matrix-vector products), DAQP solved, the new
-  iterate ``(X + dx, U + du)`` returned as the plan.
+  QP's linear term and bounds ``[f; upper; lower] = qp0 + qp_d0 d0`` (one matrix-vector
+  product), DAQP solved, the new iterate ``(X + dx, U + du)``, ``dx = [Phi | Gam | cc]
+  [d0; du; 1]``, returned as the plan.
+
+**Status.** A feedback plan is one SQP step, not a converged solve: its status is
+``"iterate"`` (:attr:`~rhc.plan.SolveStatus.ITERATE`, a usable plan) unless the step itself,
+``max |[dx; du]|`` with ``dx_0 = d0``, is at most ``converged_tol``: then the linearisation
+point satisfies the NLP's KKT conditions to first order (a zero step of the QP means zero
+continuity defects, the linear rows held and the Lagrangian's gradient zero whatever the QP
+Hessian) and the status is ``"optimal"``. ``multipliers["step_norm"]`` holds that norm,
+``multipliers["defect_norm"]`` the largest continuity defect at the linearisation point.
 
 Iterated from a fixed ``x0`` (``warm_start_shift = 0`` and the previous RTI plan as the warm
 start) this is a full-step SQP whose fixed point is the KKT point of the NLP that
-``"nmpc"`` solves with IPOPT (tests/test_nmpc.py). QP solver: DAQP (dense dual active set),
-chosen by measurement over OSQP and qpOASES on this condensed QP (docs/results_nonlinear.md).
-Not supported (refused at construction): the terminal set and the terminal equality.
+``"nmpc"`` solves with IPOPT (tests/test_nmpc.py, tests/test_rti.py). QP solver: DAQP (dense
+dual active set), chosen by measurement over OSQP and qpOASES on this condensed QP
+(docs/results_nonlinear.md). Not supported (refused at construction): the terminal set and
+the terminal equality.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import daqp
@@ -65,12 +89,16 @@ class RTISettings:
     convergence slower, the preparation cheaper)."""
     qp_max_iter: int = 1000
     """DAQP iteration limit."""
+    converged_tol: float = 1e-8
+    """Largest SQP step ``max |[dx; du]|`` (model units) of a plan reported ``"optimal"``;
+    a larger step is reported ``"iterate"`` (> 0)."""
 
     def __post_init__(self) -> None:
         check_int(self, "n_intervals", 1, SHOOTING_MAX_INTERVALS)
         check_int(self, "rk4_substeps", 1, 1000)
         check_int(self, "qp_max_iter", 1, 10**6)
         check_positive(self, "hessian_min_eig")
+        check_positive(self, "converged_tol")
         check_choice(self, "hessian", HESSIANS)
         check_shift(self)
 
@@ -80,23 +108,42 @@ class _Prepared:
     """The condensed QP of one linearisation point (see the module docstring)."""
 
     x_lin: np.ndarray  # (N + 1, nx)
-    u_lin: np.ndarray  # (N, nu)
-    phi: np.ndarray  # ((N + 1) nx, nx)
-    gam: np.ndarray  # ((N + 1) nx, N nu)
-    cc: np.ndarray  # ((N + 1) nx,)
-    gc0: np.ndarray  # (N nu,)
-    gc: np.ndarray  # (N nu, nx)
-    b0: np.ndarray  # (m,)
-    e: np.ndarray  # (m, nx)
-    bu: np.ndarray  # (N nu + m,) upper bounds at d0 = 0
-    bl: np.ndarray  # (N nu + m,)
+    u_plan: np.ndarray  # (N + 1, nu): U with its last row repeated (the plan's end node)
+    r: np.ndarray  # ((N + 1) nx, nx + N nu + 1): [Phi | Gam | cc]
+    qp0: np.ndarray  # (N nu + 2 (N nu + m),): [gc0; upper; lower] at d0 = 0 (+-BIG: none)
+    qp_d0: np.ndarray  # (N nu + 2 (N nu + m), nx): their d0 part, [Gc; D]
     cost_lin: float  # objective at the linearisation point plus c0 (its d0-free constant)
     c1: np.ndarray  # (nx,) linear and
     c2: np.ndarray  # (nx, nx) quadratic d0 terms of the objective's constant
     hc: np.ndarray  # condensed Hessian (N nu, N nu)
     a_c: np.ndarray  # condensed linear rows (m, N nu)
-    model: daqp.Model
+    defect_norm: float  # largest continuity defect |c_k| at the linearisation point
     time: float
+
+
+def paired_rows(g_mat: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of ``G`` in ``rows`` with each pair ``G_j = -G_i`` merged into one two-sided
+    row: ``(kept, partner)``, ``partner[p]`` the index of the negated row of ``kept[p]``
+    (``-1``: none), so that ``G_i z <= g_i`` and ``G_j z <= g_j`` become
+    ``-g_j <= G_i z <= g_i`` (the same feasible set, half the rows for the QP solver)."""
+    kept: list[int] = []
+    partner: list[int] = []
+    taken: set[int] = set()
+    for i in rows.tolist():
+        if i in taken:
+            continue
+        match = next(
+            (
+                j
+                for j in rows.tolist()
+                if j != i and j not in taken and np.array_equal(g_mat[j], -g_mat[i])
+            ),
+            -1,
+        )
+        kept.append(i)
+        partner.append(match)
+        taken.update((i, match))
+    return np.array(kept, dtype=int), np.array(partner, dtype=int)
 
 
 class RTISolver:
@@ -129,48 +176,209 @@ class RTISolver:
         self.settings = settings
         self.nlp = ShootingNLP(ocp, settings.n_intervals, settings.rk4_substeps)
         self.t_grid = self.nlp.t_grid
-        self._lin = self._linearisation(settings.hessian == "exact").map(settings.n_intervals)
-        self._gn_hess = self._gauss_newton_hessian()
-        self._placement_groups = self._group_placements()
-        self._prepared: _Prepared | None = None
-        nu, n = ocp.model.nu, settings.n_intervals
-        self._lo = np.tile(np.clip(ocp.lower_bound(), -BIG, BIG), n)
-        self._hi = np.tile(np.clip(ocp.upper_bound(), -BIG, BIG), n)
+        self._t_readonly = np.array(self.t_grid, dtype=float)
+        self._t_readonly.setflags(write=False)
+        nx, nu, n = self.nlp.nx, self.nlp.nu, settings.n_intervals
+        self._exact = settings.hessian == "exact"
         self._n_du = n * nu
+        self._n_col = nx + n * nu + 1
+        self._hxx, self._huu = self._gauss_newton_blocks()
+        self._bind(self._preparation_function(self._exact))
+        self._sense = np.zeros(self._n_du + self._m, dtype=np.intc)
+        self._u_lo, self._u_hi = ocp.lower_bound(), ocp.upper_bound()
+        self._step_in = np.ones(self._n_col)  # [d0; du; 1], the feedback's work vector
+        self._u_plan_rows = np.minimum(np.arange(n + 1), n - 1)
+        self._u_plan_index = self._u_plan_rows[:, None] * nu + np.arange(nu)
+        self._model: daqp.Model | None = None
+        self._prepared: _Prepared | None = None
 
-    def _group_placements(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """The placements of the linear rows grouped by row set: ``(rows, x_nodes, u_nodes)``."""
-        groups: dict[tuple[int, ...], list[tuple[int, int]]] = {}
-        for pl in self.nlp.placements:
-            groups.setdefault(tuple(pl.rows.tolist()), []).append((pl.x_node, pl.u_node))
-        return [
-            (np.array(rows), np.array([j for j, _ in nodes]), np.array([k for _, k in nodes]))
-            for rows, nodes in groups.items()
-        ]
+    # ------------------------------------------------------------------ construction
+    def _preparation_function(self, exact_hessian: bool) -> ca.Function:
+        """The whole preparation up to the dense products, as one SX function.
 
-    def _linearisation(self, exact_hessian: bool) -> ca.Function:
-        """``(x, u, t) -> (x_next, A, B, cost, grad[, Hessian])`` of one interval."""
-        nx, nu = self.nlp.nx, self.nlp.nu
+        ``(X (nx, N + 1), U (nu, N), t0) -> (R, gx, gu, scalars, A_c', b, D'[, hess])``,
+        all dense: ``R ((N + 1) nx, nx + N nu + 1) = [Phi | Gam | cc]`` stacked over the
+        nodes; ``gx (nx, N + 1)``, ``gu (nu, N)``: the objective's gradient (the stage costs',
+        then the terminal ``2P (X_N - x_r(t0 + T))``); ``scalars``: the objective at
+        ``(X, U)`` and the largest continuity defect; ``A_c' (N nu, m)``: the condensed
+        linear rows ``A_c du + E d0`` (pairs ``G_j = -G_i`` as one two-sided row,
+        :func:`paired_rows`); ``b = [upper; lower] (2 (N nu + m),)``: the box on ``du``, then
+        the rows' bounds, at ``d0 = 0`` (``+-BIG``: none); ``D' (nx, 2 (N nu + m))``: their
+        ``d0`` part, ``b(d0) = b + D d0`` (``-E`` on the rows, 0 on the box); ``hess (nz^2,
+        N)`` (exact Hessian only): the stage costs' Hessians in ``z = [x; u]``.
+        """
+        ocp, nlp, nx, nu, n = self.ocp, self.nlp, self.nlp.nx, self.nlp.nu, self.nlp.n
         x, u, t = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("t")
         z = ca.vertcat(x, u)
-        xf, cost = self.nlp.step(x, u, t)
+        xf, cost = nlp.step(x, u, t)
         outs = [xf, ca.jacobian(xf, x), ca.jacobian(xf, u), cost, ca.gradient(cost, z)]
         if exact_hessian:
             outs.append(ca.hessian(cost, z)[0])
-        return ca.Function("rti_lin", [x, u, t], outs)
+        stage = ca.Function("rti_stage", [x, u, t], outs, {"cse": True})
+        xs, us, t0 = ca.SX.sym("X", nx, n + 1), ca.SX.sym("U", nu, n), ca.SX.sym("t0")
+        n_col, n_du = self._n_col, self._n_du
+        r = ca.horzcat(ca.SX.eye(nx), ca.SX(nx, n_col - nx))
+        blocks, costs, gx, gu, defects, hessians = [r], [], [], [], [], []
+        for k in range(n):
+            xf_k, a, b, cost_k, grad_k, *hess = stage(
+                xs[:, k], us[:, k], t0 + float(self.t_grid[k])
+            )
+            defect = xf_k - xs[:, k + 1]
+            costs.append(cost_k)
+            gx.append(grad_k[:nx])
+            gu.append(grad_k[nx:])
+            defects.append(defect)
+            hessians += [ca.vec(h) for h in hess]
+            step = ca.SX(nx, n_col)
+            step[:, nx + k * nu : nx + (k + 1) * nu] = b
+            step[:, n_col - 1] = defect
+            r = ca.mtimes(a, r) + step
+            blocks.append(r)
+        x_ref_end, _ = nlp.reference_at(t0 + ocp.horizon)
+        e_end = xs[:, n] - x_ref_end
+        gx.append(ca.mtimes(ca.DM(2.0 * np.asarray(ocp.P)), e_end))
+        total = ca.sum1(ca.vertcat(*costs)) + ca.bilin(ca.DM(ocp.P), e_end, e_end)
+        scalars = ca.vertcat(total, ca.mmax(ca.fabs(ca.vertcat(*defects))))
+        a_rows, e_rows, up, lo = self._rows(xs, us, blocks)
+        u_flat = ca.vec(us)
+        lo_box = np.tile(np.clip(ocp.lower_bound(), -BIG, BIG), n)
+        hi_box = np.tile(np.clip(ocp.upper_bound(), -BIG, BIG), n)
+        bu = ca.vertcat(ca.fmin(ca.fmax(ca.DM(hi_box) - u_flat, -BIG), BIG), up)
+        bl = ca.vertcat(ca.fmin(ca.fmax(ca.DM(lo_box) - u_flat, -BIG), BIG), lo)
+        minus_e = ca.vertcat(ca.SX(n_du, nx), -e_rows)  # the bounds' d0 part
+        outputs = [
+            ca.vertcat(*blocks),
+            ca.horzcat(*gx),
+            ca.horzcat(*gu),
+            scalars,
+            a_rows.T if a_rows.shape[0] else ca.SX(n_du, 0),
+            ca.vertcat(bu, bl),
+            ca.vertcat(minus_e, minus_e).T,
+        ]
+        if exact_hessian:
+            outputs.append(ca.horzcat(*hessians))
+        return ca.Function("rti_prepare", [xs, us, t0], [ca.densify(o) for o in outputs])
 
-    def _gauss_newton_hessian(self) -> np.ndarray:
-        """``(N, nz, nz)`` copies of ``blockdiag(2Q, 2R) h``, eigenvalues at least
-        ``hessian_min_eig``."""
+    def _rows(self, xs: ca.SX, us: ca.SX, blocks: list[ca.SX]) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """``(A_c (m, N nu), E (m, nx), upper (m,), lower (m,))`` of the linear rows at every
+        placement: ``G_i [x_j; u_k] <= g_i`` in the QP's variables is
+        ``g_x dx_j + g_u du_k <= g_i - G_i [X_j; U_k]`` with ``dx_j = Phi_j d0 + Gam_j du +
+        cc_j``; a row's negated partner gives its lower bound (:func:`paired_rows`)."""
+        nx, nu, n_du = self.nlp.nx, self.nlp.nu, self._n_du
+        if not self.nlp.placements:
+            self._m = 0
+            return ca.SX(0, n_du), ca.SX(0, nx), ca.SX(0, 1), ca.SX(0, 1)
+        gm, gv = np.asarray(self.ocp.G), np.asarray(self.ocp.g)
+        pairs: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        a_rows, e_rows, up, lo = [], [], [], []
+        for pl in self.nlp.placements:
+            key = tuple(pl.rows.tolist())
+            if key not in pairs:
+                pairs[key] = paired_rows(gm, pl.rows)
+            kept, partner = pairs[key]
+            g_k = gm[kept]
+            value = ca.mtimes(
+                ca.sparsify(ca.DM(g_k)), ca.vertcat(xs[:, pl.x_node], us[:, pl.u_node])
+            )
+            g_x = ca.sparsify(ca.DM(g_k[:, :nx]))
+            if g_x.nnz():
+                gr = ca.mtimes(g_x, blocks[pl.x_node])  # g_x [Phi | Gam | cc]_j
+                e_p, a_p, value = gr[:, :nx], gr[:, nx : nx + n_du], value + gr[:, -1]
+            else:
+                e_p, a_p = ca.SX(kept.size, nx), ca.SX(kept.size, n_du)
+            cols = slice(pl.u_node * nu, (pl.u_node + 1) * nu)
+            a_p[:, cols] = a_p[:, cols] + ca.sparsify(ca.DM(g_k[:, nx:]))
+            a_rows.append(a_p)
+            e_rows.append(e_p)
+            up.append(ca.DM(gv[kept]) - value)
+            low = [
+                -float(gv[j]) - value[p] if j >= 0 else ca.SX(-BIG)
+                for p, j in enumerate(partner.tolist())
+            ]
+            lo.append(ca.vertcat(*low))
+        a_all = ca.vertcat(*a_rows)
+        self._m = int(a_all.shape[0])
+        return a_all, ca.vertcat(*e_rows), ca.vertcat(*up), ca.vertcat(*lo)
+
+    def _bind(self, fn: ca.Function) -> None:
+        """Preallocate the arguments and results of ``fn`` and bind them to its buffer: one
+        evaluation writes every preparation quantity into these arrays (no conversions)."""
+        nx, nu, n, m = self.nlp.nx, self.nlp.nu, self.nlp.n, self._m
+        n_du = self._n_du
+        n_qp = n_du + 2 * (n_du + m)
+        self._fn = fn
+        self._arg_x = np.zeros((n + 1, nx))  # column-major (nx, N + 1)
+        self._arg_u = np.zeros((n, nu))
+        self._arg_t = np.zeros(1)
+        # the feedback's data [f; upper; lower] = qp0 + qp_d0 d0: f's part is NumPy's
+        self._qp0 = np.zeros(n_qp)
+        self._qp_d0 = np.zeros((n_qp, nx))
+        self._out = {
+            "r": np.zeros((self._n_col, (n + 1) * nx)),  # column-major R: its transpose
+            "gx": np.zeros((n + 1) * nx),
+            "gu": np.zeros(n * nu),
+            "scalars": np.zeros(2),
+            "a_c": np.zeros((m, n_du)),  # column-major A_c': A_c row-major
+            "b": self._qp0[n_du:],
+            "d": self._qp_d0[n_du:],  # column-major D': D row-major
+        }
+        if self._exact:
+            self._out["hess"] = np.zeros((n, (nx + nu) ** 2))
+        buf: Any  # casadi.FunctionBuffer; its stubs want a byte size the binding derives
+        buf, self._evaluate = fn.buffer()
+        for i, arr in enumerate((self._arg_x, self._arg_u, self._arg_t)):
+            buf.set_arg(i, arr.data)
+        for i, arr in enumerate(self._out.values()):
+            buf.set_res(i, arr.data)
+        self._buffer = buf  # keeps the bound memory's owner alive
+
+    def _gauss_newton_blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Hxx (N + 1, nx, nx), Huu (N nu, N nu))`` of the Gauss-Newton Hessian: each
+        ``blockdiag(2Q, 2R) h`` with eigenvalues at least ``hessian_min_eig`` (the Q and R
+        blocks decouple), the terminal ``2P``; ``Huu`` block diagonal."""
         nx, nu, n = self.nlp.nx, self.nlp.nu, self.nlp.n
         block = np.zeros((nx + nu, nx + nu))
         block[:nx, :nx] = 2.0 * np.asarray(self.ocp.Q) * self.nlp.interval
         block[nx:, nx:] = 2.0 * np.asarray(self.ocp.R) * self.nlp.interval
         ev, evec = np.linalg.eigh(block)
         block = (evec * np.maximum(ev, self.settings.hessian_min_eig)) @ evec.T
-        return np.broadcast_to(block, (n, nx + nu, nx + nu))
+        hxx = np.empty((n + 1, nx, nx))
+        hxx[:n] = block[:nx, :nx]
+        hxx[n] = 2.0 * np.asarray(self.ocp.P)
+        huu = np.zeros((n, nu, n, nu))
+        huu[np.arange(n), :, np.arange(n), :] = block[nx:, nx:]
+        return hxx, huu.reshape(n * nu, n * nu)
 
     # ------------------------------------------------------------------ preparation
+    def _linearisation_point(
+        self, warm_start: Plan | None, shift: float, x_guess: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(X (N + 1, nx), U (N, nu))``: ``warm_start`` shifted by ``shift`` s
+        (:meth:`ShootingNLP.guess` with ``X_0 = warm_start.x_at(shift)``), else ``x_guess``
+        (or 0) held with ``u = 0``.
+
+        A zero-order-hold plan on this solver's own grid shifted by a whole number ``s`` of
+        intervals (the RTI's own plans at ``shift = h = T / N``) is taken as the index shift
+        ``X_{min(k + s, N)}``, ``U_{min(k + s, N)}``: what the sampling gives, up to the
+        rounding of the node times ``t_k + shift`` (``tests/test_rti.py``), without it.
+        """
+        nlp = self.nlp
+        if warm_start is None or not bool(np.isfinite(warm_start.x).all()):
+            x_first = np.zeros(nlp.nx) if x_guess is None else np.asarray(x_guess, dtype=float)
+            return nlp.split(nlp.guess(x_first.reshape(nlp.nx), None, shift))
+        steps = shift / nlp.interval
+        whole = round(steps)
+        if (
+            warm_start.u_interp == "zoh"
+            and abs(steps - whole) <= 1e-9
+            and warm_start.t.shape == self.t_grid.shape
+            and np.array_equal(warm_start.t, self.t_grid)
+        ):
+            rows = np.minimum(np.arange(nlp.n + 1) + whole, nlp.n)
+            u_lin = np.clip(warm_start.u[rows[:-1]], self._u_lo, self._u_hi)
+            return np.array(warm_start.x[rows]), u_lin
+        return nlp.split(nlp.guess(warm_start.x_at(shift), warm_start, shift))
+
     def prepare(
         self,
         warm_start: Plan | None,
@@ -182,126 +390,78 @@ class RTISolver:
         condense; the next :meth:`feedback` uses it. ``t0``: absolute start time in s;
         ``shift``: in s, None for ``settings.warm_start_shift``."""
         start = time.perf_counter()
-        nlp, nx, nu, n = self.nlp, self.nlp.nx, self.nlp.nu, self.nlp.n
-        usable = warm_start is not None and bool(np.all(np.isfinite(warm_start.x)))
+        self._prepared = None
+        nx, nu, n = self.nlp.nx, self.nlp.nu, self.nlp.n
         shift = self.settings.warm_start_shift if shift is None else float(shift)
-        if usable:
-            assert warm_start is not None  # usable
-            x_first = warm_start.x_at(shift)
-        elif x_guess is not None:
-            x_first = np.asarray(x_guess, dtype=float).reshape(nx)
-        else:
-            x_first = np.zeros(nx)
-        w = nlp.guess(x_first, warm_start if usable else None, shift)
-        x_lin, u_lin = nlp.split(w)
-        times = t0 + nlp.t_grid[:-1]
-        xf, a, b, cost, grad, *hess = self._lin(x_lin[:-1].T, u_lin.T, times[None, :])
-        xf = np.asarray(xf).T  # (N, nx)
-        a = np.asarray(a).reshape(nx, n, nx).transpose(1, 0, 2)
-        b = np.asarray(b).reshape(nx, n, nu).transpose(1, 0, 2)
-        grad = np.asarray(grad).T  # (N, nz)
-        nz = nx + nu
-        if hess:
-            hess = np.asarray(hess[0]).reshape(nz, n, nz).transpose(1, 0, 2)
+        x_lin, u_lin = self._linearisation_point(warm_start, shift, x_guess)
+        self._arg_x[...] = x_lin
+        self._arg_u[...] = u_lin
+        self._arg_t[0] = t0
+        self._evaluate()
+        out = self._out
+        r = out["r"].T.copy()  # ((N + 1) nx, n_col), row-major
+        r3 = r.reshape(n + 1, nx, self._n_col)
+        n_du, c = self._n_du, self._n_col - 1
+        p, g = slice(0, nx), slice(nx, nx + n_du)
+        if self._exact:
+            nz = nx + nu
+            hess = out["hess"].reshape(n, nz, nz)
             ev, evec = np.linalg.eigh(0.5 * (hess + hess.transpose(0, 2, 1)))
             ev = np.maximum(ev, self.settings.hessian_min_eig)
             hess = (evec * ev[:, None, :]) @ evec.transpose(0, 2, 1)
+            hxx = np.concatenate([hess[:, :nx, :nx], self._hxx[n:]])
         else:
-            hess = self._gn_hess
-        # condensing: dx_k = Phi_k d0 + Gam_k du + cc_k
-        defects = xf - x_lin[1:]
-        phi = np.empty((n + 1, nx, nx))
-        gam = np.zeros((n + 1, nx, n * nu))
-        cc = np.zeros((n + 1, nx))
-        phi[0] = np.eye(nx)
-        for k in range(n):
-            phi[k + 1] = a[k] @ phi[k]
-            gam[k + 1] = a[k] @ gam[k]
-            gam[k + 1][:, k * nu : (k + 1) * nu] += b[k]
-            cc[k + 1] = a[k] @ cc[k] + defects[k]
-        # stage blocks; the terminal cost is stage N without an input
-        p2 = 2.0 * np.asarray(self.ocp.P)
-        x_ref_end = (
-            np.zeros(nx)
-            if self.ocp.reference is None
-            else self.ocp.reference.at(t0 + self.ocp.horizon)[0]
-        )
-        e_end = x_lin[-1] - x_ref_end
-        hxx = np.concatenate([hess[:, :nx, :nx], p2[None]])  # (N + 1, nx, nx)
-        hxu, huu = hess[:, :nx, nx:], hess[:, nx:, nx:]  # (N, nx, nu), (N, nu, nu)
-        gx = np.concatenate([grad[:, :nx], (p2 @ e_end)[None]])  # (N + 1, nx)
-        gu = grad[:, nx:]  # (N, nu)
-        cost_lin = float(np.sum(np.asarray(cost))) + float(e_end @ np.asarray(self.ocp.P) @ e_end)
-        n_du = n * nu
-        # Hc = sum Gam' Hxx Gam + Gam' Hxu S + S' Hux Gam + S' Huu S
-        n_xs = (n + 1) * nx
-        gam_s, phi_s = gam.reshape(n_xs, n_du), phi.reshape(n_xs, nx)
-        hg = (hxx @ gam).reshape(n_xs, n_du)  # Hxx Gam, stacked
-        hc = gam_s.T @ hg
-        cross = (gam[:n].transpose(0, 2, 1) @ hxu).transpose(1, 0, 2).reshape(n_du, n_du)
-        hc += cross + cross.T
-        blocks = np.arange(n)
-        hc.reshape(n, nu, n, nu)[blocks, :, blocks, :] += huu
+            hxx = self._hxx
+        # [Phi | Gam | cc]' Hxx [Phi | Gam | cc] and [Phi | Gam | cc]' gx: two products
+        m = r.T @ (hxx @ r3).reshape(-1, self._n_col)
+        rg = r.T @ out["gx"]
+        gc = m[g, p]
+        lin_u = out["gu"]
+        if self._exact:
+            hux_r = hess[:, nx:, :nx] @ r3[:n]  # (N, nu, n_col): Hux [Phi | Gam | cc]
+            cross = hux_r[:, :, g].reshape(n_du, n_du)  # row block k: Hux_k Gam_k
+            hc = m[g, g] + cross + cross.T
+            blocks = np.arange(n)
+            hc.reshape(n, nu, n, nu)[blocks, :, blocks, :] += hess[:, nx:, nx:]
+            gc = gc + hux_r[:, :, p].reshape(n_du, nx)
+            lin_u = lin_u + hux_r[:, :, c].reshape(-1)
+        else:
+            hc = m[g, g] + self._huu
         hc = 0.5 * (hc + hc.T)
-        hcc = (hxx @ cc[:, :, None])[:, :, 0]  # Hxx cc (N + 1, nx)
-        lin_x = (hcc + gx).reshape(-1)  # Hxx cc + gx, stacked
-        lin_u = (hxu.transpose(0, 2, 1) @ cc[:n, :, None])[:, :, 0] + gu  # Hux cc + gu
-        gc0 = gam_s.T @ lin_x + lin_u.reshape(-1)
-        hp = (hxx @ phi).reshape(n_xs, nx)  # Hxx Phi, stacked
-        gc = gam_s.T @ hp + (hxu.transpose(0, 2, 1) @ phi[:n]).reshape(n_du, nx)
-        # the d0-dependent constant of the objective: c0 + c1'd0 + 0.5 d0'C2 d0
-        c2 = phi_s.T @ hp
-        c1 = phi_s.T @ lin_x
-        c0 = float(cc.reshape(-1) @ (0.5 * hcc + gx).reshape(-1))
-        a_rows, b0, e_rows = [], [], []
-        if nlp.placements:
-            gm, gv = np.asarray(self.ocp.G), np.asarray(self.ocp.g)
-            for rows_idx, xj, uk in self._placement_groups:
-                g_x, g_u = gm[rows_idx, :nx], gm[rows_idx, nx:]
-                rows = np.einsum("ri,pia->pra", g_x, gam[xj])  # (P, r, n_du)
-                cols = uk[:, None] * nu + np.arange(nu)  # (P, nu)
-                p_idx = np.arange(len(xj))[:, None, None]
-                rows[p_idx, np.arange(len(rows_idx))[None, :, None], cols[:, None, :]] += g_u
-                a_rows.append(rows.reshape(-1, n_du))
-                rhs = gv[rows_idx] - (x_lin[xj] + cc[xj]) @ g_x.T - u_lin[uk] @ g_u.T
-                b0.append(rhs.reshape(-1))
-                e_rows.append(np.einsum("ri,pil->prl", g_x, phi[xj]).reshape(-1, nx))
-        a_c = np.vstack(a_rows) if a_rows else np.zeros((0, n_du))
-        b0_v = np.concatenate(b0) if b0 else np.zeros(0)
-        e_m = np.vstack(e_rows) if e_rows else np.zeros((0, nx))
-        u_flat = u_lin.reshape(-1)
-        bu = np.concatenate([np.clip(self._hi - u_flat, -BIG, BIG), b0_v])
-        bl = np.concatenate([np.clip(self._lo - u_flat, -BIG, BIG), np.full(b0_v.size, -BIG)])
-        model = daqp.Model()
-        sense = np.zeros(bu.size, dtype=np.intc)
-        model.setup(
-            np.ascontiguousarray(hc),
-            gc0.copy(),
-            np.ascontiguousarray(a_c),
-            bu.copy(),
-            bl.copy(),
-            sense,
-        )
-        model.settings = {"iter_limit": int(self.settings.qp_max_iter)}
+        qp0, qp_d0 = self._qp0, self._qp_d0
+        np.add(m[g, c] + rg[g], lin_u, out=qp0[:n_du])  # gc0
+        qp_d0[:n_du] = gc
+        qp0, qp_d0 = qp0.copy(), qp_d0.copy()
+        f, n_b = qp0[:n_du], n_du + self._m
+        upper, lower = qp0[n_du : n_du + n_b], qp0[n_du + n_b :]
+        total, defect_norm = out["scalars"]
+        a_c = out["a_c"].copy()
+        if self._model is None:
+            self._model = daqp.Model()
+            self._model.setup(hc, f, a_c, upper, lower, self._sense)
+            self._model.settings = {"iter_limit": int(self.settings.qp_max_iter)}
+        else:  # same dimensions; the explicit sense restarts from an empty active set
+            self._model.update(
+                H=hc,
+                f=f,
+                A=a_c if self._m else None,  # DAQP refuses an empty update
+                bupper=upper,
+                blower=lower,
+                sense=self._sense,
+            )
         self._prepared = _Prepared(
-            x_lin,
-            u_lin,
-            phi_s,
-            gam_s,
-            cc.reshape(-1),
-            gc0,
-            gc,
-            b0_v,
-            e_m,
-            bu,
-            bl,
-            cost_lin + c0,
-            c1,
-            c2,
-            hc,
-            a_c,
-            model,
-            0.0,
+            x_lin=x_lin,
+            u_plan=u_lin[self._u_plan_rows],
+            r=r,
+            qp0=qp0,
+            qp_d0=qp_d0,
+            cost_lin=float(total) + 0.5 * float(m[c, c]) + float(rg[c]),
+            c1=m[p, c] + rg[p],
+            c2=m[p, p],
+            hc=hc,
+            a_c=a_c,
+            defect_norm=float(defect_norm),
+            time=0.0,
         )
         self._prepared.time = time.perf_counter() - start
 
@@ -315,25 +475,35 @@ class RTISolver:
         if prep is None:
             raise RuntimeError("rti.condensed_qp needs a prepare first")
         d0 = np.asarray(x0, dtype=float).reshape(-1) - prep.x_lin[0]
-        upper = prep.bu.copy()
-        if prep.b0.size:
-            upper[self._n_du :] = prep.b0 - prep.e @ d0
-        a_full = np.vstack([np.eye(self._n_du), prep.a_c])
-        return prep.hc.copy(), prep.gc0 + prep.gc @ d0, a_full, prep.bl.copy(), upper
+        n_du, n_b = self._n_du, self._n_du + self._m
+        qp = prep.qp0 + prep.qp_d0 @ d0
+        a_full = np.vstack([np.eye(n_du), prep.a_c])
+        f, upper, lower = qp[:n_du], qp[n_du : n_du + n_b], qp[n_du + n_b :]
+        return prep.hc.copy(), f, a_full, lower, upper
+
+    def qp_model(self) -> Any:
+        """The DAQP workspace the next :meth:`feedback` solves (set up by :meth:`prepare`);
+        for the bench, which times DAQP alone on it. Raises RuntimeError: nothing prepared."""
+        if self._prepared is None or self._model is None:
+            raise RuntimeError("rti.qp_model needs a prepare first")
+        return self._model
 
     # ------------------------------------------------------------------ feedback
     def feedback(self, x0: np.ndarray) -> Plan:
         """The QP of the last :meth:`prepare` at the measured ``x0 (nx,)``: the new iterate.
 
         ``solve_time`` is this feedback phase alone; ``multipliers`` holds
-        ``preparation_time`` and ``feedback_time`` (s) and the QP's ``qp_iterations``.
+        ``preparation_time`` and ``feedback_time`` (s), the QP's ``qp_iterations``, the
+        SQP step's ``step_norm`` and the linearisation point's ``defect_norm`` (model units;
+        the status is ``"optimal"`` only when ``step_norm <= converged_tol``, else
+        ``"iterate"``, see the module docstring).
 
         Raises:
             RuntimeError: nothing prepared.
         """
         start = time.perf_counter()
         prep = self._prepared
-        if prep is None:
+        if prep is None or self._model is None:
             raise RuntimeError("rti.feedback needs a prepare first")
         nx, nu = self.nlp.nx, self.nlp.nu
         x0 = np.asarray(x0, dtype=float).reshape(-1)
@@ -343,12 +513,10 @@ class RTISolver:
                 nx, nu, self.ocp.horizon, self.name, msg, time.perf_counter() - start
             )
         d0 = x0 - prep.x_lin[0]
-        f = prep.gc0 + prep.gc @ d0
-        bu = prep.bu.copy()
-        if prep.b0.size:
-            bu[self._n_du :] = prep.b0 - prep.e @ d0
-        prep.model.update(f=f, bupper=bu, blower=prep.bl)
-        du, fval, flag, info = prep.model.solve()
+        n_du, n_b = self._n_du, self._n_du + self._m
+        qp = prep.qp0 + prep.qp_d0 @ d0  # [f; upper; lower], one product
+        self._model.update(f=qp[:n_du], bupper=qp[n_du : n_du + n_b], blower=qp[n_du + n_b :])
+        du, fval, flag, info = self._model.solve()
         flag = int(flag)
         if flag not in (1, 2):
             text = f"DAQP {_DAQP_FLAGS.get(flag, f'exit flag {flag}')}"
@@ -365,26 +533,37 @@ class RTISolver:
                 status=status,
             )
         du = np.asarray(du, dtype=float)
-        dx = prep.phi @ d0 + prep.gam @ du + prep.cc
+        step_in = self._step_in  # [d0; du; 1]
+        step_in[:nx] = d0
+        step_in[nx:-1] = du
+        dx = prep.r @ step_in
         x = prep.x_lin + dx.reshape(prep.x_lin.shape)
-        u = prep.u_lin + du.reshape(prep.u_lin.shape)
-        cost = prep.cost_lin + float(prep.c1 @ d0 + 0.5 * d0 @ prep.c2 @ d0) + float(fval)
+        u = prep.u_plan + du[self._u_plan_index]  # the last input held on the end node
+        cost = prep.cost_lin + float(d0 @ (prep.c1 + 0.5 * (prep.c2 @ d0))) + float(fval)
+        step = float(max(np.abs(dx).max(), np.abs(du).max()))
+        converged = step <= self.settings.converged_tol
+        iters = int(info["iterations"])
+        kind = "converged SQP" if converged else "one SQP step (RTI)"
+        x.setflags(write=False)
+        u.setflags(write=False)
         elapsed = time.perf_counter() - start
-        return Plan(
-            t=self.t_grid,
+        return Plan._trusted(  # fresh float arrays, read-only, no alias
+            t=self._t_readonly,
             x=x,
-            u=np.vstack([u, u[-1:]]),
+            u=u,
             lam=None,
             cost=cost,
-            status=SolveStatus.OPTIMAL,
-            message=f"RTI step, DAQP {_DAQP_FLAGS[flag]} in {int(info['iterations'])} iterations",
+            status=SolveStatus.OPTIMAL if converged else SolveStatus.ITERATE,
+            message=(f"{kind}: step {step:.3g}, DAQP {_DAQP_FLAGS[flag]} in {iters} iterations"),
             solve_time=elapsed,
             solver=self.name,
             u_interp="zoh",
             multipliers={
                 "preparation_time": prep.time,
                 "feedback_time": elapsed,
-                "qp_iterations": float(info["iterations"]),
+                "qp_iterations": float(iters),
+                "step_norm": step,
+                "defect_norm": prep.defect_norm,
             },
         )
 
