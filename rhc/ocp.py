@@ -16,6 +16,11 @@ Two optional extensions, honoured only by the solvers of :mod:`rhc.solvers.nmpc`
   ``(x(T) - x_r(T))'P(x(T) - x_r(T))``, with ``t`` the absolute time (the plan start ``t0`` is
   given to each solve).
 
+A third, :class:`FlatDrive`, is honoured only by :mod:`rhc.solvers.bspline_flat_torque`: the
+dynamic unicycle behind a double integrator of its off-axis point (the flat map's ``M``, ``J``,
+``La``) and its wheel rows, written on the unicycle state and wrench the flat map gives, so
+the wheel torques are nonlinear constraints on the flat outputs.
+
 A solver is built once from an :class:`OCP` and then solved many times from
 different initial states.
 """
@@ -28,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from rhc.arrays import readonly_copy
+from rhc.flat import FlatParams
 from rhc.models import NominalModel
 
 
@@ -77,6 +83,8 @@ class OCP:
         G: Linear constraint matrix ``(m, nx + nu)`` of ``G [x; u] <= g``, or None.
         g: Its right-hand side ``(m,)`` (finite), or None (exactly when ``G`` is None).
         reference: Time-varying reference of the cost, or None (regulation to the origin).
+        flat_drive: The differential drive behind a double-integrator model and its wheel
+            limits (:class:`FlatDrive`), or None.
     """
 
     model: NominalModel
@@ -91,9 +99,20 @@ class OCP:
     G: np.ndarray | None = None
     g: np.ndarray | None = None
     reference: Reference | None = field(default=None, compare=False)
+    flat_drive: FlatDrive | None = None
 
     def __post_init__(self) -> None:
         nx, nu = self.model.nx, self.model.nu
+        if self.flat_drive is not None:
+            if not isinstance(self.flat_drive, FlatDrive):
+                raise TypeError(
+                    f"OCP.flat_drive must be a FlatDrive, got {type(self.flat_drive).__name__}"
+                )
+            if (nx, nu) != (4, 2):
+                raise ValueError(
+                    f"OCP.flat_drive needs the double integrator of the off-axis point "
+                    f"(nx = 4, nu = 2); model {self.model.name!r} has nx = {nx}, nu = {nu}"
+                )
         for name, shape in (("Q", (nx, nx)), ("R", (nu, nu)), ("P", (nx, nx))):
             mat = np.asarray(getattr(self, name), dtype=float)
             if mat.shape != shape:
@@ -218,3 +237,39 @@ def differential_drive_rows(
             rows += [speed, -speed]
             rhs += [wheel_speed_limit, wheel_speed_limit]
     return np.array(rows, dtype=float), np.array(rhs, dtype=float)
+
+
+@dataclass(frozen=True)
+class FlatDrive:
+    """A differential drive behind the double integrator ``[p_x, p_x', p_y, p_y']`` of its
+    off-axis point, with its wheel limits (:func:`differential_drive_rows`).
+
+    Through the flat map (:mod:`rhc.flat`) the outputs ``p``, ``p'``, ``p''`` and the heading
+    ``th`` give the unicycle state ``[x, y, th, v, w]`` and the wrench ``[F, tau]``; the wheel
+    rows ``G [s; wrench] <= g`` on them are nonlinear in the flat outputs.
+
+    Attributes:
+        flat: ``M`` (kg), ``J`` (kg m^2), ``La`` (m) of the flat map, as the plant's input
+            path uses them.
+        wheel_radius: ``r`` in m. half_track: ``b`` in m.
+        torque_limit: Largest wheel torque in N m.
+        speed_limit: Largest wheel speed in rad/s, or None for no speed rows.
+    """
+
+    flat: FlatParams
+    wheel_radius: float
+    half_track: float
+    torque_limit: float
+    speed_limit: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.flat, FlatParams):
+            raise TypeError(f"FlatDrive.flat must be FlatParams, got {type(self.flat).__name__}")
+        self.rows()  # the geometry and limits are checked there
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(G (m, 7), g (m,))`` of :func:`differential_drive_rows`: torque rows first
+        (right ``+``, right ``-``, left ``+``, left ``-``), then the speed rows."""
+        return differential_drive_rows(
+            self.wheel_radius, self.half_track, self.torque_limit, self.speed_limit
+        )

@@ -13,10 +13,13 @@ and its constructor; :func:`make_solver` builds one from an :class:`~rhc.ocp.OCP
   unconstrained-input problems, :mod:`rhc.solvers.tpbvp`;
 * ``"nmpc"`` / ``"advanced_step"`` — IPOPT on the multiple-shooting NLP warm-started from the
   shifted plan, and advanced-step NMPC (KKT sensitivity), :mod:`rhc.solvers.nmpc`;
-* ``"rti"`` — real-time iteration (one SQP step, condensed QP, DAQP), :mod:`rhc.solvers.rti`.
+* ``"rti"`` — real-time iteration (one SQP step, condensed QP, DAQP), :mod:`rhc.solvers.rti`;
+* ``"bspline_flat_torque"`` — the flat B-splines of the double integrator with the rover's wheel
+  torque limits through the flat map (an NLP, IPOPT), :mod:`rhc.solvers.bspline_flat_torque`.
 
 Only the last three honour an OCP's linear constraints ``G [x; u] <= g`` and time-varying
-reference; :func:`make_solver` refuses them for the others with one line.
+reference, only the last one an OCP's :class:`~rhc.ocp.FlatDrive`; :func:`make_solver`
+refuses them for the others with one line.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from rhc.solvers.bspline_flat import (
     BSplineFlatSettings,
     BSplineFlatSolver,
 )
+from rhc.solvers.bspline_flat_torque import BSplineFlatTorqueSettings, BSplineFlatTorqueSolver
 from rhc.solvers.lq_exact import LQ_MAX_GRID, FiniteHorizonLQ, LQExactSettings
 from rhc.solvers.nmpc import AdvancedStepNMPC, NMPCSettings, NMPCSolver
 from rhc.solvers.rti import RTISettings, RTISolver
@@ -59,6 +63,7 @@ SOLVERS: dict[str, tuple[type, type]] = {
     "nmpc": (NMPCSettings, NMPCSolver),
     "advanced_step": (NMPCSettings, AdvancedStepNMPC),
     "rti": (RTISettings, RTISolver),
+    "bspline_flat_torque": (BSplineFlatTorqueSettings, BSplineFlatTorqueSolver),
 }
 """Solver name -> (settings dataclass, solver class ``cls(ocp, settings)``).
 
@@ -109,6 +114,11 @@ def make_solver(name: str, ocp: OCP, settings: Any = None) -> OCPSolver:
             "honours_linear_constraints",
         ),
         ("a time-varying reference", ocp.reference is not None, "honours_reference"),
+        (
+            "wheel limits through the flat map (OCP.flat_drive)",
+            ocp.flat_drive is not None,
+            "honours_flat_drive",
+        ),
     ):
         if present and not getattr(ctor, attr, False):
             able = sorted(n for n, (_, c) in SOLVERS.items() if getattr(c, attr, False))
@@ -130,6 +140,8 @@ __all__ = [
     "RTISolver",
     "BSplineFlatSettings",
     "BSplineFlatSolver",
+    "BSplineFlatTorqueSettings",
+    "BSplineFlatTorqueSolver",
     "CollocationSettings",
     "CollocationTPBVPSolver",
     "DirectTranscriptionSolver",
