@@ -45,8 +45,11 @@ from harness.experiment import (
     compare_scenario,
     describe_setup,
     lipschitz_estimates,
+    reference_poses,
     robustness_certificate,
     run_scenario,
+    tracking_run_metrics,
+    tracking_words,
 )
 from harness.formation import FormationScenarioError
 from harness.metrics import tail_metrics
@@ -90,6 +93,10 @@ OVERLAY_OPTIONS: tuple[str, ...] = ("harness.report.cli",)
 
 DEFAULT_RUNS_DIR = Path("runs")
 """Default root of run folders: ``runs/<scenario>/<mode>_seed<S>`` or ``compare_seed<S>``."""
+
+
+REFERENCE_SAMPLES = 600
+"""Samples of a tracking scenario's reference path over the run in the figures."""
 
 
 class UsageError(Exception):
@@ -157,8 +164,12 @@ def run_metrics(scenario: Scenario, log: Any, r: float | None = None) -> dict[st
     """All metrics of one run (:func:`harness.metrics.summarize` with the scenario's weights).
 
     ``r`` is the radius of ``B_r`` (chapter-3 certificate) for the ball metrics, or None.
+    A tracking scenario (``harness.experiment.is_tracking``) also gets the tracking metrics
+    (``harness.experiment.tracking_run_metrics``).
     """
-    return dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array, r=r))
+    out = dict(metrics.summarize(log, scenario.ocp.Q_array, scenario.ocp.R_array, r=r))
+    out.update(tracking_run_metrics(scenario, log) or {})
+    return out
 
 
 def _certificate(scenario: Scenario, logs: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
@@ -182,7 +193,9 @@ def _figures(scenario: Scenario, logs: Mapping[str, Any], r: float | None = None
     """PNG figures for the run folder from ``harness.plots`` (name -> matplotlib Figure)."""
     from harness import plots
 
-    figs = dict(plots.run_figures(logs, scenario=scenario, r=r))
+    path = reference_poses(scenario, np.linspace(0.0, scenario.run.duration, REFERENCE_SAMPLES))
+    reference = None if path is None else path[:, :2]
+    figs = dict(plots.run_figures(logs, scenario=scenario, r=r, reference=reference))
     figs.update(plots.signal_figures(logs, scenario=scenario))
     return figs
 
@@ -193,8 +206,20 @@ def _tables(
     metrics: Mapping[str, Mapping[str, float]],
     Q: Any,
     R: Any,
+    tracking: str | None = None,
 ) -> dict[str, str]:
-    """Print the results and per-window tables; return them as run-folder files."""
+    """Print the results and per-window tables; return them as run-folder files.
+
+    ``tracking``: the reference in words for a tracking scenario; then ``results_table.md``
+    / ``.csv`` hold the tracking table (already printed) and there is no window table.
+    """
+    if tracking is not None:
+        th, tr = tables.tracking_rows(metrics)
+        md = (
+            f"# {title}\n\nTracking metrics against {tracking} (harness.metrics."
+            "tracking_summary).\n\n" + tables.tracking_markdown(metrics)
+        )
+        return {"results_table.md": md, "results_table.csv": tables.csv_table(th, tr)}
     rh, rr = tables.results_rows(logs, metrics)
     wh, wr = tables.window_rows(logs, Q, R)
     print(f"\nresults (tail metrics over the last {tables.TAIL_SECONDS:g} s):")
@@ -253,13 +278,19 @@ def _finish(
     if cert is not None:
         for row in metrics.values():
             row.update(certificate_K_J=float(cert.K_J), certificate_r=float(cert.r))
-    print(tables.format_table(metrics))
+    tracking = tracking_words(scenario)
+    if tracking is None:
+        print(tables.format_table(metrics))
+    else:
+        print(f"tracking metrics against {tracking}:")
+        print(tables.tracking_text(metrics))
     files = _tables(
         f"{scenario.name}, seed {scenario.seed}",
         logs,
         metrics,
         scenario.ocp.Q_array,
         scenario.ocp.R_array,
+        tracking,
     )
     figures = _figures(scenario, logs, r)
     for mode, report in reports.items():

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness import controllers, plugins
+from harness.metrics import tracking_summary
 from harness.plants import build_plant
 from harness.plants.base import Disturbance, Plant
 from harness.plants.disturbances import DisturbanceSum, make_disturbance
@@ -24,7 +25,7 @@ from harness.scenario import OCPSpec, Scenario, ScenarioError
 from rhc import robustness, solvers
 from rhc.controller import Controller, make_controller
 from rhc.models import BUILTIN_MODELS, MODELS, NominalModel, make_model
-from rhc.ocp import OCP, differential_drive_rows
+from rhc.ocp import OCP, Reference, differential_drive_rows
 from rhc.references import lemniscate
 from rhc.solvers.base import OCPSolver
 from rhc.terminal import terminal_ingredients
@@ -126,6 +127,74 @@ def _nonlinear_parts(spec: OCPSpec, model: NominalModel) -> dict:
             )
         out["reference"] = lemniscate(ref.half_width, ref.period, mass, inertia, ref.center)
     return out
+
+
+TRACKING_MODELS = ("dynamic_unicycle",)
+"""Nominal models whose first three states are a pose ``[x, y, th]`` (m, m, rad): a scenario
+on one of them is measured by the tracking metrics (:func:`tracking_run_metrics`)."""
+
+
+def is_tracking(scenario: Scenario) -> bool:
+    """Whether the scenario's runs are measured by the tracking metrics: its nominal model is
+    one of :data:`TRACKING_MODELS` (named, not a factory)."""
+    return scenario.model.factory is None and scenario.model.name in TRACKING_MODELS
+
+
+def tracking_run_metrics(
+    scenario: Scenario, log, ocp: OCP | None = None
+) -> dict[str, float] | None:
+    """``harness.metrics.tracking_summary`` of one run of a tracking scenario, else None.
+
+    The reference is ``[ocp.reference]`` (``OCP.reference``) or, without one, the origin
+    pose; the weights are the OCP's ``Q``, ``R``; the torque-saturation limit is the plant's
+    ``torque_limit`` (N m per wheel), else ``[ocp.wheels] torque_limit``.
+
+    Args:
+        scenario: The scenario of the run.
+        log: ``harness.runner.RunLog``.
+        ocp: The scenario's OCP when the caller has it (else built by :func:`build_ocp`).
+    """
+    if not is_tracking(scenario):
+        return None
+    reference = scenario_reference(scenario) if ocp is None else ocp.reference
+    limit = getattr(scenario.plant.params, "torque_limit", None)
+    if limit is None and scenario.ocp.wheels is not None:
+        limit = scenario.ocp.wheels.torque_limit
+    q, r = scenario.ocp.Q_array, scenario.ocp.R_array
+    return tracking_summary(log, reference, q, r, limit)
+
+
+def tracking_words(scenario: Scenario) -> str | None:
+    """What a tracking scenario's runs are measured against, in words (None otherwise)."""
+    if not is_tracking(scenario):
+        return None
+    ref = scenario.ocp.reference
+    if ref is None:
+        return "the origin pose (x = y = 0 m, heading 0 rad)"
+    return (
+        f"the reference {ref.kind} of [ocp.reference] ({2 * ref.half_width:g} m x "
+        f"{ref.half_width:g} m, one loop in {ref.period:g} s)"
+    )
+
+
+def scenario_reference(scenario: Scenario) -> Reference | None:
+    """``[ocp.reference]`` as the OCP gets it (``rhc.ocp.Reference``), or None without one."""
+    if scenario.ocp.reference is None:
+        return None
+    return _nonlinear_parts(scenario.ocp, build_model(scenario))["reference"]
+
+
+def reference_poses(scenario: Scenario, t: Sequence[float] | np.ndarray) -> np.ndarray | None:
+    """The reference pose ``[x_r, y_r, th_r]`` (m, m, rad) ``(n, 3)`` at the times ``t``
+    ``(n,)`` in s of a tracking scenario (:func:`is_tracking`): along ``[ocp.reference]``,
+    or the origin pose without one; None for any other scenario."""
+    if not is_tracking(scenario):
+        return None
+    times = np.asarray(t, dtype=float).reshape(-1)
+    reference = scenario_reference(scenario)
+    if reference is None:
+        return np.zeros((len(times), 3))
+    return np.array([np.asarray(reference.at(ti)[0], dtype=float)[:3] for ti in times])
 
 
 def describe_setup(scenario: Scenario) -> list[str]:

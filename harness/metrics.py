@@ -49,6 +49,8 @@ __all__ = [
     "summarize",
     "tail_metrics",
     "time_to_enter_ball",
+    "tracking_metrics",
+    "tracking_summary",
     "window_amplitudes",
     "window_costs",
     "window_edges",
@@ -547,6 +549,10 @@ def tracking_metrics(
     t, x = _grid(t, x)
     n = len(t)
     u = _inputs(u, n - 1, 2)
+    if n < 2:  # no time elapsed: no integrals (a 0 would read as a perfect run)
+        saturation = wheel_torque is not None and torque_limit is not None
+        keys = [*TRACKING_KEYS[:5]] + (["torque_saturation_time"] if saturation else [])
+        return dict.fromkeys(keys, float("nan"))
     if reference is None:
         xr, ur = np.zeros_like(x), np.zeros((n, u.shape[1]))
     else:
@@ -572,4 +578,55 @@ def tracking_metrics(
         tq = np.abs(np.asarray(wheel_torque, dtype=float)).reshape(-1, 2)
         sat = np.max(tq, axis=1) >= (1 - 1e-3) * float(torque_limit)
         out["torque_saturation_time"] = float(np.sum(dt[: len(sat)][sat]))
+    return out
+
+
+TRACKING_KEYS = (
+    "tracking_rms",
+    "lateral_max",
+    "final_position_error",
+    "final_heading_error",
+    "tracking_cost",
+    "torque_saturation_time",
+    "solve_time_median",
+    "solve_time_p95",
+    "solve_time_max",
+    "online_time_median",
+    "deadline_misses",
+    "t_end",
+    "failed",
+)
+"""The keys of :func:`tracking_summary`, in the order the tracking tables show them."""
+
+
+def tracking_summary(
+    log: Any,
+    reference: Any,
+    Q: Any,  # noqa: N803 - matrix name from the thesis
+    R: Any,  # noqa: N803
+    torque_limit: float | None = None,
+) -> dict[str, float]:
+    """The tracking metrics of one dynamic-unicycle :class:`~harness.runner.RunLog`.
+
+    :func:`tracking_metrics` against ``reference`` (``rhc.ocp.Reference``; None: the origin
+    pose) with the log's ``wheel_torque`` channel and ``torque_limit`` (N m), and the timing:
+    ``solve_time_median/p95/max`` (s, :func:`solve_time_stats` of the solve started each
+    period), ``online_time_median`` (s, median of the ``correction_time`` info column: the
+    on-line part of ``corrected`` and ``advanced_step``; nan for the other modes),
+    ``deadline_misses``, ``t_end`` (s reached) and ``failed`` (0/1). Every key of
+    :data:`TRACKING_KEYS` is present (nan where it does not apply;
+    ``torque_saturation_time`` nan without a torque channel or limit).
+    """
+    out = dict.fromkeys(TRACKING_KEYS, float("nan"))
+    if np.asarray(log.t).size:
+        torque = log.extra.get("wheel_torque")
+        out.update(tracking_metrics(log.t, log.x, log.u, reference, Q, R, torque, torque_limit))
+    for key, value in solve_time_stats(log.solve_time).items():
+        out[f"solve_time_{key}"] = value
+    online = np.asarray(log.info.get("correction_time", []), dtype=float)
+    online = online[np.isfinite(online)]
+    out["online_time_median"] = float(np.median(online)) if online.size else float("nan")
+    out["deadline_misses"] = float(deadline_misses(log.deadline_missed))
+    out["t_end"] = float(np.asarray(log.t)[-1]) if np.asarray(log.t).size else float("nan")
+    out["failed"] = float(log.failure is not None)
     return out

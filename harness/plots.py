@@ -190,6 +190,7 @@ def plot_phase(
     r: float | None = None,
     unit: str | None = None,
     title: str | None = None,
+    reference: Any = None,
 ) -> Figure:
     """Trajectory in the ``(x_i, x_j)`` plane; default ``x1`` vs ``x3`` (position).
 
@@ -199,6 +200,9 @@ def plot_phase(
         r: Draw the circle ``|(x_i, x_j)| = r`` (the slice of ``B_r`` through the origin).
         unit: Axis unit (default m for the double integrator's ``x1``/``x3``).
         title: Axes title.
+        reference: The reference path ``(n, 2)`` in the plane's units (e.g. the lemniscate
+            of a tracking scenario, ``harness.experiment.reference_poses``), drawn dashed in
+            place of the target marker when it is not a single point.
     """
     runs = _as_logs(logs)
     first = next(iter(runs.values()))
@@ -220,8 +224,13 @@ def plot_phase(
         ax.plot(log.x[:, i], log.x[:, j], label=label, **style)
         ax.plot(log.x[0, i], log.x[0, j], "o", color=style["color"], markersize=6)
         ax.plot(log.x[-1, i], log.x[-1, j], "s", color=style["color"], markersize=6)
-    ax.plot(0.0, 0.0, marker="+", color="black", markersize=14, mew=2, linestyle="none",
-            label="target")  # fmt: skip
+    path = None if reference is None else np.asarray(reference, dtype=float).reshape(-1, 2)
+    if path is not None and np.ptp(path, axis=0).max() > 0:
+        ax.plot(path[:, 0], path[:, 1], color="0.35", linestyle="--", linewidth=2.0,
+                label="reference", zorder=0)  # fmt: skip
+    else:
+        ax.plot(0.0, 0.0, marker="+", color="black", markersize=14, mew=2, linestyle="none",
+                label="target")  # fmt: skip
     if r is not None:
         th = np.linspace(0.0, 2.0 * np.pi, 361)
         ax.plot(r * np.cos(th), r * np.sin(th), color="tab:green", linewidth=1.0,
@@ -287,13 +296,19 @@ def plot_norm_ball(
 
 
 def run_figures(
-    logs: Mapping[str, Any], *, scenario: Any = None, r: float | None = None
+    logs: Mapping[str, Any],
+    *,
+    scenario: Any = None,
+    r: float | None = None,
+    reference: Any = None,
 ) -> dict[str, Figure]:
     """The standard figures of a run folder, name -> Figure.
 
     ``time_histories_<mode>`` for every run, ``comparison`` when there are several,
     ``phase`` (``x1`` vs ``x3`` when there are four states, else ``x1`` vs ``x2``) and
     ``norm`` (against ``B_r`` when ``r`` is given). ``scenario`` (optional) supplies the title.
+    ``reference``: the reference path ``(n, 2)`` (m) of a tracking scenario; then ``phase``
+    is the path in the ``(x, y)`` plane with the reference drawn (:func:`plot_phase`).
     """
     runs = _as_logs(logs)
     name = getattr(scenario, "name", None)
@@ -304,7 +319,11 @@ def run_figures(
     if len(runs) > 1:
         figs["comparison"] = plot_comparison(runs, title=prefix + "controller comparison")
     nx = len(next(iter(runs.values())).state_names)
-    if nx >= 2:
+    if reference is not None:
+        figs["phase"] = plot_phase(
+            runs, i=0, j=1, r=r, unit="m", reference=reference, title=prefix + "paths"
+        )
+    elif nx >= 2:
         j = 2 if nx >= 4 else 1
         figs["phase"] = plot_phase(runs, i=0, j=j, r=r)
     figs["norm"] = plot_norm_ball(runs, r)

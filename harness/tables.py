@@ -39,6 +39,74 @@ RESULT_KEYS = ("final_state_error", "integrated_cost", "rms_state_last_10s")
 follows."""
 
 
+TRACKING_COLUMNS = (
+    ("tracking_rms", "tracking RMS (m)", "RMS (m)", ".4f"),
+    ("lateral_max", "max lateral (m)", "lat max (m)", ".4f"),
+    ("final_position_error", "final position (m)", "final pos (m)", ".4f"),
+    ("final_heading_error", "final heading (rad)", "final th (rad)", ".4f"),
+    ("tracking_cost", "cost", "cost", ".3f"),
+    ("torque_saturation_time", "torque saturated (s)", "torque sat (s)", ".2f"),
+)
+"""``(metric key, header, short header, format)`` of the tracking table's metric columns
+(keys of :func:`harness.metrics.tracking_summary`); the timing columns follow them."""
+
+TRACKING_TIMING_HEADERS = (
+    ("solve median / p95 / max (ms)", "on-line part median (ms)", "deadline misses"),
+    ("solve med / p95 / max (ms)", "on-line (ms)", "misses"),
+)
+"""Headers (long, short) of the tracking table's timing columns."""
+
+
+def tracking_rows(
+    metrics: Mapping[str, Mapping[str, float]],
+) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows (SI units, full precision) of the tracking table of a tracking
+    scenario: one row per mode, ``mode`` and :data:`harness.metrics.TRACKING_KEYS`."""
+    keys = list(mt.TRACKING_KEYS)
+    return ["mode", *keys], [[mode, *(row.get(k, math.nan) for k in keys)] for mode, row in
+                             metrics.items()]  # fmt: skip
+
+
+def _ms(value: float) -> str:
+    return "-" if not math.isfinite(value) else f"{1e3 * value:.3f}"
+
+
+def tracking_cells(row: Mapping[str, float]) -> list[str]:
+    """One mode's cells of the tracking table: :data:`TRACKING_COLUMNS` in their formats, the
+    solve time per period median / p95 / max and the on-line part's median in ms, the deadline
+    misses; ``-`` where a value does not apply. A failed run (``failed`` = 1) shows
+    ``failed at <t_end> s`` in place of its trajectory metrics (its timing stays)."""
+    v = {k: float(x) for k, x in row.items()}
+    if v.get("failed") == 1.0:
+        t_end = v.get("t_end", math.nan)
+        cells = [f"failed at {t_end:.1f} s", *([""] * (len(TRACKING_COLUMNS) - 1))]
+    else:
+        cells = [
+            f"{v[k]:{fmt}}" if math.isfinite(v.get(k, math.nan)) else "-"
+            for k, _, _, fmt in TRACKING_COLUMNS
+        ]
+    solve = " / ".join(_ms(v.get(f"solve_time_{q}", math.nan)) for q in ("median", "p95", "max"))
+    misses = v.get("deadline_misses", math.nan)
+    cells += [solve, _ms(v.get("online_time_median", math.nan))]
+    cells.append(f"{misses:.0f}" if math.isfinite(misses) else "-")
+    return cells
+
+
+def tracking_markdown(metrics: Mapping[str, Mapping[str, float]]) -> str:
+    """The tracking table as Markdown, one row per mode (``docs/results_nonlinear.md``'s
+    layout, cells by :func:`tracking_cells`)."""
+    head = ["mode", *(h for _, h, _, _ in TRACKING_COLUMNS), *TRACKING_TIMING_HEADERS[0]]
+    rows = [[str(mode), *tracking_cells(row)] for mode, row in metrics.items()]
+    return markdown_table(head, rows, cell=str)
+
+
+def tracking_text(metrics: Mapping[str, Mapping[str, float]]) -> str:
+    """The tracking table as printed: short headers, columns aligned (:func:`plain_table`)."""
+    head = ["mode", *(h for _, _, h, _ in TRACKING_COLUMNS), *TRACKING_TIMING_HEADERS[1]]
+    rows = [[str(mode), *tracking_cells(row)] for mode, row in metrics.items()]
+    return plain_table(head, rows, cell=str)
+
+
 def format_table(metrics: Mapping[str, Mapping[str, float]], keys: Sequence[str] = ()) -> str:
     """A fixed-width table: one row per run (mode), one column per metric."""
     if not metrics:
@@ -118,10 +186,15 @@ def csv_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join([",".join(head), *(",".join(cell(v) for v in row) for row in rows)]) + "\n"
 
 
-def plain_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    width = [max(len(h), *(len(format_cell(r[i])) for r in rows)) for i, h in enumerate(head)]
+def plain_table(
+    head: Sequence[str],
+    rows: Sequence[Sequence[Any]],
+    cell: Callable[[Any], str] = format_cell,
+) -> str:
+    """A fixed-width text table, columns right-aligned; ``cell`` formats each value."""
+    width = [max(len(h), *(len(cell(r[i])) for r in rows)) for i, h in enumerate(head)]
     lines = ["  ".join(f"{h:>{w}}" for h, w in zip(head, width, strict=True))]
     lines.append("-" * len(lines[0]))
     for row in rows:
-        lines.append("  ".join(f"{format_cell(v):>{w}}" for v, w in zip(row, width, strict=True)))
+        lines.append("  ".join(f"{cell(v):>{w}}" for v, w in zip(row, width, strict=True)))
     return "\n".join(lines)

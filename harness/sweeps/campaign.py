@@ -206,6 +206,84 @@ def estimator_table(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]
     return rows
 
 
+WIN_METRICS = ("final_error", "steady_state_error", "ultimate_bound", "integrated_cost")
+"""The metrics of the win tables of :func:`campaign_report` by default (smaller is better)."""
+
+
+def pair_summary(
+    records: Sequence[Mapping[str, Any]],
+    pairs: Sequence[tuple[str, str]],
+    metrics: Sequence[str],
+) -> list[dict[str, Any]]:
+    """One row per mode pair ``(a, b)`` over every parameter point and seed (pooled): ``n``
+    (pairs with both runs ok) and, per metric, ``<metric> wins`` (runs where ``a`` is strictly
+    smaller, ``"w/n"`` over the pairs where both values are finite) and ``<metric> a/b``
+    (the median of the ratio ``a / b``)."""
+    rows = []
+    for a, b in pairs:
+        pairs_ab = paired_runs(records, a, b)
+        row: dict[str, Any] = {"a": a, "b": b, "n": len(pairs_ab)}
+        for metric in metrics:
+            v = np.array([(metric_value(ra, metric), metric_value(rb, metric))
+                          for ra, rb in pairs_ab]).reshape(-1, 2)  # fmt: skip
+            v = v[np.all(np.isfinite(v), axis=1)]
+            wins = int(np.sum(v[:, 0] < v[:, 1]))
+            ratio = v[:, 0] / np.where(v[:, 1] > 0, v[:, 1], np.nan)
+            row[f"{metric} wins"] = f"{wins}/{len(v)}"
+            finite = ratio[np.isfinite(ratio)]
+            row[f"{metric} a/b"] = float(np.median(finite)) if finite.size else math.nan
+        rows.append(row)
+    return rows
+
+
+def status_by_mode(
+    records: Sequence[Mapping[str, Any]], metrics: Sequence[str] = ()
+) -> list[dict[str, Any]]:
+    """Per mode: ``runs``, ``ok``, ``failed`` and ``error`` counts (the failures per mode) and
+    the median of each of ``metrics`` over its ok runs (``<metric> median``)."""
+    counts: dict[str, dict[str, Any]] = {}
+    for rec in records:
+        row = counts.setdefault(str(rec["mode"]), {"runs": 0, "ok": 0, "failed": 0, "error": 0})
+        row["runs"] += 1
+        status = str(rec.get("status"))
+        row[status if status in row else "error"] += 1
+    ok = ok_records(records)
+    for mode, row in counts.items():
+        for metric in metrics:
+            v = np.array([metric_value(r, metric) for r in ok if r["mode"] == mode])
+            v = v[np.isfinite(v)]
+            row[f"{metric} median"] = float(np.median(v)) if v.size else math.nan
+    return [{"mode": mode, **row} for mode, row in counts.items()]
+
+
+def pair_summary_figure(
+    records: Sequence[Mapping[str, Any]],
+    pairs: Sequence[tuple[str, str]],
+    metrics: Sequence[str],
+) -> Figure:
+    """Grouped bars: per mode pair ``a vs b``, the fraction of paired runs where ``a`` is
+    smaller on each metric, with its binomial standard error (0.5 dotted: a coin toss)."""
+    rows = pair_summary(records, pairs, metrics)
+    fig, ax = plt.subplots(figsize=(max(6.4, 1.3 * len(rows) + 2.0), 4.2), layout="constrained")
+    width = 0.8 / max(1, len(metrics))
+    for j, metric in enumerate(metrics):
+        frac, err = [], []
+        for row in rows:
+            wins, n = (int(v) for v in row[f"{metric} wins"].split("/"))
+            f = wins / n if n else math.nan
+            frac.append(f)
+            err.append(math.sqrt(max(f * (1 - f), 1e-12) / n) if n else math.nan)
+        xs = np.arange(len(rows)) + (j - 0.5 * (len(metrics) - 1)) * width
+        ax.bar(xs, frac, width, yerr=err, capsize=2, label=metric)
+    ax.axhline(0.5, color="k", lw=0.8, ls=":")
+    ax.set_xticks(np.arange(len(rows)), [f"{r['a']}\nvs {r['b']}\n(n = {r['n']})" for r in rows])
+    ax.set_ylim(0.0, 1.05)
+    ax.set_ylabel("fraction of paired runs where a < b")
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title("paired wins")
+    return fig
+
+
 # --------------------------------------------------------------------------------------------
 # campaign figures
 # --------------------------------------------------------------------------------------------
@@ -303,11 +381,13 @@ def campaign_report(
     records: Sequence[Mapping[str, Any]],
     pairs: Sequence[tuple[str, str]] = (("corrected", "unmodified"),),
     pool: bool = False,
+    metrics: Sequence[str] = WIN_METRICS,
 ) -> str:
     """Markdown: status counts, the win tables (final error, cost, and the steady-state error
     when recorded) of each ``(a, b)`` mode pair, the observer modes' estimator table
     (:func:`estimator_table`) and the ``B_r`` table. ``pool=True`` pools
-    every parameter point into one row (a sweep of random draws has one point per draw)."""
+    every parameter point into one row (a sweep of random draws has one point per draw);
+    ``metrics``: those of the win tables."""
     status: dict[str, int] = {}
     for rec in records:
         status[str(rec.get("status"))] = status.get(str(rec.get("status")), 0) + 1
@@ -325,7 +405,7 @@ def campaign_report(
         ]
         parts.append(f"\nruns that are not ok:\n\n{markdown_table(rows)}")
     for a, b in pairs:
-        for metric in ("final_error", "steady_state_error", "ultimate_bound", "integrated_cost"):
+        for metric in metrics:
             rows = win_table(records, metric, [] if pool else None, a, b)
             if rows:
                 parts.append(f"\n{a} beats {b} on {metric}:\n\n{markdown_table(rows)}")
@@ -357,6 +437,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="compare mode A with mode B (repeatable; default corrected,unmodified)",
     )
     parser.add_argument("--pool", action="store_true", help="one row over all parameter points")
+    parser.add_argument(
+        "--metric",
+        action="append",
+        default=None,
+        help=f"a metric of the win tables (repeatable; default {', '.join(WIN_METRICS)})",
+    )
+    parser.add_argument(
+        "--summary",
+        action="store_true",
+        help="print one row per pair (pooled wins and median ratios per metric) and the "
+        "failures per mode; with --figures write <prefix>paired_wins.png",
+    )
     args = parser.parse_args(argv)
     pairs = []
     for text in args.pair or ["corrected,unmodified"]:
@@ -365,7 +457,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--pair: found {text!r}; expected two modes 'A,B'")
         pairs.append((names[0], names[1]))
     records = [rec for out in args.out for rec in load_records(out).values()]
-    print(campaign_report(records, pairs, args.pool), end="")
+    metrics = tuple(args.metric or WIN_METRICS)
+    if args.summary:
+        print(markdown_table(pair_summary(records, pairs, metrics)))
+        print(markdown_table(status_by_mode(records, metrics)), end="")
+        if args.figures:
+            folder = Path(args.figures)
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / f"{args.prefix}paired_wins.png"
+            fig = pair_summary_figure(records, pairs, metrics)
+            fig.savefig(path, dpi=110)
+            plt.close(fig)
+            print(f"wrote {path}")
+        return 0
+    print(campaign_report(records, pairs, args.pool, metrics), end="")
     if args.figures:
         folder = Path(args.figures)
         folder.mkdir(parents=True, exist_ok=True)

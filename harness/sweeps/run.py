@@ -48,7 +48,12 @@ import numpy as np
 
 from harness import plugins
 from harness.artifacts import OutputError, OutputRefused, error_cause, tool_folder_kind
-from harness.experiment import build_setup, robustness_certificate, run_mode
+from harness.experiment import (
+    build_setup,
+    robustness_certificate,
+    run_mode,
+    tracking_run_metrics,
+)
 from harness.metrics import summarize
 from harness.plugins import PluginState
 from harness.scenario import parse_scenario
@@ -253,13 +258,14 @@ def _run_record(
         if setup_error is not None:
             raise setup_error
         scenario, keys = _parsed(task, parsed)
-        log = run_mode(cached_setup(scenario, keys[1]), task.mode, task.seed)
+        setup = cached_setup(scenario, keys[1])
+        log = run_mode(setup, task.mode, task.seed)
         metrics = core_metrics(log, scenario.controller.period)
         radius = _certificate_radius(scenario, keys)
         try:
             q, r = scenario.ocp.Q_array, scenario.ocp.R_array
             extra = summarize(log, q, r, r=None if math.isnan(radius) else radius)
-            metrics = {**extra, **metrics}
+            metrics = {**extra, **metrics, **(tracking_run_metrics(scenario, log, setup.ocp) or {})}
         except Exception as exc:  # a metric defect must not lose the run
             record["metrics_error"] = f"{type(exc).__name__}: {exc}"
         metrics["r_certificate"] = radius
