@@ -32,6 +32,7 @@ PROG = "rhc-harness"
 
 PLANAR_MODELS: dict[str, tuple[tuple[int, int], tuple[int, int] | None]] = {
     "double_integrator_2d": ((0, 2), (1, 3)),
+    "dynamic_unicycle": ((0, 1), None),
 }
 """Nominal models whose state holds planar positions: model name -> (state indices of the
 tracked point's ``(x, y)``, of its velocity ``(v_x, v_y)`` or None)."""
@@ -116,7 +117,8 @@ def scene_for(scenario: Scenario) -> tuple[Any, tuple[int, int]]:
         from harness.plants.rover_model import geometry_from
         from harness.video.scenes import RoverSceneBuilder
 
-        return RoverSceneBuilder(geometry_from(params), _target(scenario)), (0, 2)
+        point = PLANAR_MODELS[model][0] if model in PLANAR_MODELS else (0, 2)
+        return RoverSceneBuilder(geometry_from(params), _target(scenario)), point
     if model not in PLANAR_MODELS:
         raise Unfilmable(
             f"cannot film plant kind {kind!r} with model {model!r}: the 2-D view needs a model "
@@ -135,6 +137,24 @@ def scene_for(scenario: Scenario) -> tuple[Any, tuple[int, int]]:
 def _target(scenario: Scenario) -> tuple[float, float]:
     target = getattr(scenario.plant.params, "target", (0.0, 0.0))
     return (float(target[0]), float(target[1]))
+
+
+REFERENCE_SAMPLES_PER_S = 30
+"""Samples per simulated second of a tracking scenario's reference in the video."""
+
+
+def reference_samples(scenario: Scenario) -> tuple[tuple[float, float, float], ...]:
+    """``(t, x, y)`` (s, m, m) of a tracking scenario's reference over the run
+    (``harness.experiment.reference_poses``: ``[ocp.reference]``, or the origin pose), for
+    ``VideoSettings.reference``; empty for any other scenario."""
+    from harness.experiment import reference_poses
+
+    n = max(2, int(math.ceil(REFERENCE_SAMPLES_PER_S * scenario.run.duration)) + 1)
+    times = [scenario.run.duration * i / (n - 1) for i in range(n)]
+    poses = reference_poses(scenario, times)
+    if poses is None:
+        return ()
+    return tuple((t, float(p[0]), float(p[1])) for t, p in zip(times, poses, strict=True))
 
 
 def check_options(args: argparse.Namespace, scenario: Scenario) -> str | None:
@@ -192,6 +212,7 @@ def after_run(
         fps=args.fps,
         size=args.pane_size,
         target=_target(scenario),
+        reference=reference_samples(scenario),
         point_indices=point,
         render_procs=getattr(args, "render_procs", None),
     )

@@ -48,6 +48,8 @@ MODE_COLORS: dict[str, RGBA] = {
     "delayed+observer": (0.40, 0.15, 0.50, 1.0),
     "unmodified+observer": (0.90, 0.60, 0.10, 1.0),
     "corrected+observer": (0.10, 0.65, 0.35, 1.0),
+    "advanced_step": (0.80, 0.25, 0.55, 1.0),
+    "rti": (0.20, 0.65, 0.30, 1.0),
 }
 """Chassis/trail colour of each controller mode (RGBA in [0, 1]); an observer mode is told
 apart from its mode (``corrected+observer`` green beside ``corrected``'s blue)."""
@@ -67,6 +69,20 @@ TRAIL_SHADE = 0.6
 
 MAX_TRAIL = 600
 """Most trail samples per run (uniform in simulated time)."""
+
+REFERENCE_COLOR: RGBA = (0.05, 0.05, 0.05, 1.0)
+"""Colour of the reference path (RGBA in [0, 1]), drawn unshaded: black dashes on the light
+floor, unlike every mode's colour."""
+
+REFERENCE_HEIGHT = 0.25 * TRAIL_HEIGHT
+"""Height of the reference path's centre line above the ground in m (under the trails)."""
+
+REFERENCE_THICKNESS = 0.1
+"""Thickness of the reference path's boxes in trail radii (a trail's is 0.5): thin and low,
+so a trail over it wins the depth test."""
+
+REFERENCE_DASH = 6.0
+"""Length of one dash (and of one gap) of the reference path, in trail radii."""
 
 HIDDEN_POS = (0.0, 0.0, -1.0e4)
 """Where, in m, a side-by-side pane parks the other panes' rover geoms (fully transparent, far
@@ -120,6 +136,12 @@ class VideoSettings:
         point_indices: State indices of the tracked point's ``(x, y)`` in ``log.x``
             (``(0, 2)`` for the double integrator ``[p_x, v_x, p_y, v_y]``).
         target: Target point ``(x, y)`` in m (the regulation problem's origin).
+        reference: A time-varying reference of the tracked point: samples ``(t, x, y)``
+            (s, m, m) in time order (e.g. the lemniscate of a tracking scenario). When
+            given, every pane draws its path (dashed, :data:`REFERENCE_COLOR`), the target
+            mark follows its point at the frame's time (linear between samples, held past
+            the ends) and the head-up display shows the tracked point's distance to it.
+            Empty: the fixed ``target``.
         trail_radius: Half width of the trail in m (0: no trail; ``None``: 0.4 % of
             the computed view's height, i.e. about 2 px wide at any scale).
         shadows: Render shadows (about 4x slower on a software rasteriser).
@@ -139,6 +161,7 @@ class VideoSettings:
     margin: float = 0.6
     point_indices: tuple[int, int] = (0, 2)
     target: tuple[float, float] = (0.0, 0.0)
+    reference: tuple[tuple[float, float, float], ...] = ()
     trail_radius: float | None = None
     shadows: bool = False
     reflections: bool = False
@@ -164,6 +187,12 @@ class VideoSettings:
             raise ValueError(f"margin must be >= 0 m, got {self.margin!r}")
         if not 0 <= self.crf <= 51:
             raise ValueError(f"crf must be in [0, 51], got {self.crf!r}")
+        if self.reference:
+            ref = np.asarray(self.reference, dtype=float)
+            if ref.ndim != 2 or ref.shape[1] != 3 or not np.all(np.isfinite(ref)):
+                raise ValueError(f"reference must be finite (t, x, y) samples, got {ref.shape}")
+            if np.any(np.diff(ref[:, 0]) < 0):
+                raise ValueError("reference sample times must be non-decreasing")
 
 
 @dataclass(frozen=True)
@@ -452,20 +481,25 @@ def draw_hud(
     color: RGBA,
     status: str | None = None,
     row: int = 0,
+    error: float | None = None,
 ) -> None:
     """Draw the head-up display into an RGB image in place.
 
     Shows the label (in ``color``), simulated time ``t`` in s, the state error ``|x|`` (the
-    Euclidean norm of the nominal-coordinate state, the regulation target being the origin),
-    the applied input ``u`` and, if given, a status (e.g. the plant failure) in red.
-    ``row`` stacks several runs' displays (overlay layout).
+    Euclidean norm of the nominal-coordinate state, the regulation target being the origin)
+    or, with ``error``, the tracking error ``|p - p_r|`` in m (the tracked point's distance
+    to the reference), the applied input ``u`` and, if given, a status (e.g. the plant
+    failure) in red. ``row`` stacks several runs' displays (overlay layout).
     """
     font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1
     u_text = ", ".join(f"{v:+.2f}" for v in np.asarray(u).reshape(-1))
     white, red = (255, 255, 255), (255, 90, 90)
+    shown = (
+        f"|x| = {float(np.linalg.norm(x)):.3f}" if error is None else f"|p - p_r| = {error:.3f} m"
+    )
     lines = [
         [(label, _rgb255(color))],
-        [(f"t = {t:6.2f} s   |x| = {float(np.linalg.norm(x)):.3f}", white)],
+        [(f"t = {t:6.2f} s   {shown}", white)],
         [(f"u = ({u_text})", white)] + ([(f"  {status}", red)] if status else []),
     ]
 
@@ -536,10 +570,12 @@ def trail_boxes(points: np.ndarray, radius: float) -> list[TrailBox]:
     return boxes
 
 
-def append_trail_boxes(scene: mujoco.MjvScene, boxes: Sequence[TrailBox], color: RGBA) -> int:
-    """Append ``boxes`` (:func:`trail_boxes`) to ``scene`` in the trail's shade of ``color``;
-    stops silently when the scene is full. Returns the number added."""
-    tint = np.array([TRAIL_SHADE * c for c in color[:3]] + [1.0], dtype=np.float32)
+def append_trail_boxes(
+    scene: mujoco.MjvScene, boxes: Sequence[TrailBox], color: RGBA, shade: float = TRAIL_SHADE
+) -> int:
+    """Append ``boxes`` (:func:`trail_boxes`) to ``scene`` in the trail's shade of ``color``
+    (``shade`` times it); stops silently when the scene is full. Returns the number added."""
+    tint = np.array([shade * c for c in color[:3]] + [1.0], dtype=np.float32)
     added = 0
     for size, pos, mat in boxes:
         if scene.ngeom >= scene.maxgeom:
@@ -672,12 +708,50 @@ def decorate(
     colors: Sequence[RGBA],
     at: float,
     target_pixel: np.ndarray,
+    errors: Sequence[float] | None = None,
 ) -> None:
     """Draw the target mark at ``target_pixel`` (continuous ``(column, row)``) and one HUD
-    block per run (stacked in the order given) into ``image`` in place."""
+    block per run (stacked in the order given) into ``image`` in place; ``errors``: each
+    run's tracking error in m for its HUD (:func:`draw_hud`), or None."""
     draw_target(image, target_pixel)
     for row, (tr, color) in enumerate(zip(tracks, colors, strict=True)):
-        draw_hud(image, tr.label, at, tr.state(at), tr.input(at), color, run_status(tr, at), row)
+        error = None if errors is None else errors[row]
+        status = run_status(tr, at)
+        draw_hud(image, tr.label, at, tr.state(at), tr.input(at), color, status, row, error)
+
+
+def reference_point(settings: VideoSettings, at: float) -> np.ndarray:
+    """The target ``(x, y)`` in m at simulated time ``at`` (s): the reference's point (linear
+    between its samples, held past its ends), or the fixed ``settings.target``."""
+    if not settings.reference:
+        return np.asarray(settings.target, dtype=float)
+    ref = np.asarray(settings.reference, dtype=float)
+    return np.array([np.interp(at, ref[:, 0], ref[:, 1]), np.interp(at, ref[:, 0], ref[:, 2])])
+
+
+def reference_boxes(settings: VideoSettings, radius: float) -> list[TrailBox]:
+    """The dashed path of ``settings.reference`` as trail boxes (:func:`trail_boxes`) at
+    :data:`REFERENCE_HEIGHT`, :data:`REFERENCE_THICKNESS` thick: dash ``k`` is the chord of
+    the path between arc lengths ``2k d`` and ``(2k + 1) d``, ``d`` = :data:`REFERENCE_DASH`
+    ``radius``; none without a reference, or for one that stays at one point."""
+    if not settings.reference or radius <= 0:
+        return []
+    xy = np.asarray(settings.reference, dtype=float)[:, 1:]
+    if float(np.ptp(xy, axis=0).max()) == 0.0:
+        return []
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])  # arc length at each sample, m
+    dash = REFERENCE_DASH * radius
+    boxes: list[TrailBox] = []
+    for start in np.arange(0.0, arc[-1], 2.0 * dash):  # dash k: [2k dash, (2k + 1) dash]
+        ends = np.array([start, min(start + dash, arc[-1])])
+        chord = np.column_stack(
+            [np.interp(ends, arc, xy[:, 0]), np.interp(ends, arc, xy[:, 1]), [REFERENCE_HEIGHT] * 2]
+        )
+        for size, pos, mat in trail_boxes(chord, radius):
+            size[2] = 0.5 * REFERENCE_THICKNESS * radius
+            boxes.append((size, pos, mat))
+    return boxes
 
 
 # ------------------------------------------------------------------------ MuJoCo replay
@@ -709,6 +783,8 @@ class _Composer:
         if settings.camera is None:
             idx = settings.point_indices
             pts = [tr.points(idx) for tr in self.tracks] + [np.array([settings.target])]
+            if settings.reference:
+                pts.append(np.asarray(settings.reference, dtype=float)[:, 1:])
             rows = len(self.tracks) if overlay else 1
             self.camera = framing_camera(
                 self.model, np.vstack(pts), w / h, settings.margin, hud_band(rows, h)
@@ -723,7 +799,9 @@ class _Composer:
         else:
             self.trail_radius = 0.02
         self._trail_times = trail_times(self.t0, self.t_end, settings.fps)
+        self._reference_boxes = reference_boxes(settings, self.trail_radius)
         max_geom = 1000 + len(self.tracks) * (self._trail_times.size + 1)
+        max_geom += len(self._reference_boxes)
         self.renderer = OffscreenRenderer(
             self.model,
             w,
@@ -775,13 +853,19 @@ class _Composer:
     def _decorate(self, image: np.ndarray, tracks: Sequence[int], at: float) -> None:
         s = self.settings
         w, h = s.size
-        tgt = np.array([[s.target[0], s.target[1], 0.0]])
+        point = reference_point(s, at)
+        tgt = np.array([[point[0], point[1], 0.0]])
+        errors = None
+        if s.reference:
+            idx = list(s.point_indices)
+            errors = [float(np.linalg.norm(self.tracks[k].state(at)[idx] - point)) for k in tracks]
         decorate(
             image,
             [self.tracks[k] for k in tracks],
             [self.colors[k] for k in tracks],
             at,
             world_to_pixel(self.renderer.scene, w, h, tgt)[0],
+            errors,
         )
 
     def frame(self, at: float, out: np.ndarray | None = None) -> np.ndarray:
@@ -813,6 +897,12 @@ class _Composer:
                     g.rgba[3] = 0.0
                     if self.park_hidden:
                         g.pos[:] = HIDDEN_POS
+        if self._reference_boxes:  # every pane: the same path, under the trails
+            scene = self.renderer.scene
+            first = scene.ngeom
+            append_trail_boxes(scene, self._reference_boxes, REFERENCE_COLOR, 1.0)
+            for geom in scene.geoms[first : scene.ngeom]:
+                geom.specular = 0.0  # matte: the same black whatever the dash's direction
         if self.trail_radius > 0:
             idx = list(self.settings.point_indices)
             trails = self._trail_points()
