@@ -24,8 +24,9 @@ from harness.runner import FailurePolicy, run_closed_loop
 from harness.scenario import OCPSpec, Scenario, ScenarioError
 from rhc import robustness, solvers
 from rhc.controller import Controller, make_controller
+from rhc.flat import FlatParams
 from rhc.models import BUILTIN_MODELS, MODELS, NominalModel, make_model
-from rhc.ocp import OCP, Reference, differential_drive_rows
+from rhc.ocp import OCP, FlatDrive, Reference, differential_drive_rows
 from rhc.references import lemniscate
 from rhc.solvers.base import OCPSolver
 from rhc.terminal import terminal_ingredients
@@ -104,17 +105,55 @@ def build_ocp(scenario: Scenario, model: NominalModel) -> tuple[OCP, object | No
         u_lb=spec.u_lb,
         u_ub=spec.u_ub,
         terminal_alpha=alpha,
+        flat_drive=_flat_drive(scenario, model),
         **_nonlinear_parts(spec, model),
     )
     return ocp, ingredients
+
+
+def _drives_flat(model: NominalModel) -> bool:
+    """Whether ``[ocp.wheels]`` on ``model`` goes through the flat map (the double integrator
+    of a rover's off-axis point) rather than being linear rows (the dynamic unicycle)."""
+    return (model.nx, model.nu) == (4, 2)
+
+
+def _flat_drive(scenario: Scenario, model: NominalModel) -> FlatDrive | None:
+    """``[ocp.wheels]`` on the double integrator: the rover plant's nominal flat map (``M``,
+    ``J``, ``La`` as its input path uses them) and wheel geometry with the file's limits
+    (``rhc.ocp.FlatDrive``); None without ``[ocp.wheels]`` or on another model."""
+    w = scenario.ocp.wheels
+    if w is None or not _drives_flat(model):
+        return None
+    for key in ("radius", "half_track"):
+        if getattr(w, key) is not None:
+            raise ScenarioError(
+                f"{scenario.source}: ocp.wheels.{key}: given for model {model.name!r}, whose "
+                "wheel geometry is the rover plant's; expected only torque_limit (and "
+                "speed_limit)"
+            )
+    plant = build_plant_for(scenario, model)
+    flat, const = getattr(plant, "flat", None), getattr(plant, "constants", None)
+    if not isinstance(flat, FlatParams) or const is None:
+        raise ScenarioError(
+            f"{scenario.source}: ocp.wheels: on model {model.name!r} it needs a rover plant "
+            f"whose input path is the flat map (plant.kind = 'mujoco_rover'); plant "
+            f"{scenario.plant.kind!r} has none"
+        )
+    return FlatDrive(flat, const.wheel_radius, const.half_track, w.torque_limit, w.speed_limit)
 
 
 def _nonlinear_parts(spec: OCPSpec, model: NominalModel) -> dict:
     """``G``, ``g`` of ``[ocp.wheels]`` and the ``reference`` of ``[ocp.reference]`` (the
     lemniscate with the model's ``M``, ``J``); empty when the file has neither."""
     out: dict = {}
-    if spec.wheels is not None:
+    if spec.wheels is not None and not _drives_flat(model):
         w = spec.wheels
+        for key in ("radius", "half_track"):
+            if getattr(w, key) is None:
+                raise ValueError(
+                    f"ocp.wheels.{key}: missing; expected a number > 0 (m) for the wheel rows "
+                    f"of model {model.name!r}"
+                )
         out["G"], out["g"] = differential_drive_rows(
             w.radius, w.half_track, w.torque_limit, w.speed_limit
         )
@@ -247,6 +286,8 @@ def build_setup(scenario: Scenario) -> Setup:
     model = build_model(scenario)
     try:
         ocp, ingredients = build_ocp(scenario, model)
+    except ScenarioError:  # already names the file and the field
+        raise
     except ValueError as err:
         hint = (
             "; ocp.terminal = 'none' (or 'explicit' with P and alpha) skips the quasi-infinite "

@@ -155,19 +155,22 @@ class ModelSpec:
         return {"name": self.name, **params}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WheelSpec:
     """``[ocp.wheels]``: ``|tau_r|, |tau_l| <= torque_limit`` and optionally
-    ``|omega_r|, |omega_l| <= speed_limit`` through the wheel geometry (dynamic unicycle).
+    ``|omega_r|, |omega_l| <= speed_limit`` through the wheel geometry: linear rows of the
+    dynamic unicycle, or, on the double integrator of a rover plant, nonlinear constraints
+    through the flat map (``rhc.ocp.FlatDrive``; the geometry, ``M``, ``J`` and ``La`` are
+    then the plant's own and ``radius``, ``half_track`` are not given).
 
     Attributes:
-        radius: Wheel radius in m. half_track: Half the wheel distance in m.
-        torque_limit: Wheel torque limit in N m. speed_limit: Wheel speed limit in rad/s or
+        radius: Wheel radius in m, or None. half_track: Half the wheel distance in m, or None.
+        torque_limit: Wheel torque limit in N m. speed_limit: Wheel speed limit in rad/s, or
             None.
     """
 
-    radius: float
-    half_track: float
+    radius: float | None = None
+    half_track: float | None = None
     torque_limit: float
     speed_limit: float | None = None
 
@@ -750,16 +753,12 @@ def _parse_wheels(value: Any) -> WheelSpec:
     if not isinstance(value, dict):
         raise FieldError("ocp.wheels", f"found {describe(value)}; expected a table")
     check_keys(value, "ocp.wheels", ("radius", "half_track", "torque_limit", "speed_limit"))
-    got = {
-        key: _number(
-            require(value, key, "ocp.wheels", "a number > 0"), f"ocp.wheels.{key}", positive=True
-        )
-        for key in ("radius", "half_track", "torque_limit")
-    }
-    speed = value.get("speed_limit")
-    if speed is not None:
-        speed = _number(speed, "ocp.wheels.speed_limit", positive=True)
-    return WheelSpec(**got, speed_limit=speed)
+    limit = require(value, "torque_limit", "ocp.wheels", "a number > 0")
+    got = {"torque_limit": _number(limit, "ocp.wheels.torque_limit", positive=True)}
+    for key in ("radius", "half_track", "speed_limit"):
+        if value.get(key) is not None:
+            got[key] = _number(value[key], f"ocp.wheels.{key}", positive=True)
+    return WheelSpec(**got)
 
 
 def _parse_reference(value: Any) -> ReferenceSpec:
