@@ -109,12 +109,10 @@ class _Prepared:
 
     x_lin: np.ndarray  # (N + 1, nx)
     u_plan: np.ndarray  # (N + 1, nu): U with its last row repeated (the plan's end node)
-    r: np.ndarray  # ((N + 1) nx, nx + N nu + 1): [Phi | Gam | cc]
-    qp0: np.ndarray  # (N nu + 2 (N nu + m),): [gc0; upper; lower] at d0 = 0 (+-BIG: none)
-    qp_d0: np.ndarray  # (N nu + 2 (N nu + m), nx): their d0 part, [Gc; D]
+    r: np.ndarray  # ((N + 1) nx + N nu, nx + N nu + 1): [Phi | Gam | cc] over [0 | I | 0]
+    qp0: np.ndarray  # (n_qp + 1 + nx,): [gc0; upper; lower] at d0 = 0 (+-BIG: none), then 0
+    qp_d0: np.ndarray  # (n_qp + 1 + nx, nx): their d0 part [Gc; D], then [c1'; C2 / 2]
     cost_lin: float  # objective at the linearisation point plus c0 (its d0-free constant)
-    c1: np.ndarray  # (nx,) linear and
-    c2: np.ndarray  # (nx, nx) quadratic d0 terms of the objective's constant
     hc: np.ndarray  # condensed Hessian (N nu, N nu)
     a_c: np.ndarray  # condensed linear rows (m, N nu)
     defect_norm: float  # largest continuity defect |c_k| at the linearisation point
@@ -186,6 +184,7 @@ class RTISolver:
         self._bind(self._preparation_function(self._exact))
         self._sense = np.zeros(self._n_du + self._m, dtype=np.intc)
         self._u_lo, self._u_hi = ocp.lower_bound(), ocp.upper_bound()
+        self._shift_rows: dict[int, np.ndarray] = {}  # whole-interval shift -> node rows
         self._step_in = np.ones(self._n_col)  # [d0; du; 1], the feedback's work vector
         self._u_plan_rows = np.minimum(np.arange(n + 1), n - 1)
         self._u_plan_index = self._u_plan_rows[:, None] * nu + np.arange(nu)
@@ -305,22 +304,26 @@ class RTISolver:
         evaluation writes every preparation quantity into these arrays (no conversions)."""
         nx, nu, n, m = self.nlp.nx, self.nlp.nu, self.nlp.n, self._m
         n_du = self._n_du
-        n_qp = n_du + 2 * (n_du + m)
+        n_qp = self._n_qp = n_du + 2 * (n_du + m)
         self._fn = fn
         self._arg_x = np.zeros((n + 1, nx))  # column-major (nx, N + 1)
         self._arg_u = np.zeros((n, nu))
         self._arg_t = np.zeros(1)
-        # the feedback's data [f; upper; lower] = qp0 + qp_d0 d0: f's part is NumPy's
-        self._qp0 = np.zeros(n_qp)
-        self._qp_d0 = np.zeros((n_qp, nx))
+        # the feedback's data [f; upper; lower; c1'd0; C2 d0 / 2] = qp0 + qp_d0 d0: f's and
+        # the objective's rows are NumPy's
+        self._qp0 = np.zeros(n_qp + 1 + nx)
+        self._qp_d0 = np.zeros((n_qp + 1 + nx, nx))
+        # [Phi | Gam | cc] (NumPy's copy) over [0 | I | 0]: one product gives [dx; du]
+        self._r_ext = np.zeros(((n + 1) * nx + n_du, self._n_col))
+        self._r_ext[(n + 1) * nx :, nx : nx + n_du] = np.eye(n_du)
         self._out = {
             "r": np.zeros((self._n_col, (n + 1) * nx)),  # column-major R: its transpose
             "gx": np.zeros((n + 1) * nx),
             "gu": np.zeros(n * nu),
             "scalars": np.zeros(2),
             "a_c": np.zeros((m, n_du)),  # column-major A_c': A_c row-major
-            "b": self._qp0[n_du:],
-            "d": self._qp_d0[n_du:],  # column-major D': D row-major
+            "b": self._qp0[n_du:n_qp],
+            "d": self._qp_d0[n_du:n_qp],  # column-major D': D row-major
         }
         if self._exact:
             self._out["hess"] = np.zeros((n, (nx + nu) ** 2))
@@ -371,12 +374,21 @@ class RTISolver:
         if (
             warm_start.u_interp == "zoh"
             and abs(steps - whole) <= 1e-9
-            and warm_start.t.shape == self.t_grid.shape
-            and np.array_equal(warm_start.t, self.t_grid)
+            and (
+                warm_start.t is self._t_readonly  # this solver's own plans
+                or (
+                    warm_start.t.shape == self.t_grid.shape
+                    and np.array_equal(warm_start.t, self.t_grid)
+                )
+            )
         ):
-            rows = np.minimum(np.arange(nlp.n + 1) + whole, nlp.n)
-            u_lin = np.clip(warm_start.u[rows[:-1]], self._u_lo, self._u_hi)
-            return np.array(warm_start.x[rows]), u_lin
+            rows = self._shift_rows.get(whole)
+            if rows is None:
+                rows = self._shift_rows.setdefault(
+                    whole, np.minimum(np.arange(nlp.n + 1) + whole, nlp.n)
+                )
+            u_lin = np.minimum(np.maximum(warm_start.u[rows[:-1]], self._u_lo), self._u_hi)
+            return warm_start.x[rows], u_lin
         return nlp.split(nlp.guess(warm_start.x_at(shift), warm_start, shift))
 
     def prepare(
@@ -399,7 +411,9 @@ class RTISolver:
         self._arg_t[0] = t0
         self._evaluate()
         out = self._out
-        r = out["r"].T.copy()  # ((N + 1) nx, n_col), row-major
+        r_ext = self._r_ext.copy()
+        r = r_ext[: (n + 1) * nx]  # ((N + 1) nx, n_col), row-major
+        r[...] = out["r"].T
         r3 = r.reshape(n + 1, nx, self._n_col)
         n_du, c = self._n_du, self._n_col - 1
         p, g = slice(0, nx), slice(nx, nx + n_du)
@@ -428,12 +442,14 @@ class RTISolver:
         else:
             hc = m[g, g] + self._huu
         hc = 0.5 * (hc + hc.T)
-        qp0, qp_d0 = self._qp0, self._qp_d0
+        qp0, qp_d0, n_qp = self._qp0, self._qp_d0, self._n_qp
         np.add(m[g, c] + rg[g], lin_u, out=qp0[:n_du])  # gc0
         qp_d0[:n_du] = gc
+        qp_d0[n_qp] = m[p, c] + rg[p]  # c1
+        np.multiply(m[p, p], 0.5, out=qp_d0[n_qp + 1 :])  # C2 / 2
         qp0, qp_d0 = qp0.copy(), qp_d0.copy()
         f, n_b = qp0[:n_du], n_du + self._m
-        upper, lower = qp0[n_du : n_du + n_b], qp0[n_du + n_b :]
+        upper, lower = qp0[n_du : n_du + n_b], qp0[n_du + n_b : n_qp]
         total, defect_norm = out["scalars"]
         a_c = out["a_c"].copy()
         if self._model is None:
@@ -452,12 +468,10 @@ class RTISolver:
         self._prepared = _Prepared(
             x_lin=x_lin,
             u_plan=u_lin[self._u_plan_rows],
-            r=r,
+            r=r_ext,
             qp0=qp0,
             qp_d0=qp_d0,
             cost_lin=float(total) + 0.5 * float(m[c, c]) + float(rg[c]),
-            c1=m[p, c] + rg[p],
-            c2=m[p, p],
             hc=hc,
             a_c=a_c,
             defect_norm=float(defect_norm),
@@ -478,7 +492,7 @@ class RTISolver:
         n_du, n_b = self._n_du, self._n_du + self._m
         qp = prep.qp0 + prep.qp_d0 @ d0
         a_full = np.vstack([np.eye(n_du), prep.a_c])
-        f, upper, lower = qp[:n_du], qp[n_du : n_du + n_b], qp[n_du + n_b :]
+        f, upper, lower = qp[:n_du], qp[n_du : n_du + n_b], qp[n_du + n_b : self._n_qp]
         return prep.hc.copy(), f, a_full, lower, upper
 
     def qp_model(self) -> Any:
@@ -514,8 +528,9 @@ class RTISolver:
             )
         d0 = x0 - prep.x_lin[0]
         n_du, n_b = self._n_du, self._n_du + self._m
-        qp = prep.qp0 + prep.qp_d0 @ d0  # [f; upper; lower], one product
-        self._model.update(f=qp[:n_du], bupper=qp[n_du : n_du + n_b], blower=qp[n_du + n_b :])
+        n_qp = self._n_qp
+        qp = prep.qp0 + prep.qp_d0 @ d0  # [f; upper; lower; c1'd0; C2 d0 / 2], one product
+        self._model.update(f=qp[:n_du], bupper=qp[n_du : n_du + n_b], blower=qp[n_du + n_b : n_qp])
         du, fval, flag, info = self._model.solve()
         flag = int(flag)
         if flag not in (1, 2):
@@ -536,11 +551,12 @@ class RTISolver:
         step_in = self._step_in  # [d0; du; 1]
         step_in[:nx] = d0
         step_in[nx:-1] = du
-        dx = prep.r @ step_in
-        x = prep.x_lin + dx.reshape(prep.x_lin.shape)
+        dxu = prep.r @ step_in  # [dx; du]
+        n_xs = prep.x_lin.size
+        x = prep.x_lin + dxu[:n_xs].reshape(prep.x_lin.shape)
         u = prep.u_plan + du[self._u_plan_index]  # the last input held on the end node
-        cost = prep.cost_lin + float(d0 @ (prep.c1 + 0.5 * (prep.c2 @ d0))) + float(fval)
-        step = float(max(np.abs(dx).max(), np.abs(du).max()))
+        cost = prep.cost_lin + float(qp[n_qp] + d0 @ qp[n_qp + 1 :]) + float(fval)
+        step = float(np.abs(dxu).max())
         converged = step <= self.settings.converged_tol
         iters = int(info["iterations"])
         kind = "converged SQP" if converged else "one SQP step (RTI)"
