@@ -390,3 +390,22 @@ def test_corrected_input_with_rows_is_correction_u_at(torque_limited) -> None:
     assert np.array_equal(sched.sample(taus), want)
     g_rows, g_rhs = extremal.input_rows(ocp)
     assert (want @ g_rows.T - g_rhs).max() <= 1e-12
+
+
+def test_scenario_sweep_method_is_checked_at_its_field() -> None:
+    """A scenario with an unknown sweep method is refused with one line naming the field; the
+    unicycle scenarios use the Magnus sweep with the active-set correction."""
+    from harness.scenario import ScenarioError, load_scenario
+
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("rover_unicycle_pose_v1", {"controller.sweep_method": "euler"})
+    message = str(err.value)
+    assert "\n" not in message
+    assert "controller.sweep_method: found 'euler'; expected one of 'rk4', 'magnus'" in message
+    for name in ("rover_unicycle_pose_v1", "rover_unicycle_lemniscate_v1"):
+        settings = load_scenario(name).controller.settings("corrected").sweep_settings()
+        assert (settings.method, settings.variant, settings.max_step) == (
+            "magnus",
+            "active_set",
+            0.01,
+        )
