@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from harness.cli import build_parser
+from harness.formation import list_formations
 from harness.scenario import list_scenarios
 from harness.sweeps.spec import list_sweeps
 
@@ -77,7 +78,7 @@ def test_documented_command_parses_and_names_a_real_library_entry(page: str, arg
         parser.parse_args(concrete)
     except SystemExit as exc:  # argparse's usage error
         pytest.fail(f"{page}: `rhc-harness {' '.join(argv)}` does not parse (exit {exc.code})")
-    known = set(list_scenarios()) | set(list_sweeps())
+    known = set(list_scenarios()) | set(list_sweeps()) | set(list_formations())
     for arg in concrete[1:]:
         if re.fullmatch(r"[a-z][a-z0-9_]*_v[0-9]+", arg):
             assert arg in known, (
