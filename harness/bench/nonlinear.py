@@ -12,7 +12,12 @@ Rows (all measured side by side in one process, the timed calls interleaved stat
   (the sensitivity update) vs the full NMPC solve; target <= 10 %;
 * the closed loop with ``rti`` on the MuJoCo rover: real-time factor (simulated time over the
   loop's own wall time, ``RunLog.wall_time``: plant, controller and log, without building the
-  plant and the controller; no rendering); target >= 20x.
+  plant and the controller; no rendering); target >= 20x;
+* the RTI per period inside that loop, from the phases it logs (wall clock, the first period's
+  initialisation left out) against the interleaved IPOPT CPU median: the preparation runs right
+  after the feedback there, as designed, while the interleaved rows above put an IPOPT solve
+  and three QP solvers between the calls, which leaves the RTI's code and data out of the
+  caches; targets as above.
 
 States: the nodes of an ideal NMPC closed loop on the nominal model from the scenario's
 ``x0`` (so every warm start is the shifted plan of the previous period, as in the loop).
@@ -215,4 +220,20 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
         with_construction_s=total,
         realtime_factor=rtf,
         target_met=bool(rtf >= TARGET_RTI_REALTIME and log.failure is None),
+    )
+    # the same phases as the loop logs them (wall clock; period 0 holds the initialisation)
+    prep_loop = np.asarray(log.info["preparation_time"], dtype=float)[1:]
+    fb_loop = np.asarray(log.info["feedback_time"], dtype=float)[1:]
+    loop_period = summarize_samples(prep_loop + fb_loop)
+    loop_speedup = ipopt_s.median / loop_period.median
+    res.add(
+        sec,
+        "RTI per period in that closed loop (preparation + feedback, as logged)",
+        loop_period,
+        clock="wall",
+        speedup_vs_ipopt=loop_speedup,
+        feedback_median_s=float(np.median(fb_loop)),
+        target_met=bool(
+            loop_speedup >= TARGET_RTI_SPEEDUP and np.median(fb_loop) <= TARGET_FEEDBACK_S
+        ),
     )
