@@ -7,10 +7,10 @@ case), and it enters every part as such:
 
 * **estimate**: an extended Kalman filter on ``z = [x; d]`` (:class:`ExtendedObserver`): the
   prior is the nominal RK4 prediction of ``f(x, u + d)`` from the filtered state under the
-  applied schedule, the covariance follows the augmented model linearised at the current
-  estimate (``A = df/dx``, ``B = df/du`` at ``(x_hat, u(0) + d_hat)``, discretised exactly over
-  the period); process noise ``q_state``, ``q_disturbance``, measurement noise
-  ``r_measurement`` of the ``[estimator]`` table, per period. The offset-free conditions are
+  applied schedule, the covariance follows that discrete map linearised at the current
+  estimate (its exact Jacobians ``dF/dx``, ``dF/dd``); process noise ``q_state``,
+  ``q_disturbance``, measurement noise ``r_measurement`` of the ``[estimator]`` table, per
+  period. The offset-free conditions are
   checked at the operating point (the origin with its equilibrium input) when designed.
 * **target** (:class:`InputDisturbanceTarget`): ``x_s = 0``, ``u_s = u_0 - d`` with
   ``f(0, u_0) = 0`` (``u_0`` by a Newton solve, once): the exact steady state at the origin.
@@ -42,7 +42,6 @@ from rhc.controller import (
     Controller,
     ControllerSettings,
     InputSchedule,
-    NominalPredictor,
     PeriodPredictor,
 )
 from rhc.ocp import OCP
@@ -271,6 +270,11 @@ class ExtendedObserver:
     """Extended Kalman filter on ``z = [x; d]`` of ``x' = f(x, u + d)``, ``d' = 0``, the state
     measured (``C = [I, 0]``); see the module docstring.
 
+    The prior is the one-period RK4 prediction ``x^- = F(x_hat, u + d_hat)`` (``steps`` RK4
+    steps, the input sampled at each step start and held, as the plants do), and the
+    covariance follows the exact Jacobians of that same discrete map at the estimate,
+    ``Phi = dF/dx``, ``Gamma_d = dF/dd``: one CasADi call per period gives all three.
+
     Per period: :meth:`update` with ``x_k`` (the measurement update of the prior formed from
     the last :meth:`propagate_schedule`), returning ``d_k``; :meth:`propagate_schedule` with
     the schedule applied on ``[t_k, t_k + h)``.
@@ -279,7 +283,6 @@ class ExtendedObserver:
     def __init__(
         self,
         model_f: ca.Function,
-        jacobian: Jacobian,
         period: float,
         steps: int,
         settings: estimation.EstimatorSettings,
@@ -287,12 +290,24 @@ class ExtendedObserver:
         self.nx, self.nu = int(model_f.size1_in(0)), int(model_f.size1_in(1))
         self.nd = self.nu
         self.period = float(period)
-        self._jac = jacobian
-        self._predict = NominalPredictor(model_f, period, steps)
-        n, nd = self.nx, self.nd
-        self.q_w = np.diag([settings.q_state] * n + [settings.q_disturbance] * nd)
+        n, nu, steps = self.nx, self.nu, int(steps)
+        dt = self.period / steps
+        x, u = ca.SX.sym("x", n), ca.SX.sym("u", nu)
+        k1 = model_f(x, u)
+        k2 = model_f(x + 0.5 * dt * k1, u)
+        k3 = model_f(x + 0.5 * dt * k2, u)
+        k4 = model_f(x + dt * k3, u)
+        step = ca.Function("rk4_step", [x, u], [x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+        run = step.mapaccum("rk4_period", steps)
+        xm, um, dm = ca.MX.sym("x", n), ca.MX.sym("U", nu, steps), ca.MX.sym("d", nu)
+        x_end = run(xm, um + ca.repmat(dm, 1, steps))[:, -1]
+        self._map = ca.Function(
+            "ekf_period", [xm, um, dm], [x_end, ca.jacobian(x_end, xm), ca.jacobian(x_end, dm)]
+        )
+        self.taus = np.arange(steps) * dt
+        self.q_w = np.diag([settings.q_state] * n + [settings.q_disturbance] * self.nd)
         self.r_v = settings.r_measurement * np.eye(n)
-        self.c = np.hstack([np.eye(n), np.zeros((n, nd))])
+        self.c = np.hstack([np.eye(n), np.zeros((n, self.nd))])
         self.reset()
 
     def reset(self) -> None:
@@ -302,13 +317,15 @@ class ExtendedObserver:
         self.p = self.q_w.copy()
         self._pending: InputSchedule | None = None
 
-    def phi_aug(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(Phi_aug, Phi, Gamma_d)`` of the augmented model linearised at ``(x, u)`` (``u`` the
-        total input ``u + d``), discretised exactly over the period."""
-        a, b = self._jac(x, u)
-        phi, gamma = estimation.discretize(a, b, self.period)
+    def linearised(
+        self, x: np.ndarray, u: np.ndarray, d: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(F(x, u + d) (nx,), Phi_aug (nx+nd, nx+nd))`` for the input samples ``u``
+        ``(steps, nu)`` at :attr:`taus` and the estimate ``d`` ``(nd,)``."""
+        x_end, phi, gamma = self._map(x, np.ascontiguousarray(np.asarray(u, dtype=float).T), d)
         c, c_d = np.eye(self.nx), np.zeros((self.nx, self.nd))
-        return estimation.augmented(phi, gamma, c, c_d)[0], phi, gamma
+        phi_aug = estimation.augmented(np.asarray(phi), np.asarray(gamma), c, c_d)[0]
+        return np.asarray(x_end, dtype=float).reshape(self.nx), phi_aug
 
     def update(self, x: np.ndarray) -> np.ndarray:
         """Measurement update with ``x_k`` ``(nx,)``; returns ``d_k`` ``(nd,)``."""
@@ -318,8 +335,9 @@ class ExtendedObserver:
             self.x_hat = x.copy()
             return self.d_hat
         self._pending = None
-        x_prior = self._predict(self.x_hat, InputPlusDisturbance(schedule, self.d_hat))
-        phi_aug = self.phi_aug(self.x_hat, np.asarray(schedule(0.0)) + self.d_hat)[0]
+        sample = getattr(schedule, "sample", None)
+        u = sample(self.taus) if sample is not None else [schedule(t) for t in self.taus]
+        x_prior, phi_aug = self.linearised(self.x_hat, np.asarray(u, dtype=float), self.d_hat)
         p_prior = phi_aug @ self.p @ phi_aug.T + self.q_w
         s = self.c @ p_prior @ self.c.T + self.r_v
         gain = np.linalg.solve(s.T, (p_prior @ self.c.T).T).T
@@ -435,9 +453,7 @@ def make_nonlinear_offset_free(
     if isinstance(inner, PredictAheadController):
         predictor = DisturbedPredictor(inner.predictor, model.nu)
         inner.predictor = predictor
-    observer = ExtendedObserver(
-        model.f, model.linearize, settings.period, settings.prediction_steps, estimator
-    )
+    observer = ExtendedObserver(model.f, settings.period, settings.prediction_steps, estimator)
     target = InputDisturbanceTarget(model.f, u0, ocp.lower_bound(), ocp.upper_bound())
     return NonlinearOffsetFreeController(
         settings.mode, inner, nl_solver, observer, target, predictor

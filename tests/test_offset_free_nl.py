@@ -96,13 +96,13 @@ def test_extended_filter_on_a_linear_model_converges_to_the_steady_state_kalman_
     the steady-state gain of the discrete Riccati equation (rhc.estimation.kalman_gain)."""
     model = make_model("double_integrator_2d")
     settings = est.EstimatorSettings(q_state=1e-6, q_disturbance=1e-3, r_measurement=1e-6)
-    observer = nl.ExtendedObserver(model.f, model.linearize, H, 50, settings)
+    observer = nl.ExtendedObserver(model.f, H, 50, settings)
     zero = nl.InputPlusDisturbance(lambda tau: np.zeros(2), np.zeros(2))
     x = np.zeros(4)
     for _ in range(200):
         observer.update(x)
         observer.propagate_schedule(zero)
-    phi_aug = observer.phi_aug(np.zeros(4), np.zeros(2))[0]
+    phi_aug = observer.linearised(np.zeros(4), np.zeros((50, 2)), np.zeros(2))[1]
     p_prior = phi_aug @ observer.p @ phi_aug.T + observer.q_w
     s = observer.c @ p_prior @ observer.c.T + observer.r_v
     gain = np.linalg.solve(s.T, (p_prior @ observer.c.T).T).T
