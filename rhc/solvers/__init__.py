@@ -17,9 +17,9 @@ and its constructor; :func:`make_solver` builds one from an :class:`~rhc.ocp.OCP
 * ``"bspline_flat_torque"`` — the flat B-splines of the double integrator with the rover's wheel
   torque limits through the flat map (an NLP, IPOPT), :mod:`rhc.solvers.bspline_flat_torque`.
 
-Only the last three honour an OCP's linear constraints ``G [x; u] <= g`` and time-varying
-reference, only the last one an OCP's :class:`~rhc.ocp.FlatDrive`; :func:`make_solver`
-refuses them for the others with one line.
+Only ``nmpc``, ``advanced_step`` and ``rti`` honour an OCP's linear constraints
+``G [x; u] <= g`` and time-varying reference, only ``bspline_flat_torque`` an OCP's
+:class:`~rhc.ocp.FlatDrive`; :func:`make_solver` refuses them for the others with one line.
 """
 
 from __future__ import annotations
