@@ -152,19 +152,23 @@ def plot_scaling(
     def col(rows: list[dict[str, float]], key: str) -> tuple[np.ndarray, np.ndarray]:
         return np.array([r["n_rovers"] for r in rows]), np.array([r[key] for r in rows])
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    for rows, label, style in (
-        (distributed, "distributed", "o-"),
-        (centralised, "centralised", "s-"),
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for rows, label, style, colour in (
+        (distributed, "distributed", "o", "C0"),
+        (centralised, "centralised", "s", "C1"),
     ):
         n, rtf = col(rows, "rtf")
-        ax1.plot(n, rtf, style, label=f"{label}, wall")
-        n, rtf = col(rows, "rtf_cpu")
-        ax1.plot(n, rtf, style, alpha=0.45, label=f"{label}, CPU")
-        n, us = col(rows, "us_per_physics_step")
-        ax2.plot(n, us, style, label=label)
+        _, rtf_cpu = col(rows, "rtf_cpu")
+        _, us = col(rows, "us_per_physics_step")
+        ax1.plot(n, rtf, style + "-", color=colour, label=f"{label}, wall time")
+        ax1.plot(n, rtf_cpu, style + "--", color=colour, alpha=0.6, label=f"{label}, CPU time")
+        ax2.plot(n, us, style + "-", color=colour, label=f"{label}, wall time")
+        dt_us = 2000.0  # the physics step dt = 2 ms in us
+        ax2.plot(
+            n, dt_us / rtf_cpu, style + "--", color=colour, alpha=0.6, label=f"{label}, CPU time"
+        )
     n, bare = col(distributed, "mj_step_us")
-    ax2.plot(n, bare, "k:", label="bare mj_step")
+    ax2.plot(n, bare, "k:", label="bare mj_step, wall time")
     ax1.axhline(
         TARGET_RTF, color="r", lw=0.8, ls="--", label=f"target {TARGET_RTF:g}x at N = {TARGET_N}"
     )
@@ -174,9 +178,12 @@ def plot_scaling(
         ax.set_xlabel("rovers N")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-    ax1.set_ylabel("real-time factor (simulated / elapsed)")
-    ax2.set_ylabel("us per physics step (dt = 2 ms), controller included")
-    fig.suptitle("N-rover formation closed loop, h = 0.1 s, 10 s simulated, no rendering")
+    ax1.set_ylabel("real-time factor (simulated / elapsed)", fontsize=9)
+    ax2.set_ylabel("us per physics step, controller included", fontsize=9)
+    fig.suptitle(
+        "N-rover formation closed loop: dt = 2 ms, h = 0.1 s, 10 s simulated, no rendering",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
