@@ -17,7 +17,6 @@ run folder (:func:`resolved_formation`), the per-run metrics of the folder
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,7 +37,7 @@ from harness.formation import (
 from harness.plants.base import PlantFailure
 from harness.runner import StepTable
 from harness.scenario import ScenarioError, apply_set_options
-from harness.typed_toml import build_dataclass, plain, read_config
+from harness.typed_toml import FieldError, build_dataclass, parse_toml, plain, read_config
 
 TABLE_KEYS = (
     "formation_error",
@@ -64,8 +63,8 @@ def is_formation(path_or_name: str) -> bool:
     if path.suffix != ".toml" or not path.is_file():
         return False
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        data = parse_toml(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, FieldError):
         return False
     return isinstance(data.get("formation"), dict)
 
