@@ -33,11 +33,12 @@ has no deadline by definition.
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Protocol, cast, runtime_checkable
+from typing import Any, Protocol, TypeVar, cast, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -260,6 +261,8 @@ def _interp_rows_many(t: np.ndarray, rows: np.ndarray, s: np.ndarray) -> np.ndar
     ``(b - a) / (t1 - t0) * (s - t0) + a`` between), so row ``i`` is bit for bit
     ``_interp_rows(t, rows, s[i])``.
     """
+    if len(s) and t[0] <= s.min() and s.max() < t[-1]:  # (a NaN fails both)
+        return _interp_rows_inside(t, rows, s)
     n = len(s)
     out = np.empty((n, rows.shape[1]))
     nan = s != s
@@ -283,32 +286,70 @@ def _interp_rows_many(t: np.ndarray, rows: np.ndarray, s: np.ndarray) -> np.ndar
     return out
 
 
+def _interp_rows_inside(t: np.ndarray, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """:func:`_interp_rows_many` for ``s`` all in ``[t_0, t_end)`` (a period's step times
+    inside its plan): the same bisection, grid hits and interpolation, without the masks of
+    the points outside."""
+    j = np.searchsorted(t, s, side="right") - 1  # t[j] <= s < t[j + 1], j <= K - 2
+    t0 = t[j]
+    a = rows[j]
+    between = (rows[j + 1] - a) / (t[j + 1] - t0)[:, None] * (s - t0)[:, None] + a
+    return np.where((t0 == s)[:, None], a, between)
+
+
+_S = TypeVar("_S")
+
+
+def _sample_memo(
+    sample: Callable[[_S, np.ndarray], np.ndarray],
+) -> Callable[[_S, np.ndarray], np.ndarray]:
+    """One entry of memory for a schedule's ``sample``: the same step times again (the
+    predict-ahead modes' prediction and then the plant sample the period's schedule at the
+    same ``i dt``) give a copy of the rows computed the first time. A schedule never
+    changes, so the rows cannot go stale; the times are compared bit for bit."""
+
+    @functools.wraps(sample)
+    def sample_once(self: _S, taus: np.ndarray) -> np.ndarray:
+        key = _as_taus(taus).tobytes()
+        memo = self.__dict__.get("_sample_memo")
+        if memo is not None and memo[0] == key:
+            return memo[1].copy()
+        rows = sample(self, taus)
+        self.__dict__["_sample_memo"] = (key, np.array(rows))
+        return rows
+
+    return sample_once
+
+
 class PlanInput:
     """``u(tau) = u*(offset + tau)`` of a stored plan (the cheap ``act`` of a nominal plan).
 
     Called once per physics step: a linearly interpolated plan is evaluated by
-    :func:`_interp_rows` (bit for bit :meth:`Plan.u_at`), other plans by ``Plan.u_at``.
+    :func:`_interp_rows` (bit for bit :meth:`Plan.u_at`) on lists of the plan made at the
+    first call (a plant that samples never needs them), other plans by ``Plan.u_at``.
     """
 
     def __init__(self, plan: Plan, offset: float = 0.0) -> None:
         self.plan = plan
         self.offset = float(offset)
+        self._linear = plan.u_interp == "linear" and len(plan.t) >= 2
         self._t: list[float] | None = None
-        if plan.u_interp == "linear" and len(plan.t) >= 2:
-            self._t = plan.t.tolist()
-            self._u: list[list[float]] = plan.u.tolist()
+        self._u: list[list[float]] = []
 
     def __call__(self, tau: float) -> np.ndarray:
-        if self._t is None:
+        if not self._linear:
             return self.plan.u_at(self.offset + tau)
+        if self._t is None:
+            self._t, self._u = self.plan.t.tolist(), self.plan.u.tolist()
         return _interp_rows(self._t, self._u, self.offset + tau)
 
+    @_sample_memo
     def sample(self, taus: np.ndarray) -> np.ndarray:
         """``u(taus[i])`` for every ``i``: ``(n, nu)`` for ``taus`` ``(n,)`` in s since the
         period start; row ``i`` is bit for bit ``self(taus[i])``."""
         s = self.offset + _as_taus(taus)
         plan = self.plan
-        if self._t is not None:
+        if self._linear:
             return _interp_rows_many(plan.t, plan.u, s)
         if plan.u_interp == "zoh":  # Plan.u_at's zero-order hold, elementwise
             k = len(plan.t)
@@ -356,6 +397,7 @@ class CorrectedInput:
             u = extremal.hold_rows(u_nom[None], u[None], data.row_u, data.row_g)[0]
         return u
 
+    @_sample_memo
     def sample(self, taus: np.ndarray) -> np.ndarray:
         """``u(taus[i])`` for every ``i``: ``(n, nu)`` for ``taus`` ``(n,)`` in s since the
         period start; row ``i`` is bit for bit ``self(taus[i])``."""
@@ -412,7 +454,10 @@ class PeriodPredictor(Protocol):
 class NominalPredictor:
     """RK4 prediction of the nominal model over one period, the input held per step.
 
-    One CasADi function ``(x0, U) -> x(h)`` built once (``mapaccum`` of an RK4 step).
+    One CasADi function ``(x0, U) -> x(h)`` built once (``mapaccum`` of an RK4 step), called
+    through a CasADi function buffer on arrays bound once (converting numpy arrays to CasADi
+    matrices costs several times the evaluation itself); the buffer is made at the first
+    call and not pickled.
     """
 
     def __init__(self, model_f: ca.Function, period: float, steps: int) -> None:
@@ -428,16 +473,34 @@ class NominalPredictor:
         self._run = step.mapaccum("rk4_period", steps)
         self.taus = np.arange(steps) * dt
         self.nx = nx
+        # the buffer's arrays: x0 (nx,); U and the states column-major, i.e. (steps, n) rows
+        self._x0, self._u = np.empty(nx), np.empty((steps, nu))
+        self._xs = np.empty((steps, nx))
+        self._eval: Callable[[], object] | None = None
+
+    def __getstate__(self) -> dict[str, object]:
+        state = self.__dict__.copy()
+        state["_eval"] = None  # CasADi's buffer does not pickle: made again at the next call
+        state.pop("_buffer", None)
+        return state
 
     def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray:
         """Predicted ``x(h)`` ``(nx,)`` from ``x0 (nx,)`` under ``schedule``."""
         sample = getattr(schedule, "sample", None)  # vectorised, bit for bit the per-tau call
         if sample is not None:
-            u = np.ascontiguousarray(sample(self.taus).T)
+            self._u[:] = sample(self.taus)
         else:
-            u = np.column_stack([schedule(tau) for tau in self.taus])
-        xs = np.asarray(self._run(x0, u), dtype=float)
-        return xs[:, -1].reshape(self.nx)
+            self._u[:] = [schedule(tau) for tau in self.taus]
+        self._x0[:] = np.asarray(x0, dtype=float).reshape(self.nx)
+        if self._eval is None:
+            made, self._eval = self._run.buffer()
+            buffer = cast(Any, made)  # its stubs ask for a size argument the binding refuses
+            buffer.set_arg(0, self._x0.data)
+            buffer.set_arg(1, self._u.data)
+            buffer.set_res(0, self._xs.data)
+            self._buffer = buffer  # keeps the bound arrays' buffer alive with the evaluator
+        self._eval()
+        return self._xs[-1].copy()
 
 
 class _BaseController:

@@ -10,16 +10,25 @@ range -> MuJoCo (optional first-order lag, bearing losses, friction, contacts).
 Measurement: the off-axis site's position and velocity, ``[p_x, v_x, p_y, v_y]`` (m, m/s),
 read between ``mj_step1`` and ``mj_step2`` so that the state and the input computed from
 it belong to the same instant (reading after ``mj_step`` is one step stale). The plant reads
-it, the heading and the wheel velocities from frame sensors it adds to the scene
-(:data:`_SENSORS`, evaluated inside ``mj_step1``), and runs each physics step on Python
-floats; the failure checks run at every step.
+it, the heading, the wheel velocities and the applied wheel torques from sensors it adds to
+the scene (:data:`_SENSORS`, evaluated inside ``mj_step1`` / ``mj_step2``).
+
+Stepping (:meth:`MujocoRoverPlant._run_steps`, the one loop of this plant and of
+:mod:`harness.plants.mujoco_unicycle`): a physics step does on Python floats only what the
+next input needs (the heading, the input map, the motor commands) and copies the state's
+sensor and ``qpos`` rows into the segment's arrays; the logged channels are computed from
+those rows once per segment. The failure checks (MuJoCo's warnings, a non-finite state, the
+flip, slip and spin rules) apply to every state: run per state as the loop goes, or, for a
+segment whose inputs are sampled up front, on the whole segment afterwards, with the
+segment run again checked state by state from its start when a failure cannot be ruled out
+(:meth:`MujocoRoverPlant._steps`); both give the same segment, failure and MuJoCo data.
 
 Structure (dm_control's ``Physics`` / ``Task`` split): :class:`RoverPhysics` owns MuJoCo --
 the model, the data, the sensor addresses and the one home of each read and write of a
 step (:meth:`~RoverPhysics.sense`, :meth:`~RoverPhysics.warned`,
-:meth:`~RoverPhysics.step`, :meth:`~RoverPhysics.push`); :class:`MujocoRoverPlant` is the
-task: the input map, the failure rules (``_FailureRules``) and the per-step log, and its
-``advance`` only orchestrates them.
+:meth:`~RoverPhysics.step`, :meth:`~RoverPhysics.push`; the stepping loop inlines the
+step's clip and calls for speed); :class:`MujocoRoverPlant` is the task: the input map, the
+failure rules (``_FailureRules``) and the log.
 
 Per-step channels in :attr:`PlantSegment.extra`:
 
@@ -41,7 +50,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from math import acos, atan2, cos, isfinite, sin
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import mujoco
 import numpy as np
@@ -65,7 +74,7 @@ from harness.plants.rover_model import (
     rover_constants,
     rover_index,
 )
-from rhc.flat import FlatParams, flat_input_to_wrench_scalar
+from rhc.flat import FlatParams
 from rhc.models import NominalModel
 
 if TYPE_CHECKING:
@@ -81,7 +90,8 @@ _NAME = "rover"
 _NODE_CHANNELS = ("qpos", "heading", "yaw_rate", "wheel_slip")  # (n+1)-row channels
 _VEL_EPS = 1e-9  # m/s: below this the initial velocity counts as zero
 _SENSORS = (
-    # (name, sensor, objtype, element kind, element): each 3 values, world frame
+    # (name, sensor, objtype, element kind, element): frame sensors 3 values in the world
+    # frame, joint sensors (objtype None) 1 value
     ("offaxis_pos", "framepos", "site", "site", "offaxis_point"),
     ("offaxis_linvel", "framelinvel", "site", "site", "offaxis_point"),
     ("offaxis_angvel", "frameangvel", "site", "site", "offaxis_point"),
@@ -89,12 +99,18 @@ _SENSORS = (
     ("chassis_zaxis", "framezaxis", "xbody", "body", "chassis"),
     ("right_wheel_linvel", "framelinvel", "body", "body", "right_wheel"),
     ("left_wheel_linvel", "framelinvel", "body", "body", "left_wheel"),
+    ("right_wheel_rate", "jointvel", None, "joint", "right_wheel"),
+    ("left_wheel_rate", "jointvel", None, "joint", "left_wheel"),
+    ("right_wheel_torque", "jointactuatorfrc", None, "joint", "right_wheel"),
+    ("left_wheel_torque", "jointactuatorfrc", None, "joint", "left_wheel"),
 )
-"""What the plant reads every physics step, as MuJoCo frame sensors (computed inside
-``mj_step1`` by the same ``mj_objectVelocity`` and copies of ``site_xpos`` / ``xmat`` that a
+"""What the plant reads every physics step, as MuJoCo sensors (computed inside ``mj_step1``
+by the same ``mj_objectVelocity`` and copies of ``site_xpos`` / ``xmat`` / ``qvel`` that a
 read from Python would use, so the values are identical, without a call per quantity).
 Named ``"rover_<name>"``; ``"body"`` is the inertial frame (as ``mjOBJ_BODY``), ``"xbody"``
-the body frame (``xmat``)."""
+the body frame (``xmat``). The wheel torques (``qfrc_actuator`` of the wheel joints) are
+acceleration-stage sensors: ``mj_step2`` writes them and the next ``mj_step1`` leaves them,
+so a state's row holds the torques of the step that led to it."""
 
 
 @dataclass(frozen=True)
@@ -205,6 +221,31 @@ _STEP_CHANNELS = {"accel": (2,), "g": (2,), "wheel_torque": (2,), "external_forc
 """The (n)-row channels of a segment and the shape of one row."""
 
 
+class RoverSteps(NamedTuple):
+    """The raw rows of one :meth:`MujocoRoverPlant.advance` (``k`` states, ``k - 1`` steps;
+    ``k = 0`` when its first state already failed): what both rover plants build their
+    channels from."""
+
+    t: np.ndarray
+    """``(k,)`` state times in s."""
+    sensordata: np.ndarray
+    """``(k, nsensordata)`` MuJoCo ``sensordata`` of each state (the :data:`_SENSORS`)."""
+    qpos: np.ndarray
+    """``(k, 9)`` the rover's ``qpos`` of each state."""
+    trig: np.ndarray
+    """``(k, 3)`` heading ``th`` (rad), ``cos th``, ``sin th`` of each state."""
+    u: np.ndarray
+    """``(k - 1, 2)`` the input held over each step."""
+    wheel_torque: np.ndarray
+    """``(k - 1, 2)`` joint torques (right, left) in N m applied in each step."""
+    external_force: np.ndarray
+    """``(k - 1, 2)`` disturbance force in N at the off-axis point in each step."""
+    wheel_slip: np.ndarray
+    """``(k, 2)`` wheel slip (right, left) in m/s of each state."""
+    failure: PlantFailure | None
+    """The failure that ended the steps, or None."""
+
+
 class SteppedPhysics:
     """Stepping a MuJoCo ``model`` / ``data`` pair with the one-``mj_step1``-per-state rule.
 
@@ -273,6 +314,11 @@ class RoverPhysics(SteppedPhysics):
         self._a_ang, self._a_xax = adr["offaxis_angvel"], adr["chassis_xaxis"]
         self._a_zax = adr["chassis_zaxis"]
         w_r, w_l = adr["right_wheel_linvel"], adr["left_wheel_linvel"]
+        self._w_r, self._w_l = w_r, w_l
+        self.state_columns = [self._a_pos, self._a_vel, self._a_pos + 1, self._a_vel + 1]
+        self.tilt_column, self.yaw_column = self._a_zax + 2, self._a_ang + 2
+        self.rate_columns = [adr["right_wheel_rate"], adr["left_wheel_rate"]]
+        self.torque_columns = [adr["right_wheel_torque"], adr["left_wheel_torque"]]
         self._sensordata = d.sensordata
         self._lin_r, self._lin_l = d.sensordata[w_r : w_r + 2], d.sensordata[w_l : w_l + 2]
         self.qpos_rover = d.qpos[idx.qpos_adr : idx.qpos_adr + ROVER_NQ]  # (9,)
@@ -309,18 +355,21 @@ class RoverPhysics(SteppedPhysics):
     # -- reading ----------------------------------------------------------------------
 
     def sense(self) -> Reading:
-        """The :data:`Reading` of the current state from the step1-consistent data.
+        """The :data:`Reading` of the current state from the step1-consistent data."""
+        return self.reading(self._sensordata.tolist(), self._qvel.tolist())
+
+    def reading(self, sd: list[float], qv: list[float]) -> Reading:
+        """The :data:`Reading` of the state whose ``sensordata`` and ``qvel`` are ``sd`` and
+        ``qv`` (as lists).
 
         The slip projection stays a numpy dot (BLAS rounding), as in every slip value
-        ever logged; a finite sum has finite terms, so only a non-finite sum needs the
-        elementwise test.
+        ever logged (:meth:`wheel_slip` is the same on many states); a finite sum has
+        finite terms, so only a non-finite sum needs the elementwise test.
         """
-        sd = self._sensordata.tolist()
         a_pos, a_vel, a_xax = self._a_pos, self._a_vel, self._a_xax
         px, py, vx, vy = sd[a_pos], sd[a_pos + 1], sd[a_vel], sd[a_vel + 1]
         th = atan2(sd[a_xax + 1], sd[a_xax])
         c, s = cos(th), sin(th)
-        qv = self._qvel.tolist()
         e, r = self._heading_dir, self._radius
         e[0] = c
         e[1] = s
@@ -340,6 +389,22 @@ class RoverPhysics(SteppedPhysics):
             float(qv[self._dof_l] * r - e.dot(self._lin_l)),
             finite,
         )
+
+    def wheel_slip(self, sd: np.ndarray, trig: np.ndarray) -> np.ndarray:
+        """Wheel slip (right, left) in m/s, ``(k, 2)``, of ``k`` states given by their
+        ``sensordata`` ``(k, nsensordata)`` and ``trig`` ``(k, 3)`` (``th``, ``cos th``,
+        ``sin th``): the rows :meth:`reading` gives one by one, bit for bit (the wheel rates
+        are ``qvel``'s copies; the projection is a stacked matmul of 2-vectors, the same BLAS
+        dot per row)."""
+        e = trig[:, None, 1:3]  # (k, 1, 2)
+        out = sd[:, self.rate_columns] * self._radius
+        out[:, 0] -= (e @ sd[:, self._w_r : self._w_r + 2, None])[:, 0, 0]
+        out[:, 1] -= (e @ sd[:, self._w_l : self._w_l + 2, None])[:, 0, 0]
+        return out
+
+    def warning_bytes(self) -> bytes:
+        """MuJoCo's warning counters as bytes (a change shows that a warning was raised)."""
+        return self._warn_numbers.tobytes()
 
     def warning_count(self) -> int:
         """Sum of MuJoCo's warning counters."""
@@ -424,6 +489,11 @@ class _FailureRules:
         self._dt, self._max_tilt = params.dt, params.max_tilt
         self._slip_speed, self._slip_duration = params.slip_speed, params.slip_duration
         self._spin_rate, self._spin_duration = params.spin_rate, params.spin_duration
+        # tilt cosines at or above this are surely no flip (1e-9 clear of cos(max_tilt), far
+        # beyond the rounding of acos); no cosine is a flip when max_tilt >= pi
+        self._tilt_clear = (
+            math.cos(params.max_tilt) + 1e-9 if params.max_tilt < math.pi else -math.inf
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -458,6 +528,57 @@ class _FailureRules:
             return PlantFailure(t, _spin_cause(w, self.params))
         return None
 
+    def clear(self, tilt_cos: np.ndarray, slip: np.ndarray, w: np.ndarray) -> bool:
+        """Whether :meth:`check` finds no failure at any of ``k`` consecutive states (the
+        first one ended the previous segment, so its step is counted already); if so, the
+        timers advance over them exactly as :meth:`check` state by state would leave them.
+
+        False means "maybe" (the timers then stay as they were): a tilt cosine within 1e-9
+        of ``cos(max_tilt)`` or a non-finite value counts as a possible flip.
+
+        Args:
+            tilt_cos: ``(k,)`` cosines of the chassis tilt.
+            slip: ``(k, 2)`` wheel slip (right, left) in m/s.
+            w: ``(k,)`` world yaw rates in rad/s.
+        """
+        if not tilt_cos.min() >= self._tilt_clear:  # (a NaN compares False: maybe)
+            return False
+        (st_r, st_l), st_w = self.slip_time, self.spin_time
+        if max(st_r, st_l) > self._slip_duration or st_w > self._spin_duration:
+            return False
+        if len(w) == 1:  # no step: the timers stay
+            return True
+        slip_abs, w_abs = np.abs(slip[1:]), np.abs(w[1:])
+        if slip_abs.max() <= self._slip_speed:  # no wheel above the threshold (nor a NaN)
+            slip_time = (0.0, 0.0)
+        else:
+            st_r = self._advance_timer(slip_abs[:, 0], st_r, self._slip_speed, self._slip_duration)
+            st_l = self._advance_timer(slip_abs[:, 1], st_l, self._slip_speed, self._slip_duration)
+            if st_r is None or st_l is None:
+                return False
+            slip_time = (st_r, st_l)
+        if w_abs.max() <= self._spin_rate:
+            spin_time = 0.0
+        else:
+            spin_time = self._advance_timer(w_abs, st_w, self._spin_rate, self._spin_duration)
+            if spin_time is None:
+                return False
+        self.slip_time, self.spin_time = slip_time, spin_time
+        return True
+
+    def _advance_timer(
+        self, values: np.ndarray, start: float, threshold: float, duration: float
+    ) -> float | None:
+        """The timer after the steps to states with ``values`` ``(m,)`` (absolute slip or
+        yaw rate), from ``start`` s, added up as :meth:`check` adds it; None when it exceeds
+        ``duration`` on the way."""
+        dt, timer = self._dt, start
+        for value in values.tolist():
+            timer = timer + dt if value > threshold else 0.0
+            if timer > duration:
+                return None
+        return timer
+
 
 class MujocoRoverPlant:
     """A MuJoCo diff-drive rover behind the :class:`~harness.plants.base.Plant` protocol.
@@ -478,6 +599,12 @@ class MujocoRoverPlant:
 
     nx = 4
     nu = 2
+    flat_input = True
+    """The input is the flat ``u = p''`` mapped with the measured state (False: the input is
+    the wrench ``(F, tau)`` itself, :mod:`harness.plants.mujoco_unicycle`)."""
+    fast_path = True
+    """Run a segment's steps unchecked and check them afterwards, re-running them checked
+    when in doubt (see :meth:`_steps`); False runs every step checked (the reference)."""
 
     def __init__(self, params: Params, disturbance: Disturbance | None = None) -> None:
         self.params = params
@@ -485,6 +612,7 @@ class MujocoRoverPlant:
         self.disturbance = disturbance
         self.physics = RoverPhysics(params)
         self.model, self.data = self.physics.model, self.physics.data
+        self._spare = mujoco.MjData(self.model)  # a segment's start, for a checked re-run
         self.index, self.constants = self.physics.index, self.physics.constants
         c = self.constants
         self.flat = FlatParams(
@@ -622,104 +750,196 @@ class MujocoRoverPlant:
     def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
         """Run ``n_steps`` physics steps applying ``schedule(tau)`` (held over each step).
 
-        A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
-        at all step times ``i * dt`` in one call before the first step; a plain callable is
-        called at each step. A failed plant returns :func:`~harness.plants.base.stopped_segment`.
-
-        Each step is the warning check, ``physics.sense``, the failure rules, the input map
-        and ``physics.step``, on Python floats and views of the MuJoCo data bound once (a few
-        microseconds besides ``mj_step1`` / ``mj_step2``); every failure condition is checked
-        at the step it occurs.
+        The steps are :meth:`_steps` (the loop both rover plants share); a failed plant
+        returns :func:`~harness.plants.base.stopped_segment`.
         """
         n = check_n_steps(n_steps)
         if self.failure is not None:
             return self._stopped(self.failure)
-        physics, rules, dt = self.physics, self._rules, self.dt
-        # per-step rows collected as tuples of floats, stacked once after the loop
-        t: list[float] = []
-        xs: list[tuple[float, float, float, float]] = []
-        us: list[tuple[float, float]] = []
-        qpos: list[list[float]] = []
-        heading: list[float] = []
-        yaw_rate: list[float] = []
-        torque: list[tuple[float, float]] = []
-        slip: list[tuple[float, float]] = []
-        fext = np.zeros((n, 2))
-        sense, warned, step, qpos_rover = (
-            physics.sense,
-            physics.warned,
-            physics.step,
-            physics.qpos_rover,
+        return self._segment(self._steps(schedule, n))
+
+    def _steps(self, schedule: InputSchedule, n: int) -> RoverSteps:
+        """The ``n`` physics steps of one :meth:`advance`, every failure rule applied at the
+        state it concerns.
+
+        A schedule with ``sample`` (:class:`~harness.plants.base.SampledSchedule`) is sampled
+        at all step times ``i * dt`` in one call before the first step; a plain callable is
+        called at each step. With :attr:`fast_path`, no disturbance and a sampled schedule,
+        the steps first run without per-state checks (``checked=False``) and the checks run
+        on the whole segment's rows afterwards: MuJoCo's warning counters unchanged, the
+        first state's ``qvel`` and every state's sensors finite (a later state with a
+        non-finite ``qpos``, ``qvel`` or ``qacc`` raises a MuJoCo warning in its own step),
+        and :meth:`_FailureRules.clear`. When they cannot rule out every failure, MuJoCo's
+        data (a copy taken after the first state's ``mj_step1``) and the timers are put back
+        and the steps run again checked, stopping at the failure exactly where it happens.
+        Both ways give the same rows; the checked one is the reference
+        (``tests/test_rover_fast_path.py``).
+        """
+        u_all = sample_schedule(schedule, n, self.dt, 2)
+        if not (self.fast_path and u_all is not None and self.disturbance is None):
+            return self._run_steps(schedule, u_all, n, checked=True)
+        physics, rules = self.physics, self._rules
+        warnings = physics.warning_bytes()  # before the first state's mj_step1 (it may warn)
+        physics.step1()
+        if not isfinite(sum(physics._qvel.tolist())):  # the first state's check, at once
+            return self._run_steps(schedule, u_all, n, checked=True)
+        mujoco.mj_copyData(self._spare, self.model, self.data)
+        timers = (rules.slip_time, rules.spin_time)
+        steps = self._run_steps(schedule, u_all, n, checked=False)
+        if physics.warning_bytes() == warnings and self._segment_clear(steps):
+            return steps
+        mujoco.mj_copyData(self.data, self.model, self._spare)
+        physics.fresh = True
+        rules.slip_time, rules.spin_time = timers
+        return self._run_steps(schedule, u_all, n, checked=True)
+
+    def _segment_clear(self, steps: RoverSteps) -> bool:
+        """Whether an unchecked segment (``steps`` of every state) is free of every failure
+        the per-state checks detect: finite states and no rule firing
+        (:meth:`_FailureRules.clear`, which then advances the timers). False when in doubt."""
+        physics, sd = self.physics, steps.sensordata
+        if not isfinite(float(sd.sum())):  # all finite, or maybe not
+            return False
+        return self._rules.clear(
+            sd[:, physics.tilt_column], steps.wheel_slip, sd[:, physics.yaw_column]
         )
-        check, commands, flat = rules.check, self._motor_commands, self.flat
-        mass, inertia, la = flat.mass, flat.inertia, flat.la
+
+    def _run_steps(
+        self, schedule: InputSchedule, u_all: np.ndarray | None, n: int, checked: bool
+    ) -> RoverSteps:
+        """The stepping loop of both rover plants: up to ``n`` physics steps from the
+        present (step1) state, each the input (``u_all[i]``, else ``schedule(i dt)``), the
+        input map (the flat map with the measured ``th``, ``v``, ``w`` when
+        :attr:`flat_input`, else the input is the wrench ``(F, tau)``), the motor commands and
+        the step (as :meth:`RoverPhysics.step`); every state's raw rows are copied into
+        arrays allocated for the segment.
+
+        With ``checked`` each state first gets the warning check, the finiteness check and
+        the failure rules (and the disturbance acts, which needs ``checked``), and the loop
+        stops at the first failure; without, it runs all ``n`` steps and checks nothing.
+        """
+        physics, rules, dt = self.physics, self._rules, self.dt
+        m_, d_ = physics.model, physics.data
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        sensordata, qpos = physics._sensordata, physics.qpos_rover
+        read_sd, read_qv = sensordata.tolist, physics._qvel.tolist
+        ctrl, act_r, act_l, lim = physics._ctrl, physics._act_r, physics._act_l, physics._ctrl_lim
+        a_x, a_v, a_w = physics._a_xax, physics._a_vel, physics._a_ang + 2
+        flat = self.flat_input
+        mass, inertia, la = self.flat.mass, self.flat.inertia, self.flat.la
+        half_r, b, gear = self._half_r, self._half_track, self._gear_nominal
         disturbance, m_eff = self.disturbance, self.constants.m_eff
-        t0 = self._time
-        failure = None
-        # an open-loop schedule with ``sample`` is evaluated for the whole segment at once
-        u_all = sample_schedule(schedule, n, dt, 2)
-        sampled = None if u_all is None else u_all.tolist()
+        if disturbance is not None and not checked:
+            raise ValueError("a disturbance acts only on checked steps")
+        sd_rows = np.empty((n + 1, len(sensordata)))
+        q_rows = np.empty((n + 1, ROVER_NQ))
+        ths: list[float] = []
+        coss: list[float] = []
+        sins: list[float] = []
+        us: list[tuple[float, float]] = []
+        fext = np.zeros((n, 2)) if disturbance is not None else None
+        inputs = None if u_all is None else u_all.tolist()
+        t0, failure = self._time, None
         physics.step1()  # then each step ends with the next state's mj_step1
         for i in range(n + 1):
-            ti = t0 + i * dt
-            if warned():
-                failure = PlantFailure(ti, physics.warning_cause())
+            sd = read_sd()
+            if checked:
+                ti = t0 + i * dt
+                if physics.warned():
+                    failure = PlantFailure(ti, physics.warning_cause())
+                    break
+                px, vx, py, vy, _, _, _, tilt_cos, slip_r, slip_l, finite = physics.reading(
+                    sd, read_qv()
+                )
+                if not finite:
+                    failure = PlantFailure(ti, "non-finite rover state")
+                    break
+            sd_rows[i] = sensordata
+            q_rows[i] = qpos
+            th = atan2(sd[a_x + 1], sd[a_x])
+            c, s = cos(th), sin(th)
+            ths.append(th)
+            coss.append(c)
+            sins.append(s)
+            if checked:
+                failure = rules.check(ti, i > 0, tilt_cos, slip_r, slip_l, sd[a_w])
+                if failure is not None:
+                    break
+            if i == n:
                 break
-            px, vx, py, vy, th, v, w, tilt_cos, slip_r, slip_l, finite = sense()
-            if not finite:
-                failure = PlantFailure(ti, "non-finite rover state")
-                break
-            t.append(ti)
-            xs.append((px, vx, py, vy))
-            heading.append(th)
-            yaw_rate.append(w)
-            qpos.append(qpos_rover.tolist())
-            slip.append((slip_r, slip_l))
-            failure = check(ti, i > 0, tilt_cos, slip_r, slip_l, w)
-            if failure is not None or i == n:
-                break
-            if sampled is None:
-                u = input_at(schedule, i * dt, 2)
-                u1, u2 = u.tolist()
+            if inputs is None:
+                u1, u2 = input_at(schedule, i * dt, 2).tolist()
+                us.append((u1, u2))
             else:
-                u1, u2 = sampled[i]
-            us.append((u1, u2))
-            force, tq = flat_input_to_wrench_scalar(u1, u2, th, v, w, mass, inertia, la)
-            if disturbance is not None:
-                if sampled is not None:
-                    u = np.array([u1, u2])
-                g = np.asarray(disturbance(ti, np.array([px, vx, py, vy]), u), dtype=float)
-                g = g.reshape(4)
+                u1, u2 = inputs[i]
+            if flat:  # rhc.flat.flat_input_to_wrench_scalar, inlined (same operations)
+                w = sd[a_w]
+                v = c * sd[a_v] + s * sd[a_v + 1]
+                force = mass * (la * (w * w) + c * u1 + s * u2)
+                tq = inertia * (-v * w - s * u1 + c * u2) / la
+            else:
+                force, tq = u1, u2
+            if fext is not None:
+                g = disturbance(ti, np.array([px, vx, py, vy]), np.array([u1, u2]))
+                g = np.asarray(g, dtype=float).reshape(4)
                 fext[i] = (m_eff * g[1], m_eff * g[3])
                 physics.push(m_eff * g[1], m_eff * g[3])
-            cmd_r, cmd_l = commands(force, tq)
-            torque.append(step(cmd_r, cmd_l))
-        k = len(t)  # number of good states
+            cmd_r = half_r * (force + tq / b) / gear  # as _motor_commands
+            cmd_l = half_r * (force - tq / b) / gear
+            ctrl[act_r] = lim if cmd_r > lim else -lim if cmd_r < -lim else cmd_r
+            ctrl[act_l] = lim if cmd_l > lim else -lim if cmd_l < -lim else cmd_l
+            step2(m_, d_)
+            step1(m_, d_)
+        physics.fresh = True
+        k = len(ths)
+        m = max(k - 1, 0)
+        if u_all is None:
+            u = np.array(us[:m], dtype=float).reshape(m, 2)
+        else:
+            u = u_all[:m].copy()
+        trig = np.array([ths, coss, sins]).T.reshape(k, 3)
+        return RoverSteps(
+            t=t0 + np.arange(k) * dt,
+            sensordata=sd_rows[:k],
+            qpos=q_rows[:k],
+            trig=trig,
+            u=u,
+            wheel_torque=sd_rows[1:k, physics.torque_columns],  # the step into each state
+            external_force=np.zeros((m, 2)) if fext is None else fext[:m].copy(),
+            wheel_slip=physics.wheel_slip(sd_rows[:k], trig),
+            failure=failure,
+        )
+
+    def _segment(self, steps: RoverSteps) -> PlantSegment:
+        """The flat plant's segment from the rows of :meth:`_steps`; the plant's time, state,
+        failure and last node set from its last state."""
+        k, failure = len(steps.t), steps.failure
         if k == 0:  # nothing valid this segment: the last known state, no steps
             self.failure = failure
             return self._stopped(failure)
-        nu = k - 1
-        x_arr = np.array(xs, dtype=float).reshape(k, 4)
-        u_arr = np.array(us[:nu], dtype=float).reshape(nu, 2)
-        vel = x_arr[:, [1, 3]]
-        accel = np.diff(vel, axis=0) / dt
+        physics, sd = self.physics, steps.sensordata
+        x_arr = sd[:, physics.state_columns]
+        vel = x_arr[:, 1::2]  # v_x, v_y
+        accel = (vel[1:] - vel[:-1]) / self.dt  # numpy.diff's subtraction
         extra = {
             "accel": accel,
-            "g": accel - u_arr,
-            "qpos": np.array(qpos, dtype=float).reshape(k, ROVER_NQ),
-            "heading": np.array(heading, dtype=float),
-            "yaw_rate": np.array(yaw_rate, dtype=float),
-            "wheel_torque": np.array(torque[:nu], dtype=float).reshape(nu, 2),
-            "wheel_slip": np.array(slip, dtype=float).reshape(k, 2),
-            "external_force": fext[:nu].copy(),
+            "g": accel - steps.u,
+            "qpos": steps.qpos,
+            "heading": steps.trig[:, 0].copy(),
+            "yaw_rate": sd[:, physics.yaw_column].copy(),
+            "wheel_torque": steps.wheel_torque,
+            "wheel_slip": steps.wheel_slip,
+            "external_force": steps.external_force,
         }
-        self._time = t[-1]
-        self.failure = failure
-        self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
-        self._x = x_arr[-1].copy()
-        return PlantSegment(
-            t=np.array(t, dtype=float), x=x_arr, u=u_arr, extra=extra, failure=failure
-        )
+        self._commit(steps, x_arr[-1], extra)
+        return PlantSegment(t=steps.t, x=x_arr, u=steps.u, extra=extra, failure=failure)
+
+    def _commit(self, steps: RoverSteps, x_last: np.ndarray, extra: dict[str, np.ndarray]) -> None:
+        """The plant's time, failure, last state ``x_last`` and last node after a segment."""
+        self._time = float(steps.t[-1])
+        self.failure = steps.failure
+        self._last_node = {key: np.array(extra[key][-1]) for key in _NODE_CHANNELS}
+        self._x = np.array(x_last)
 
     def _stopped(self, failure: PlantFailure | None) -> PlantSegment:
         return stopped_segment(self._time, self._x, 2, failure, self._last_node, _STEP_CHANNELS)
@@ -732,7 +952,10 @@ def _add_sensors(scene: mjcf.RootElement) -> None:
         obj = scene.find(element, f"{_NAME}/{target}")
         if obj is None:
             raise ValueError(f"the rover model has no {element} named {target!r}")
-        scene.sensor.add(kind, name=f"{_NAME}_{name}", objtype=objtype, objname=obj)
+        if objtype is None:
+            scene.sensor.add(kind, name=f"{_NAME}_{name}", joint=obj)
+        else:
+            scene.sensor.add(kind, name=f"{_NAME}_{name}", objtype=objtype, objname=obj)
 
 
 def _flip_cause(tilt: float, max_tilt: float) -> str:

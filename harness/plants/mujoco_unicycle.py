@@ -17,6 +17,10 @@ Per-step channels in :attr:`PlantSegment.extra`: ``qpos``, ``heading``, ``yaw_ra
 ``wheel_slip`` ((n+1) rows) and ``wheel_torque`` ((n, 2), N m, the joint torques applied)
 with the meanings of :mod:`harness.plants.mujoco_rover`. Disturbances are not supported
 (their interface is the flat state's); :func:`harness.plants.mujoco_rover.build` refuses one.
+
+The steps are the flat plant's loop (:meth:`MujocoRoverPlant._steps`, with
+:attr:`~MujocoRoverPlant.flat_input` False: the input is the wrench); this module only
+turns its rows into the unicycle's state and channels.
 """
 
 from __future__ import annotations
@@ -25,16 +29,8 @@ import math
 
 import numpy as np
 
-from harness.plants.base import (
-    InputSchedule,
-    PlantFailure,
-    PlantSegment,
-    check_n_steps,
-    input_at,
-    sample_schedule,
-    stopped_segment,
-)
-from harness.plants.mujoco_rover import ROVER_NQ, MujocoRoverPlant, Params
+from harness.plants.base import PlantFailure, PlantSegment, stopped_segment
+from harness.plants.mujoco_rover import MujocoRoverPlant, Params, RoverSteps
 
 _NODE_CHANNELS = ("qpos", "heading", "yaw_rate", "wheel_slip")
 _STEP_CHANNELS = {"wheel_torque": (2,)}
@@ -46,6 +42,7 @@ class MujocoUnicyclePlant(MujocoRoverPlant):
 
     nx = 5
     nu = 2
+    flat_input = False  # the input is the wrench [F, tau] itself
 
     def __init__(self, params: Params) -> None:
         self._th_last = 0.0
@@ -53,8 +50,15 @@ class MujocoUnicyclePlant(MujocoRoverPlant):
         super().__init__(params, None)
         self._initialising = False
 
+    def _unwrap(self, th: float) -> float:
+        """The heading ``th`` (rad, in ``[-pi, pi]``) continued from the last one (which it
+        becomes)."""
+        self._th_last = self._th_last + (th - self._th_last + math.pi) % (2.0 * math.pi) - math.pi
+        return self._th_last
+
     def _unicycle(self, px: float, py: float, th: float, v: float, w: float) -> np.ndarray:
-        """The unicycle state from a reading, the heading unwrapped against the last one."""
+        """The unicycle state from a reading, the heading unwrapped against the last one
+        (which it does not move)."""
         th_c = self._th_last + (th - self._th_last + math.pi) % (2.0 * math.pi) - math.pi
         la = self.constants.la
         return np.array([px - la * math.cos(th), py - la * math.sin(th), th_c, v, w])
@@ -104,79 +108,33 @@ class MujocoUnicyclePlant(MujocoRoverPlant):
         if physics.warning_count() > 0:
             self.failure = PlantFailure(0.0, physics.warning_cause() + " during reset")
 
-    def advance(self, schedule: InputSchedule, n_steps: int) -> PlantSegment:
-        """Run ``n_steps`` physics steps applying ``[F, tau] = schedule(tau)`` (held per step);
-        the failure rules of the rover at every step."""
-        n = check_n_steps(n_steps)
-        if self.failure is not None:
-            return self._stopped(self.failure)
-        physics, rules, dt = self.physics, self._rules, self.dt
-        sense, warned, step, commands = (
-            physics.sense,
-            physics.warned,
-            physics.step,
-            self._motor_commands,
-        )
-        t: list[float] = []
-        xs: list[np.ndarray] = []
-        us: list[tuple[float, float]] = []
-        qpos: list[list[float]] = []
-        yaw_rate: list[float] = []
-        torque: list[tuple[float, float]] = []
-        slip: list[tuple[float, float]] = []
-        t0, failure = self._time, None
-        u_all = sample_schedule(schedule, n, dt, 2)
-        sampled = None if u_all is None else u_all.tolist()
-        physics.step1()
-        for i in range(n + 1):
-            ti = t0 + i * dt
-            if warned():
-                failure = PlantFailure(ti, physics.warning_cause())
-                break
-            px, _, py, _, th, v, w, tilt_cos, slip_r, slip_l, finite = sense()
-            if not finite:
-                failure = PlantFailure(ti, "non-finite rover state")
-                break
-            x = self._unicycle(px, py, th, v, w)
-            self._th_last = float(x[2])
-            t.append(ti)
-            xs.append(x)
-            yaw_rate.append(w)
-            qpos.append(physics.qpos_rover.tolist())
-            slip.append((slip_r, slip_l))
-            failure = rules.check(ti, i > 0, tilt_cos, slip_r, slip_l, w)
-            if failure is not None or i == n:
-                break
-            if sampled is None:
-                force, tq = input_at(schedule, i * dt, 2).tolist()
-            else:
-                force, tq = sampled[i]
-            us.append((force, tq))
-            torque.append(step(*commands(force, tq)))
-        k = len(t)
+    def _segment(self, steps: RoverSteps) -> PlantSegment:
+        """The unicycle segment from the rows of the rover's shared stepping loop
+        (:meth:`~harness.plants.mujoco_rover.MujocoRoverPlant._steps`, with the input taken as
+        the wrench): the state ``[x, y, th, v, w]`` of every row, the heading unwrapped
+        row by row from the last one."""
+        k, failure = len(steps.t), steps.failure
         if k == 0:
             self.failure = failure
             return self._stopped(failure)
-        m = k - 1
-        x_arr = np.array(xs, dtype=float).reshape(k, 5)
+        physics, sd, la = self.physics, steps.sensordata, self.constants.la
+        p = sd[:, physics.state_columns]  # p_x, v_x, p_y, v_y of the off-axis point
+        c, s = steps.trig[:, 1], steps.trig[:, 2]
+        x_arr = np.empty((k, 5))
+        x_arr[:, 0] = p[:, 0] - la * c
+        x_arr[:, 1] = p[:, 2] - la * s
+        x_arr[:, 2] = [self._unwrap(th) for th in steps.trig[:, 0].tolist()]
+        x_arr[:, 3] = c * p[:, 1] + s * p[:, 3]
+        x_arr[:, 4] = sd[:, physics.yaw_column]
         extra = {
-            "qpos": np.array(qpos, dtype=float).reshape(k, ROVER_NQ),
+            "qpos": steps.qpos,
             "heading": x_arr[:, 2].copy(),
-            "yaw_rate": np.array(yaw_rate, dtype=float),
-            "wheel_torque": np.array(torque[:m], dtype=float).reshape(m, 2),
-            "wheel_slip": np.array(slip, dtype=float).reshape(k, 2),
+            "yaw_rate": x_arr[:, 4].copy(),
+            "wheel_torque": steps.wheel_torque,
+            "wheel_slip": physics.wheel_slip(sd, steps.trig),
         }
-        self._time = t[-1]
-        self.failure = failure
-        self._last_node = {key: extra[key][-1].copy() for key in _NODE_CHANNELS}
-        self._x = x_arr[-1].copy()
-        return PlantSegment(
-            t=np.array(t, dtype=float),
-            x=x_arr,
-            u=np.array(us[:m], dtype=float).reshape(m, 2),
-            extra=extra,
-            failure=failure,
-        )
+        self._commit(steps, x_arr[-1], extra)
+        return PlantSegment(t=steps.t, x=x_arr, u=steps.u, extra=extra, failure=failure)
 
     def _stopped(self, failure: PlantFailure | None) -> PlantSegment:
         return stopped_segment(self._time, self._x, 2, failure, self._last_node, _STEP_CHANNELS)
