@@ -214,9 +214,13 @@ class OffsetFreeController:
         readout = np.vstack([target.x_of_d, target.u_of_d, est_design.b_d[rows]])
         self.estimator = est_design.make(readout)
         self._augmented = predictor if isinstance(predictor, AugmentedPredictor) else None
-        self._by_nodes = self._augmented is None and isinstance(
+        # the ideal modes' filter takes the plan's forced response H vec(U) itself
+        self._plan_map: PlanPeriodMap | None = None
+        self._observer: estimation.AugmentedObserver | None = None
+        if isinstance(predictor, PlanPeriodMap) and isinstance(
             self.estimator, estimation.AugmentedObserver
-        )
+        ):
+            self._plan_map, self._observer = predictor, self.estimator
         self._nx = solver.ocp.model.nx
         self._identity = np.eye(self._nx)
         self._nxu = self._nx + solver.ocp.model.nu
@@ -255,10 +259,13 @@ class OffsetFreeController:
             if x_nom is None:
                 x_nom = augmented.nominal(x, schedule)
         else:
-            forced = self.predictor.forced(schedule) if self._by_nodes else None
-            if forced is not None:  # the filter takes F - Phi x: no prediction of its own
-                self.estimator.propagate_input(self._identity, forced)  # type: ignore[attr-defined]
-            else:
+            plan_map, observer = self._plan_map, self._observer
+            forced = None
+            if plan_map is not None and observer is not None:
+                forced = plan_map.forced(schedule)
+                if forced is not None:  # the filter takes F - Phi x: no prediction of its own
+                    observer.propagate_input(self._identity, forced)
+            if forced is None:
                 x_nom = self.predictor(x, schedule)
         if x_nom is not None:
             self.estimator.propagate(x, x_nom)

@@ -174,7 +174,8 @@ class DisturbanceShootingSolver:
         par = ca.SX.sym("p", 2 * nx + 2 * nu)
         x0, dp = par[:nx], par[nx : nx + nu]
         xsp, usp = par[nx + nu : 2 * nx + nu], par[2 * nx + nu :]
-        cons, cost = [big_x[:, 0] - x0], 0
+        cons: list[ca.SX] = [big_x[:, 0] - x0]
+        cost = ca.SX(0)
         for k in range(n):
             xn, ck = step(big_x[:, k], big_u[:, k], dp, xsp, usp)
             cons.append(big_x[:, k + 1] - xn)
