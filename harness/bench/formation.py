@@ -8,15 +8,15 @@ physics step (controller included) and per rover, the controller's time per peri
 same per-rover LQ. Target: ``N = 16`` at least 5x real time.
 
 Parallel rows, one per ``N`` in :data:`PARALLEL_NS` (:func:`parallel_rows`): ``N`` rovers
-swapping places through the centre of a circle (complete graphs, collision penalty, so most
-rovers solve their own QP every period once they close in), ``loop_duration`` s, the rovers'
-QPs in this process and in :data:`PARALLEL_WORKERS` processes: real-time factors, the
-controller's wall time per period of each, QPs per period, and whether the two logs are equal
-bit for bit.
+swapping places through the centre of a circle (complete graphs, collision penalty: the rovers
+whose terms are active solve their own QP), the controller with the rovers' QPs in this process
+and in :data:`PARALLEL_WORKERS` processes fed the same states: its wall time per period each,
+QPs per period, and whether the plans are equal bit for bit.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -44,11 +44,11 @@ def parallel_name(n: int) -> str:
 
 
 def swap_scenario(n_rovers: int, duration: float) -> Any:
-    """``N`` rovers on a circle of ``0.3 N`` m (at least 3 m) swapping to the antipodes:
+    """``N`` rovers on a circle of ``N / 4`` m (at least 3 m) swapping to the antipodes:
     the library's ``formation_swap_v1`` weights, complete graphs, ideal network."""
     from harness.formation import parse_formation
 
-    radius = max(3.0, 0.3 * n_rovers)
+    radius = max(3.0, 0.25 * n_rovers)
     return parse_formation(
         {
             "name": f"formation_swap_bench_{n_rovers}_v1",
@@ -71,40 +71,54 @@ def swap_scenario(n_rovers: int, duration: float) -> Any:
     )
 
 
-def _ms_per_period(log: Any) -> float:
-    """The loop's wall time per control period in ms (controller and plant)."""
-    return float(log.wall_time / max(1, len(log.t) - 1)) * 1e3
-
-
 def parallel_rows(ns: tuple[int, ...], duration: float) -> list[dict[str, float]]:
     """Serial against parallel QPs of the swap formation for each ``N`` in ``ns``.
 
-    Each row: ``n_rovers``, ``rtf_serial`` and ``rtf_parallel`` (simulated / wall time of the
-    loop), ``ms_per_period_serial`` and ``ms_per_period_parallel`` (the loop's wall time per
-    control period, plant included: the same plant in both), ``qps_per_period`` (rovers
-    solving their own QP, mean) and ``identical`` (1 when the two logs' states and inputs are
-    equal bit for bit).
+    The closed loop runs once (serial); then two fresh controllers, one solving the rovers'
+    QPs in this process and one in :data:`PARALLEL_WORKERS` processes, are given the same
+    measured states period by period, interleaved (serial, parallel, serial, ...), and each
+    ``solve`` is timed. Each row: ``n_rovers``, ``qps_per_period`` (rovers solving their own QP,
+    mean), ``ctrl_ms_serial`` and ``ctrl_ms_parallel`` (the controller's wall time per period,
+    mean), ``speedup`` (their ratio), ``rtf`` (the closed loop's, serial) and ``identical``
+    (1 when every plan of the two controllers is equal bit for bit).
     """
     from harness.formation import formation_executor, run_formation
+    from rhc.formation import DistributedFormationRHC, Network, neighbour_graph
 
     rows = []
     with formation_executor(workers=PARALLEL_WORKERS) as (executor, chunks):
         for n in ns:
             sc = swap_scenario(n, duration)
-            run_formation(sc, "distributed", 0, executor=executor, chunks=chunks)  # warm up
-            serial = run_formation(sc, "distributed", 0)
-            parallel = run_formation(sc, "distributed", 0, executor=executor, chunks=chunks)
-            batch = serial.solve_time.min(axis=1, keepdims=True)
-            qps = float((serial.solve_time > 3 * batch).sum(axis=1).mean())
-            same = np.array_equal(serial.x, parallel.x) and np.array_equal(serial.u, parallel.u)
+            log = run_formation(sc, "distributed", 0)
+            spec = sc.formation
+            problem = spec.problem(spec.offsets())
+            comm = neighbour_graph(spec.comm_graph, n)
+            ctrls = [
+                DistributedFormationRHC(problem, Network(comm)),
+                DistributedFormationRHC(problem, Network(comm), executor, chunks),
+            ]
+            ctrls[1].solve(log.x[0])  # start the workers
+            ctrls[1].reset()
+            times = np.zeros((len(log.x) - 1, 2))
+            same, qps = True, []
+            for k, x in enumerate(log.x[:-1]):
+                plans = []
+                for c, ctrl in enumerate(ctrls):
+                    t0 = time.perf_counter()
+                    plans.append(ctrl.solve(x, float(log.t[k])))
+                    times[k, c] = time.perf_counter() - t0
+                same = same and np.array_equal(plans[0].u, plans[1].u)
+                st = plans[0].solve_time
+                qps.append(int((st > 3 * st.min()).sum()))
+            serial, parallel = times.mean(axis=0) * 1e3
             rows.append(
                 {
                     "n_rovers": float(n),
-                    "rtf_serial": float(serial.t[-1] / serial.wall_time),
-                    "rtf_parallel": float(parallel.t[-1] / parallel.wall_time),
-                    "ms_per_period_serial": _ms_per_period(serial),
-                    "ms_per_period_parallel": _ms_per_period(parallel),
-                    "qps_per_period": qps,
+                    "qps_per_period": float(np.mean(qps)),
+                    "ctrl_ms_serial": float(serial),
+                    "ctrl_ms_parallel": float(parallel),
+                    "speedup": float(serial / parallel),
+                    "rtf": float(log.t[-1] / log.wall_time),
                     "identical": 1.0 if same else 0.0,
                 }
             )
@@ -208,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     cent = scaling_rows(FORMATION_NS[1:], args.duration, mode="centralised")
     out: dict[str, Any] = {"distributed": dist, "centralised": cent}
     if not args.no_parallel:
-        out["parallel"] = parallel_rows(PARALLEL_NS, min(args.duration, 4.0))
+        out["parallel"] = parallel_rows(PARALLEL_NS, args.duration)
     print(json.dumps(out, indent=1))
     if args.figure:
         plot_scaling(dist, cent, args.figure)
