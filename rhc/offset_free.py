@@ -161,6 +161,12 @@ class PlanPeriodMap:
     def forced(self, schedule: InputSchedule) -> np.ndarray | None:
         """The input's part ``F(x, u) - Phi x = H vec(U[:p])`` ``(nx,)`` of a linearly
         interpolated plan's schedule, else None."""
+        nodes = self.nodes(schedule)
+        return None if nodes is None else nodes[0] @ nodes[1]
+
+    def nodes(self, schedule: InputSchedule) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(H, vec(U[:p]))`` of a linearly interpolated plan's schedule (``H`` the same
+        array while the grid is the same), else None."""
         if type(schedule) is not PlanInput or schedule.plan.u_interp != "linear":
             return None
         plan = schedule.plan
@@ -175,7 +181,7 @@ class PlanPeriodMap:
             self._h, m, self._whole = self.exact.node_gain(t, schedule.offset)
             self._prefix, self._m, self._offset = t[:m].tobytes(), m, schedule.offset
             self._p = self._h.shape[1] // self.exact.nu
-        return self._h @ plan.u[: self._p].reshape(-1)
+        return self._h, plan.u[: self._p].reshape(-1)
 
 
 class OffsetFreeController:
@@ -260,12 +266,12 @@ class OffsetFreeController:
                 x_nom = augmented.nominal(x, schedule)
         else:
             plan_map, observer = self._plan_map, self._observer
-            forced = None
+            nodes = None
             if plan_map is not None and observer is not None:
-                forced = plan_map.forced(schedule)
-                if forced is not None:  # the filter takes F - Phi x: no prediction of its own
-                    observer.propagate_input(self._identity, forced)
-            if forced is None:
+                nodes = plan_map.nodes(schedule)
+                if nodes is not None:  # the filter takes H vec(U): no prediction of its own
+                    observer.propagate_input(*nodes)
+            if nodes is None:
                 x_nom = self.predictor(x, schedule)
         if x_nom is not None:
             self.estimator.propagate(x, x_nom)
