@@ -193,9 +193,9 @@ class Hamiltonian:
             places = []
             for i in range(fn.n_out()):
                 sp = fn.sparsity_out(i)
-                rows, cols = sp.get_triplet()
+                nz_rows, nz_cols = sp.get_triplet()
                 flat = np.ravel_multi_index(
-                    (np.asarray(rows, dtype=np.intp), np.asarray(cols, dtype=np.intp)),
+                    (np.asarray(nz_rows, dtype=np.intp), np.asarray(nz_cols, dtype=np.intp)),
                     sp.shape,
                     order="F",
                 )
@@ -216,13 +216,12 @@ class Hamiltonian:
         }
         out = {}
         for name, val, (shape, flat) in zip(shapes, res, places, strict=True):
-            arr = np.zeros(shape[0] * shape[1])
-            arr[flat] = val.nonzeros()
-            arr = arr.reshape(shape, order="F")
+            dense = np.zeros(shape[0] * shape[1])
+            dense[flat] = val.nonzeros()
             shp = shapes[name]
             # CasADi stacks mapped matrix outputs horizontally: (rows, n * cols), column-major.
             cols = shp[1] if len(shp) == 2 else 1
-            arr = arr.reshape(shp[0], n, cols).transpose(1, 0, 2)
+            arr = dense.reshape(shape, order="F").reshape(shp[0], n, cols).transpose(1, 0, 2)
             out[name] = arr[:, :, 0] if len(shp) == 1 else arr
         return out
 
