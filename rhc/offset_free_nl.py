@@ -45,7 +45,7 @@ from rhc.controller import (
     PeriodPredictor,
 )
 from rhc.ocp import OCP
-from rhc.plan import Plan, failed_plan
+from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.base import OCPSolver
 from rhc.solvers.ipopt_common import ipopt_options, ipopt_status
 
@@ -231,7 +231,7 @@ class DisturbanceShootingSolver:
         status, message = ipopt_status(self._solver.stats())
         w = np.asarray(sol["x"], dtype=float).reshape(-1)
         elapsed = time.perf_counter() - start
-        if status.value != "optimal":
+        if status is not SolveStatus.OPTIMAL:
             return failed_plan(nx, nu, self.ocp.horizon, self.name, message, elapsed, status)
         self._warm = w
         xs = w[: (n + 1) * nx].reshape(n + 1, nx)

@@ -44,6 +44,15 @@ def test_boxed_zero_offset_is_the_analytic_steady_state(box_runs, mode):
     assert np.linalg.norm(box_runs["ideal"].x[-1]) > 0.4  # the plain QP's offset
 
 
+def test_boxed_observer_runs_are_deterministic(box_runs):
+    """The NLP's warm start and the filter are reset per run: a second run logs the same."""
+    from harness.runner import logs_equal
+
+    setup = build_setup(load_scenario("ode_offset_free_box_v1"))
+    again = run_mode(setup, "ideal+observer", 0)
+    assert logs_equal(box_runs["ideal+observer"], again, ignore_timing=True)
+
+
 def test_a_disturbance_beyond_the_box_gets_the_least_squares_target():
     """d = 1.5 on x2' against |u| <= 1: no input holds the origin; the target is u_s = -1 (the
     box) with the residual |f(0, u_s + d)| = 0.5 m/s^2, logged every period once estimated, and
