@@ -63,8 +63,13 @@ from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.nmpc import check_shift
 from rhc.solvers.qp_backends import BIG
 from rhc.solvers.settings import check_choice, check_int, check_positive
-from rhc.solvers.shooting import SHOOTING_MAX_INTERVALS, ShootingNLP
+from rhc.solvers.shooting import ShootingNLP
 
+RTI_MAX_INTERVALS = 400
+"""Largest ``n_intervals`` of ``"rti"``: the condensed QP is dense in ``N nu`` and the
+preparation function grows as ``N^2`` (400 intervals of the unicycle: 4.5 million SX
+instructions, 2.8 s and 0.5 GB to build; the shooting NLP itself allows
+``SHOOTING_MAX_INTERVALS``)."""
 HESSIANS = ("exact", "gauss_newton")
 """Hessian choices of the RTI's QP (:class:`RTISettings`)."""
 _DAQP_FLAGS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -4: "iteration limit"}
@@ -75,7 +80,7 @@ class RTISettings:
     """Settings of ``"rti"`` (:class:`RTISolver`)."""
 
     n_intervals: int = 20
-    """Control intervals ``N``, 1..SHOOTING_MAX_INTERVALS."""
+    """Control intervals ``N``, 1..RTI_MAX_INTERVALS."""
     rk4_substeps: int = 4
     """RK4 steps per interval, 1..1000."""
     warm_start_shift: float = 0.0
@@ -94,7 +99,7 @@ class RTISettings:
     a larger step is reported ``"iterate"`` (> 0)."""
 
     def __post_init__(self) -> None:
-        check_int(self, "n_intervals", 1, SHOOTING_MAX_INTERVALS)
+        check_int(self, "n_intervals", 1, RTI_MAX_INTERVALS)
         check_int(self, "rk4_substeps", 1, 1000)
         check_int(self, "qp_max_iter", 1, 10**6)
         check_positive(self, "hessian_min_eig")
