@@ -12,6 +12,7 @@ import inspect
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,9 @@ from harness.runner import check_timing, whole_multiple
 from harness.scenario import MAX_STEPS, ScenarioError, load_scenario
 from harness.sweeps.spec import MAX_RUNS, SweepError, load_sweep
 from harness.typed_toml import MAX_NESTING
+from rhc.flat import FlatParams
 from rhc.models import double_integrator_2d
-from rhc.ocp import OCP
+from rhc.ocp import OCP, FlatDrive
 from rhc.solvers import SOLVERS, make_solver
 
 BASE = """\
@@ -432,6 +434,8 @@ def test_whole_multiple_is_the_one_rule_of_runner_and_scenario(tmp_path: Path) -
 def test_solver_settings_have_one_home() -> None:
     """Constructors take the settings dataclass and restate none of its defaults."""
     ocp = OCP(double_integrator_2d(), 5.0, np.eye(4), np.eye(2), np.zeros((4, 4)))
+    drive = FlatDrive(FlatParams(), wheel_radius=0.05, half_track=0.15, torque_limit=0.6)
+    needs = {"bspline_flat_torque": replace(ocp, flat_drive=drive)}  # the wheels behind p''
     for name, (settings_cls, solver_cls) in SOLVERS.items():
         params = inspect.signature(solver_cls).parameters
         assert list(params)[:2] == ["ocp", "settings"], name
@@ -440,4 +444,4 @@ def test_solver_settings_have_one_home() -> None:
         assert rest == [], (name, rest)
         if name.startswith("tpbvp"):
             continue  # the double integrator OCP suits them, but they take seconds to build
-        assert make_solver(name, ocp).settings == settings_cls(), name
+        assert make_solver(name, needs.get(name, ocp)).settings == settings_cls(), name

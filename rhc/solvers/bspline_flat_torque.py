@@ -54,15 +54,12 @@ from rhc.ocp import OCP
 from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.base import checked_initial_state
 from rhc.solvers.bspline_flat import (
-    BSPLINE_MAX_INTERVALS,
-    BSPLINE_MAX_PLAN_POINTS,
     BSplineFlatSettings,
     BSplineFlatSolver,
     double_integrator_flat,
 )
 from rhc.solvers.ipopt_common import ipopt_options, ipopt_status
-from rhc.solvers.qp_backends import QP_BACKENDS
-from rhc.solvers.settings import SettingsError, check_choice, check_int, check_positive
+from rhc.solvers.settings import SettingsError, check_int
 
 MAX_HEADING_STEPS = 100_000
 """Largest number of RK4 steps of the heading over the horizon (the NLP's expression size)."""
@@ -70,36 +67,23 @@ _VEL_EPS = 1e-9  # m/s: below this the velocity gives no heading
 
 
 @dataclass(frozen=True)
-class BSplineFlatTorqueSettings:
-    """Settings of ``"bspline_flat_torque"`` (:class:`BSplineFlatTorqueSolver`)."""
+class BSplineFlatTorqueSettings(BSplineFlatSettings):
+    """Settings of ``"bspline_flat_torque"`` (:class:`BSplineFlatTorqueSolver`): those of
+    :class:`~rhc.solvers.bspline_flat.BSplineFlatSettings` (the basis, the plan grid whose
+    points are the nodes where the wheel rows hold, the cold start's QP backend, IPOPT's
+    iteration limit and tolerance) and the heading's integration and warm start."""
 
-    n_intervals: int = 10
-    """Uniform spline intervals ``N`` on ``[0, T]`` (thesis: 10), 1..BSPLINE_MAX_INTERVALS."""
-    samples_per_interval: int = 8
-    """Plan-grid points per spline interval (>= 1): the nodes where the wheel rows hold."""
+    tol: float = 1e-8
+    """IPOPT convergence tolerance (> 0); looser than the flat solver's, as the NLP is
+    nonconvex."""
     heading_substeps: int = 2
     """RK4 steps of the heading per plan-grid step (>= 1)."""
     warm_start_shift: float = 0.0
     """Time in s by which the previous plan is advanced for the warm start and the initial
     heading (set it to the control period); 0 takes the old plan from its start."""
-    qp_backend: str = "daqp"
-    """QP solver of the cold start when the OCP has an input box."""
-    max_iter: int = 200
-    """IPOPT iteration limit."""
-    tol: float = 1e-8
-    """IPOPT convergence tolerance (> 0)."""
 
     def __post_init__(self) -> None:
-        check_int(self, "n_intervals", 1, BSPLINE_MAX_INTERVALS)
-        check_int(self, "samples_per_interval", 1, BSPLINE_MAX_PLAN_POINTS - 1)
-        if self.n_intervals * self.samples_per_interval + 1 > BSPLINE_MAX_PLAN_POINTS:
-            raise SettingsError(
-                type(self).__name__,
-                "samples_per_interval",
-                self.samples_per_interval,
-                f"n_intervals * samples_per_interval + 1 <= {BSPLINE_MAX_PLAN_POINTS} plan "
-                f"points (n_intervals = {self.n_intervals})",
-            )
+        super().__post_init__()
         check_int(self, "heading_substeps", 1, MAX_HEADING_STEPS)
         steps = self.n_intervals * self.samples_per_interval * self.heading_substeps
         if steps > MAX_HEADING_STEPS:
@@ -112,9 +96,6 @@ class BSplineFlatTorqueSettings:
         value = self.warm_start_shift
         if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1e9:
             raise SettingsError(type(self).__name__, "warm_start_shift", value, "a number >= 0 s")
-        check_choice(self, "qp_backend", sorted(QP_BACKENDS))
-        check_int(self, "max_iter", 1, 10**6)
-        check_positive(self, "tol")
 
 
 class BSplineFlatTorqueSolver(BSplineFlatSolver):
@@ -150,15 +131,8 @@ class BSplineFlatTorqueSolver(BSplineFlatSolver):
                 "bspline_flat_torque takes no terminal set or terminal equality; use "
                 "ocp.terminal_set = false"
             )
-        base = BSplineFlatSettings(
-            n_intervals=settings.n_intervals,
-            qp_backend=settings.qp_backend,
-            samples_per_interval=settings.samples_per_interval,
-            max_iter=settings.max_iter,
-            tol=settings.tol,
-        )
-        super().__init__(ocp, base, flat=double_integrator_flat())
-        self.torque_settings = settings
+        super().__init__(ocp, settings, flat=double_integrator_flat())
+        self.settings: BSplineFlatTorqueSettings = settings
         self.drive = drive
         self.heading_substeps = settings.heading_substeps
         self.warm_start_shift = float(settings.warm_start_shift)
@@ -231,7 +205,7 @@ class BSplineFlatTorqueSolver(BSplineFlatSolver):
         ubg.append(np.tile(g_rhs, k))
         w = ca.vertcat(c, th_var)
         nlp = {"x": w, "p": par, "f": ca.bilin(ca.DM(self._hess), c, c), "g": ca.vertcat(*g)}
-        options = ipopt_options(self.torque_settings.max_iter, self.torque_settings.tol)
+        options = ipopt_options(self.settings.max_iter, self.settings.tol)
         options["ipopt.bound_relax_factor"] = 0.0  # the limits held exactly, not relaxed
         self._torque_nlp = ca.nlpsol(f"{self.name}_ipopt", "ipopt", nlp, options)
         self._torque_lbg = np.concatenate(lbg)
