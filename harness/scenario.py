@@ -865,6 +865,21 @@ def _parse_solver(data: Mapping[str, Any]) -> SolverSpec:
     return SolverSpec(name=name, settings=settings)
 
 
+def _check_rti_size(solver: SolverSpec, controller: ControllerSpec) -> None:
+    """Mode ``rti`` builds its preparation on the scenario solver's intervals, and that
+    function grows as ``N^2``: more than :data:`rhc.solvers.rti.RTI_MAX_INTERVALS` is refused
+    here, at the field the user wrote, instead of when the controller is built."""
+    from rhc.solvers.rti import RTI_MAX_INTERVALS
+
+    n = getattr(solver.settings, "n_intervals", None)
+    if "rti" in controller.modes and isinstance(n, int) and n > RTI_MAX_INTERVALS:
+        raise FieldError(
+            "solver.n_intervals",
+            f"found {n}; expected at most {RTI_MAX_INTERVALS} with mode 'rti' (its condensed "
+            "preparation grows as N^2)",
+        )
+
+
 def check_modes(value: Any, path: str) -> tuple[str, ...]:
     """A non-empty array of distinct known controller modes (thesis modes and registered
     external controllers), as a tuple; the one check of ``controller.modes`` and
@@ -1177,6 +1192,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
     ocp = _parse_ocp(data, model.nx, model.nu)
     solver = _parse_solver(data)
     controller = _parse_controller(data)
+    _check_rti_size(solver, controller)
     run = _parse_run(data, model.nx)
     _check_timing(plant, ocp, controller, run)  # before a disturbance is built
     disturbances = _parse_disturbances(data, model.nx, model.nu)

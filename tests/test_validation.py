@@ -74,6 +74,16 @@ def _edit(old: str, new: str, text: str = BASE) -> str:
 # (id, scenario text, the message after "FILE: ")
 SCENARIO_CASES = [
     (
+        "rti_preparation_too_large",
+        _edit(
+            'name = "lq_exact"',
+            'name = "nmpc"\nn_intervals = 401',
+            _edit('modes = ["ideal"]', 'modes = ["rti"]'),
+        ),
+        "solver.n_intervals: found 401; expected at most 400 with mode 'rti' (its condensed "
+        "preparation grows as N^2)",
+    ),
+    (
         "horizon_equal_to_period",
         _edit("horizon = 5.0", "horizon = 0.5"),
         "ocp.horizon: found T = 0.5 s with controller.period = 0.5 s; expected T > h for mode "
