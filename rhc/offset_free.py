@@ -65,7 +65,9 @@ class ShiftedSolver:
         self.u_s = u_s
 
     def _shift(self, plan: Plan, sign: float) -> Plan:
-        x, u = plan.x + sign * self.x_s, plan.u + sign * self.u_s
+        # a zero x_s (the double integrator's target) leaves the states as they are
+        x = plan.x + sign * self.x_s if self.x_s.any() else plan.x
+        u = plan.u + sign * self.u_s
         x.setflags(write=False)
         u.setflags(write=False)
         return Plan._trusted(
@@ -87,7 +89,7 @@ class ShiftedSolver:
         if not (self.x_s.any() or self.u_s.any()):
             return self.base.solve(x0, warm_start=warm_start)
         warm = None if warm_start is None else self._shift(warm_start, -1.0)
-        x0 = np.asarray(x0, dtype=float) - self.x_s
+        x0 = np.asarray(x0, dtype=float) - self.x_s if self.x_s.any() else x0
         return self._shift(self.base.solve(x0, warm_start=warm), 1.0)
 
 
