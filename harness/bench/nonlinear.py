@@ -14,10 +14,11 @@ Rows (all measured side by side in one process, the timed calls interleaved stat
   loop's own wall time, ``RunLog.wall_time``: plant, controller and log, without building the
   plant and the controller; no rendering); target >= 20x;
 * the RTI per period inside that loop, from the phases it logs (wall clock, the first period's
-  initialisation left out) against the interleaved IPOPT CPU median: the preparation runs right
-  after the feedback there, as designed, while the interleaved rows above put an IPOPT solve
-  and three QP solvers between the calls, which leaves the RTI's code and data out of the
-  caches; targets as above.
+  initialisation left out) against the IPOPT solve inside its own closed loop (mode ``ideal``
+  of the same scenario, its logged solve times): each solver as it runs in a loop, with its
+  code and data in the caches (the interleaved rows above put an IPOPT solve and three QP
+  solvers between the RTI's calls); targets as above; the ratio to the interleaved IPOPT CPU
+  median rides along.
 
 States: the nodes of an ideal NMPC closed loop on the nominal model from the scenario's
 ``x0`` (so every warm start is the shifted plan of the previous period, as in the loop).
@@ -225,13 +226,23 @@ def bench_nonlinear(cfg: Any, res: Results) -> None:
     prep_loop = np.asarray(log.info["preparation_time"], dtype=float)[1:]
     fb_loop = np.asarray(log.info["feedback_time"], dtype=float)[1:]
     loop_period = summarize_samples(prep_loop + fb_loop)
-    loop_speedup = ipopt_s.median / loop_period.median
+    # the full NMPC in its own closed loop (mode ideal: the IPOPT solve at each period start)
+    ideal = run_mode(setup, "ideal", scenario.seed)
+    ipopt_loop = summarize_samples(np.asarray(ideal.solve_time, dtype=float)[1:])
     res.add(
         sec,
-        "RTI per period in that closed loop (preparation + feedback, as logged)",
+        "full NMPC solve in its closed loop (ideal, as logged)",
+        ipopt_loop,
+        clock="wall",
+    )
+    loop_speedup = ipopt_loop.median / loop_period.median
+    res.add(
+        sec,
+        "RTI per period in its closed loop (preparation + feedback, as logged)",
         loop_period,
         clock="wall",
         speedup_vs_ipopt=loop_speedup,
+        speedup_vs_interleaved_ipopt_cpu=ipopt_s.median / loop_period.median,
         feedback_median_s=float(np.median(fb_loop)),
         target_met=bool(
             loop_speedup >= TARGET_RTI_SPEEDUP and np.median(fb_loop) <= TARGET_FEEDBACK_S
