@@ -640,6 +640,13 @@ def prepare(
     # A linear model with the quadratic cost: every second derivative of H is a constant, the
     # same at every point of every plan; it is evaluated once, not along the refined grid.
     constant = ocp.model.is_linear and not ham.needs_costates
+    # Without the active set every input is free and no row is active, so with constant
+    # coefficients the grid and the settings alone decide the result: look it up before the
+    # substep arrays are built (the full key below covers the active set's masks).
+    grid_key = (t.tobytes(), settings) if constant and settings.variant != "active_set" else None
+    kept = ham._data_memo.get(grid_key) if grid_key is not None else None
+    if kept is not None:
+        return CorrectionData(plan=plan, **kept, sweep_time=time.perf_counter() - start)
     if not constant:
         lam = _plan_costates(plan, ham, t0)
         # Node derivatives for the Hermite interpolation of x and lam: at the start and the end
@@ -679,7 +686,12 @@ def prepare(
     # Constant coefficients: everything below is a function of the plan grid, the settings and
     # the free and active-row masks alone (the bounds, rows, P and the derivatives are fixed on
     # ``ham``), so equal inputs give the arrays of the earlier call, bit for bit.
-    memo_key = (t.tobytes(), settings, free.tobytes(), active.tobytes()) if constant else None
+    if grid_key is not None:
+        memo_key: tuple[Any, ...] | None = grid_key
+    elif constant:
+        memo_key = (t.tobytes(), settings, free.tobytes(), active.tobytes())
+    else:
+        memo_key = None
     kept = ham._data_memo.get(memo_key) if memo_key is not None else None
     if kept is not None:
         return CorrectionData(plan=plan, **kept, sweep_time=time.perf_counter() - start)
