@@ -21,7 +21,9 @@ case), and it enters every part as such:
   ``f(x, u + d)`` with the box on ``u`` itself (it does not move) and the cost of
   ``x - x_s``, ``u - u_s``, with ``(x0, d, x_s, u_s)`` as parameters: built once, solved by
   IPOPT each period. The predict-ahead modes predict ``x(t_{k+1})`` with ``f(x, u + d_k)``
-  (:class:`DisturbedPredictor`).
+  (:class:`DisturbedPredictor`) and, as the linear modes do, move the plan applied on
+  ``[t_k, t_{k+1})`` (solved for the target of ``t_{k-1}``) at once by
+  ``u_s(d_k) - u_s(d_{k-1})``, clipped to the box, the prediction with it.
 
 ``corrected+observer`` is refused here: the neighbouring-extremal correction needs the
 costates of the scenario's own solver and the Hamiltonian of the nominal OCP.
@@ -254,17 +256,48 @@ class DisturbanceShootingSolver:
         return self.ocp.lower_bound(), self.ocp.upper_bound()
 
 
+class ShiftedBoxedInput:
+    """``clip(u(tau) + du, u_lb, u_ub)`` of a schedule: the plan solved for the last target
+    moved at once by the change ``du`` ``(nu,)`` of the target input, kept in the box."""
+
+    def __init__(
+        self, schedule: InputSchedule, du: np.ndarray, u_lb: np.ndarray, u_ub: np.ndarray
+    ) -> None:
+        self.schedule, self.du, self.u_lb, self.u_ub = schedule, du, u_lb, u_ub
+
+    def __call__(self, tau: float) -> np.ndarray:
+        return np.clip(self.schedule(tau) + self.du, self.u_lb, self.u_ub)
+
+    def sample(self, taus: np.ndarray) -> np.ndarray:
+        """The input at every ``taus[i]`` ``(n, nu)``."""
+        sample = getattr(self.schedule, "sample", None)
+        if sample is not None:
+            u = sample(taus)
+        else:
+            u = np.array([self.schedule(t) for t in np.asarray(taus, dtype=float)])
+        return np.clip(u + self.du, self.u_lb, self.u_ub)
+
+
 class DisturbedPredictor:
     """``x(h)`` of ``f(x, u + d)`` from ``x0`` under a schedule: the nominal RK4 predictor with
-    the estimate ``d`` (set per period) added to the input."""
+    the estimate ``d`` added to the input, the schedule first moved by the target change
+    ``du_s`` within the box (:class:`ShiftedBoxedInput`; both set per period)."""
 
-    def __init__(self, nominal: PeriodPredictor, nu: int) -> None:
+    def __init__(self, nominal: PeriodPredictor, u_lb: np.ndarray, u_ub: np.ndarray) -> None:
         self.nominal = nominal
-        self.d = np.zeros(nu)
+        self.u_lb, self.u_ub = u_lb, u_ub
+        self.d = np.zeros(len(u_lb))
+        self.du_s = np.zeros(len(u_lb))
+
+    def applied(self, schedule: InputSchedule) -> InputSchedule:
+        """The schedule as applied: moved by ``du_s`` within the box (itself when ``du_s = 0``)."""
+        if not self.du_s.any():
+            return schedule
+        return ShiftedBoxedInput(schedule, self.du_s, self.u_lb, self.u_ub)
 
     def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray:
         """Predicted ``x(h)`` ``(nx,)``."""
-        return self.nominal(x0, InputPlusDisturbance(schedule, self.d))
+        return self.nominal(x0, InputPlusDisturbance(self.applied(schedule), self.d))
 
 
 class ExtendedObserver:
@@ -411,12 +444,16 @@ class NonlinearOffsetFreeController:
         start = time.perf_counter()
         d = self.observer.update(x)
         x_s, u_s, residual = self.target(d)
+        predictor = self.predictor
+        if predictor is not None:  # the plan applied now was solved for the last target
+            predictor.d = d
+            predictor.du_s = u_s - self.solver.u_s
         self.solver.set_target(x_s, u_s, d)
-        if self.predictor is not None:
-            self.predictor.d = d
         busy = time.perf_counter() - start
         decision = self.inner.decide(k, t, x)
         start = time.perf_counter()
+        if predictor is not None:
+            decision = dataclasses.replace(decision, schedule=predictor.applied(decision.schedule))
         self.observer.propagate_schedule(decision.schedule)
         info = dict(decision.info)
         g_hat = self._b @ d
@@ -452,7 +489,7 @@ def make_nonlinear_offset_free(
     inner = make_controller(dataclasses.replace(settings, mode=base), nl_solver)
     predictor = None
     if isinstance(inner, PredictAheadController):
-        predictor = DisturbedPredictor(inner.predictor, model.nu)
+        predictor = DisturbedPredictor(inner.predictor, ocp.lower_bound(), ocp.upper_bound())
         inner.predictor = predictor
     observer = ExtendedObserver(model.f, settings.period, settings.prediction_steps, estimator)
     target = InputDisturbanceTarget(model.f, u0, ocp.lower_bound(), ocp.upper_bound())

@@ -138,3 +138,31 @@ def test_scenario_refuses_what_the_nonlinear_path_cannot_do_in_one_line():
     bad = text.replace('kind = "kalman"', 'kind = "lowpass"')
     with pytest.raises(ScenarioError, match=r"estimator\.kind: found 'lowpass'; expected 'kalman'"):
         parse_scenario(bad, "bad.toml")
+
+
+def test_predict_ahead_moves_the_applied_plan_by_the_target_change_within_the_box():
+    """Closed form on the double integrator: a held input u = (0.8, -0.2), the target change
+    du_s = (0.5, 0.1) and |u| <= 1 apply clip(u + du_s) = (1.0, -0.1); with d = (0.3, -0.2) the
+    prediction is x(h) = x0 + v0 h + (u_applied + d) h^2 / 2 (RK4 is exact here)."""
+    from rhc.controller import NominalPredictor
+
+    model = make_model("double_integrator_2d")
+    predictor = nl.DisturbedPredictor(NominalPredictor(model.f, H, 50), -np.ones(2), np.ones(2))
+    predictor.d = np.array([0.3, -0.2])
+    predictor.du_s = np.array([0.5, 0.1])
+    applied = predictor.applied(lambda tau: np.array([0.8, -0.2]))
+    np.testing.assert_array_equal(applied(0.1), [1.0, -0.1])
+    np.testing.assert_array_equal(applied.sample(np.array([0.0, 0.2])), [[1.0, -0.1]] * 2)
+    x0 = np.array([1.0, 0.5, -2.0, 0.25])
+    acc = np.array([1.0, -0.1]) + predictor.d
+    want = (
+        x0
+        + np.array([x0[1] * H, 0, x0[3] * H, 0])
+        + np.repeat(acc, 2) * np.array([H**2 / 2, H, H**2 / 2, H])
+    )
+    np.testing.assert_allclose(
+        predictor(x0, lambda tau: np.array([0.8, -0.2])), want, rtol=0, atol=1e-13
+    )
+    predictor.du_s = np.zeros(2)
+    schedule = lambda tau: np.zeros(2)  # noqa: E731
+    assert predictor.applied(schedule) is schedule
