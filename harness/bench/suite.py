@@ -623,7 +623,7 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
     # sweep, prediction, correction and estimation, as the loop logs them; target <= 10 %).
     # ideal+observer with lq_exact: the "solve" is the Riccati oracle's matrix product, so the
     # estimator's fixed cost is a large share there (docs/results_offset_free.md, with the
-    # measurement behind ratio_before: the per-call estimator the fused path replaced).
+    # measurement behind before_median_s: the per-call estimator the fused path replaced).
     scenario = load_scenario("thesis_ch4_offset_free_v1")
     setup = build_setup(scenario)
     for mode in ("corrected+observer", "ideal+observer"):
@@ -636,14 +636,16 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
             f"ch4 {mode} loop: estimation_time per period",
             est,
             ratio_to_period_online=est.median / float(np.median(busy)),
-            ratio_before=ESTIMATOR_RATIO_BEFORE[mode],
+            before_median_s=ESTIMATOR_BEFORE_S[mode],
         )
 
 
-ESTIMATOR_RATIO_BEFORE = {"corrected+observer": 0.046, "ideal+observer": 0.34}
-"""``ratio_to_period_online`` of the estimator rows before the fused on-line path (the
-estimator of commit 46985a2, measured interleaved with the fused one on the same machine;
-``docs/results_offset_free.md``, "Cost of the estimator on-line")."""
+ESTIMATOR_BEFORE_S = {"corrected+observer": 30e-6, "ideal+observer": 80e-6}
+"""The estimator rows' per-period ``estimation_time`` median before the fused on-line path (the
+estimator of commit 46985a2 on this row's scenario, run interleaved with the fused one on the
+development machine: 24 to 36 us and 67 to 117 us over the runs; then 28 to 35 % of
+``ideal+observer``'s on-line time; ``docs/results_offset_free.md``, "Cost of the estimator
+on-line"). A time, not a ratio: the rest of the loop has changed since."""
 
 
 # ------------------------------------------------------------------------------ closed loop
