@@ -611,6 +611,7 @@ class DistributedFormationRHC:
         if order not in ORDERS:
             raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
         self.executor, self.chunks, self.order = executor, chunks, order
+        self.own_qps = 0  # rovers that solved their own QP in the last synchronous solve
         self.problem = p = problem
         n, h, hz = p.n_rovers, p.period, p.horizon
         self.network = Network(p.adjacency) if network is None else network
@@ -710,6 +711,7 @@ class DistributedFormationRHC:
         if ew is not None:
             e = e + ew[None]
         special = self._special_rovers(e, u if uff_flat is None else u + uff_flat)
+        self.own_qps = len(special)
         qps = []
         for i in special:  # every QP is built from what the batched solve left, in any order
             t_i = time.perf_counter()

@@ -108,8 +108,7 @@ def parallel_rows(ns: tuple[int, ...], duration: float) -> list[dict[str, float]
                     plans.append(ctrl.solve(x, float(log.t[k])))
                     times[k, c] = time.perf_counter() - t0
                 same = same and np.array_equal(plans[0].u, plans[1].u)
-                st = plans[0].solve_time
-                qps.append(int((st > 3 * st.min()).sum()))
+                qps.append(ctrls[0].own_qps)
             serial, parallel = times.mean(axis=0) * 1e3
             rows.append(
                 {
