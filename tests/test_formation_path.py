@@ -26,7 +26,8 @@ def test_lemniscate_centre_is_the_closed_form():
     om = 2 * np.pi / LOOP
     s = om * t
     np.testing.assert_allclose(
-        pos, np.column_stack([1.0 + A_HALF * np.sin(s), -0.5 + A_HALF * np.sin(s) * np.cos(s)]),
+        pos,
+        np.column_stack([1.0 + A_HALF * np.sin(s), -0.5 + A_HALF * np.sin(s) * np.cos(s)]),
         atol=1e-12,
     )
     np.testing.assert_allclose(
