@@ -24,7 +24,7 @@ import math
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -451,7 +451,6 @@ def build_formation_plant(scenario: FormationScenario, seed: int) -> Any:
     params = build_dataclass(mujoco_formation.Params, scenario.plant, "plant", skip=("n_rovers",))
     n = scenario.formation.n_rovers
     floor = scenario.formation.start_radius + scenario.formation.spacing * n / 4.0 + 1.0
-    from dataclasses import replace
 
     params = replace(
         params,
@@ -782,9 +781,10 @@ def formation_executor(workers: int = 0, scheduler: str | None = None) -> Iterat
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m harness.formation NAME [--seeds N] [--workers W | --scheduler ADDR]``:
-    :func:`summarize` over seeds ``0..N-1`` (default: the scenario's seeds), printed as
-    JSON; the distributed rovers' own QPs in ``W`` processes or on a Dask cluster."""
+    """``python -m harness.formation NAME [--seeds N] [--modes a,b] [--workers W | --scheduler
+    ADDR]``: :func:`summarize` of the modes (default: the scenario's) over seeds ``0..N-1``
+    (default: the scenario's seeds), printed as JSON; the distributed rovers' own QPs in ``W``
+    processes or on a Dask cluster."""
     import argparse
     import json
     import sys
@@ -794,6 +794,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1")
     parser.add_argument("--workers", type=int, default=0, help="processes for the rovers' QPs")
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address")
+    parser.add_argument("--modes", default=None, help="comma-separated modes (default: the file's)")
     args = parser.parse_args(argv)
     if args.workers < 0:
         print(f"error: --workers: found {args.workers}; expected an integer >= 0", file=sys.stderr)
@@ -803,6 +804,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FormationScenarioError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.modes:
+        modes = tuple(m.strip() for m in args.modes.split(","))
+        unknown = [m for m in modes if m not in MODES]
+        if unknown:
+            print(
+                f"error: --modes: found {unknown[0]!r}; expected one of {', '.join(MODES)}",
+                file=sys.stderr,
+            )
+            return 2
+        scenario = replace(scenario, run=replace(scenario.run, modes=modes))
     seeds = list(range(args.seeds)) if args.seeds else list(scenario.run.seeds)
     with formation_executor(args.workers, args.scheduler) as (executor, chunks):
         summary = summarize(scenario, seeds, executor, chunks)
