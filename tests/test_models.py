@@ -149,9 +149,14 @@ def test_lq_exact_refuses_a_nonlinear_model_naming_exactly_the_solvers_that_solv
     for name in SOLVERS:
         if name == "lq_exact":
             continue
-        assert name in named, f"{name} builds for this OCP but is not named"
+        if name not in named:  # then it must refuse the OCP itself
+            with pytest.raises(ValueError):
+                make_solver(name, ocp)
+            continue
         plan = make_solver(name, ocp).solve(x0)
-        assert plan.status == SolveStatus.OPTIMAL, name
+        # rti takes one SQP step from its cold start: a successful iterate, not an optimum
+        expected = SolveStatus.ITERATE if name == "rti" else SolveStatus.OPTIMAL
+        assert plan.status == expected, name
         costs[name] = plan.cost
     # Independent cross-check of what "takes it" means: the two indirect methods agree to
     # their integration tolerance, the direct ones to their discretisation error (N = 10

@@ -303,3 +303,28 @@ def test_a_report_that_cannot_be_written_is_one_line_and_exit_1(tmp_path: Path, 
     assert after_run(args, SimpleNamespace(name="x"), {}, tmp_path) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(tmp_path) in err[0] and "the folder is complete" in err[0]
+
+
+def test_a_tracking_run_titles_its_results_table_as_tracking(tmp_path: Path) -> None:
+    """The unicycle scenarios' results table holds the tracking metrics (not a tail window),
+    and the page names it so; the thesis scenarios keep the tail-window title."""
+    out = tmp_path / "pose"
+    code = main(
+        [
+            "run",
+            "rover_unicycle_pose_v1",
+            "--set",
+            'controller.modes=["rti"]',
+            "--set",
+            "run.duration=0.3",
+            "--out",
+            str(out),
+            "--report",
+        ]
+    )
+    assert code == 0
+    page = _page(out)
+    header = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    assert "tracking_rms" in header["rti"]
+    assert "Tracking against the reference (results_table.csv)" in page
+    assert "Tail window" not in page

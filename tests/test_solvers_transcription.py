@@ -101,6 +101,7 @@ def test_unreachable_terminal_equality_reports_infeasible():
 def test_registry_errors_name_the_bad_value():
     assert set(SOLVERS) == {
         "bspline_flat",
+        "bspline_flat_torque",
         "transcription",
         "lq_exact",
         "tpbvp_shooting",

@@ -430,8 +430,14 @@ def write_run_page(
 
     body.append('<section id="metrics"><h2>Metrics per mode</h2>')
     body.append(_metrics_section(metrics, modes))
+    tracking = any("tracking_rms" in metrics.get(m, {}) for m in modes)
     for file, title in (
-        ("results_table.csv", "Tail window: the last part of the run"),
+        (
+            "results_table.csv",
+            "Tracking against the reference"
+            if tracking
+            else "Tail window: the last part of the run",
+        ),
         ("windows.csv", "Oscillation amplitude and cost per window"),
     ):
         got = _read_csv(folder / file)
