@@ -257,12 +257,16 @@ def evaluate_targets(res: Results) -> None:
                 res.target(
                     f"MuJoCo closed loop real-time factor ({mode}, no video)",
                     row["rtf"],
-                    100.0,
+                    MUJOCO_RTF_TARGETS[mode],
                     ">=",
                     "x",
                 )
     _sweep_targets(res)
 
+
+MUJOCO_RTF_TARGETS = {"ideal": 150.0, "corrected": 100.0}
+"""Real-time factor targets of the bench's MuJoCo rover loop per mode (one solve per period;
+the correction adds the prediction, the sweep and the on-line part)."""
 
 SWEEP_TARGETS = {"speedup": 1.8, "dask_vs_local": 0.9, "overhead_ms": 5.0}
 """Sweep targets: 2 workers' speed-up against in process, Dask's runs/s against the started
