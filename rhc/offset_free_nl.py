@@ -47,6 +47,7 @@ from rhc.controller import (
     PeriodPredictor,
 )
 from rhc.ocp import OCP
+from rhc.offset_free import ShiftedInput
 from rhc.plan import Plan, SolveStatus, failed_plan
 from rhc.solvers.base import OCPSolver
 from rhc.solvers.ipopt_common import ipopt_options, ipopt_status
@@ -56,25 +57,6 @@ Jacobian = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 NEWTON_TOL = 1e-12
 """Residual ``|f(0, u_0)|`` at which the equilibrium-input Newton solve stops."""
-
-
-class InputPlusDisturbance:
-    """``u(tau) + du`` of a schedule (``du`` ``(nu,)`` constant): the applied input plus the
-    estimate, the input the augmented model ``f(x, u + d)`` integrates."""
-
-    def __init__(self, schedule: InputSchedule, du: np.ndarray) -> None:
-        self.schedule = schedule
-        self.du = du
-
-    def __call__(self, tau: float) -> np.ndarray:
-        return self.schedule(tau) + self.du
-
-    def sample(self, taus: np.ndarray) -> np.ndarray:
-        """``u(taus[i]) + du`` ``(n, nu)``."""
-        sample = getattr(self.schedule, "sample", None)
-        if sample is not None:
-            return sample(taus) + self.du
-        return np.array([self.schedule(t) for t in np.asarray(taus, dtype=float)]) + self.du
 
 
 def equilibrium_input(f: ca.Function, nx: int, nu: int, iterations: int = 50) -> np.ndarray:
@@ -297,7 +279,7 @@ class DisturbedPredictor:
 
     def __call__(self, x0: np.ndarray, schedule: InputSchedule) -> np.ndarray:
         """Predicted ``x(h)`` ``(nx,)``."""
-        return self.nominal(x0, InputPlusDisturbance(self.applied(schedule), self.d))
+        return self.nominal(x0, ShiftedInput(self.applied(schedule), self.d))
 
 
 class ExtendedObserver:

@@ -19,6 +19,7 @@ from harness.scenario import ScenarioError, load_scenario, parse_scenario, scena
 from rhc import estimation as est
 from rhc import offset_free_nl as nl
 from rhc.models import make_model
+from rhc.offset_free import ShiftedInput
 
 H = 0.5
 
@@ -106,7 +107,7 @@ def test_extended_filter_on_a_linear_model_converges_to_the_steady_state_kalman_
     model = make_model("double_integrator_2d")
     settings = est.EstimatorSettings(q_state=1e-6, q_disturbance=1e-3, r_measurement=1e-6)
     observer = nl.ExtendedObserver(model.f, H, 50, settings)
-    zero = nl.InputPlusDisturbance(lambda tau: np.zeros(2), np.zeros(2))
+    zero = ShiftedInput(lambda tau: np.zeros(2), np.zeros(2))
     x = np.zeros(4)
     for _ in range(200):
         observer.update(x)
