@@ -169,11 +169,16 @@ def check_options(args: argparse.Namespace, scenario: Scenario) -> str | None:
         scene_for(scenario)
     except Unfilmable as err:
         return str(err)
-    late = [t for t in args.snapshot or () if t > scenario.run.duration + 1e-9]
+    return late_snapshots(args.snapshot, scenario.run.duration)
+
+
+def late_snapshots(snapshots: Any, duration: float) -> str | None:
+    """The problem with ``--snapshot`` times (s) after a run of ``duration`` s ends, or None."""
+    late = [t for t in snapshots or () if t > duration + 1e-9]
     if late:
         return (
             f"--snapshot {', '.join(f'{t:g}' for t in late)} s: after the run's end; "
-            f"expected times in [0, {scenario.run.duration:g}] s (run.duration)"
+            f"expected times in [0, {duration:g}] s (run.duration)"
         )
     return None
 

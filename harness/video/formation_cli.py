@@ -17,20 +17,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from harness.video.cli import _err, video_path
+from harness.video.cli import _err, late_snapshots, video_path
 
 
 def check_formation_options(args: argparse.Namespace, scenario: Any) -> str | None:
     """Before any run: why the filming options cannot be honoured, or None (a snapshot
     after the run's end)."""
-    duration = scenario.run.duration
-    late = [t for t in getattr(args, "snapshot", None) or () if t > duration + 1e-9]
-    if late:
-        return (
-            f"--snapshot {', '.join(f'{t:g}' for t in late)} s: after the run's end; "
-            f"expected times in [0, {duration:g}] s (run.duration)"
-        )
-    return None
+    return late_snapshots(getattr(args, "snapshot", None), scenario.run.duration)
 
 
 def after_formation(
