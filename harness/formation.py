@@ -24,7 +24,7 @@ import math
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -77,9 +77,28 @@ class FormationScenarioError(ValueError):
     """A formation scenario file is invalid; the message is one line."""
 
 
+PROBLEM_FIELDS = (
+    "period",
+    "horizon",
+    "q_pos",
+    "q_vel",
+    "w_rel",
+    "r",
+    "safe_distance",
+    "w_col",
+    "compat",
+    "coupling_share",
+    "u_max",
+)
+"""The ``[formation]`` fields handed to :class:`rhc.formation.FormationProblem` as they are."""
+_PROBLEM_DEFAULTS = {f.name: f.default for f in fields(FormationProblem)}
+
+
 @dataclass(frozen=True)
 class FormationSpec:
-    """The ``[formation]`` table."""
+    """The ``[formation]`` table. The controller's weights and timing default to
+    :class:`rhc.formation.FormationProblem`'s (one home); ``u_max`` has a finite default here,
+    the rovers' input box."""
 
     n_rovers: int = 4
     """Number of rovers, 2..32 (the plant takes up to 64)."""
@@ -107,23 +126,23 @@ class FormationSpec:
     """Smallest distance in m between two scattered starts."""
     start_jitter: float = 0.0
     """Half width in m of the uniform jitter of circle and shifted starts (per axis)."""
-    period: float = 0.1
+    period: float = _PROBLEM_DEFAULTS["period"]
     """Control period in s."""
-    horizon: int = 20
+    horizon: int = _PROBLEM_DEFAULTS["horizon"]
     """Prediction steps (horizon ``horizon * period`` s)."""
-    q_pos: float = 1.0
-    q_vel: float = 0.5
-    w_rel: float = 1.0
-    r: float = 0.5
-    safe_distance: float = 0.0
+    q_pos: float = _PROBLEM_DEFAULTS["q_pos"]
+    q_vel: float = _PROBLEM_DEFAULTS["q_vel"]
+    w_rel: float = _PROBLEM_DEFAULTS["w_rel"]
+    r: float = _PROBLEM_DEFAULTS["r"]
+    safe_distance: float = _PROBLEM_DEFAULTS["safe_distance"]
     """Off-axis point separation in m below which the collision penalty acts (0: none)."""
-    w_col: float = 2000.0
-    compat: float = math.inf
+    w_col: float = _PROBLEM_DEFAULTS["w_col"]
+    compat: float = _PROBLEM_DEFAULTS["compat"]
     """Compatibility bound in m of the distributed rovers (inf: none)."""
     update_order: str = "synchronous"
     """The distributed rovers' update order: ``synchronous`` or ``sequential`` (see
     :class:`rhc.formation.DistributedFormationRHC`)."""
-    coupling_share: float = 0.5
+    coupling_share: float = _PROBLEM_DEFAULTS["coupling_share"]
     """Share of each edge and collision term in a distributed rover's OCP, 0.5 (the even
     split) to 1 (each rover holds the whole term); see :class:`rhc.formation.FormationProblem`."""
     u_max: float = 2.0
@@ -217,17 +236,7 @@ class FormationSpec:
             offsets=offsets,
             centre=np.array(self.centre, dtype=float),
             adjacency=neighbour_graph(self.graph, offsets.shape[0]),
-            period=self.period,
-            horizon=self.horizon,
-            q_pos=self.q_pos,
-            q_vel=self.q_vel,
-            w_rel=self.w_rel,
-            r=self.r,
-            safe_distance=self.safe_distance,
-            w_col=self.w_col,
-            compat=self.compat,
-            u_max=self.u_max,
-            coupling_share=self.coupling_share,
+            **{name: getattr(self, name) for name in PROBLEM_FIELDS},
             path=None
             if self.path == "none"
             else LemniscatePath(self.path_half_width, self.path_period, self.centre),
