@@ -393,6 +393,8 @@ class DisturbanceEstimator(Protocol):
     readout_value: np.ndarray
     """``R d_k`` ``(r,)`` of the readout matrix ``R`` ``(r, nd)`` the estimator was made with,
     after the last :meth:`update` (``(0,)`` without one)."""
+    estimate_start: int
+    """Where ``d_k`` begins in :meth:`step`'s vector (``R d_k`` follows it)."""
 
     def reset(self) -> None:
         """Forget everything (start of a run): ``d = 0``, no prior."""
@@ -400,6 +402,13 @@ class DisturbanceEstimator(Protocol):
 
     def update(self, x: np.ndarray) -> np.ndarray:
         """The estimate ``d_k`` ``(nd,)`` after the measurement ``x_k`` ``(nx,)``."""
+        ...
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`update`, returning the estimator's whole output ``s``: ``d_k`` at
+        ``s[estimate_start : estimate_start + nd]``, then ``R d_k`` to the end (what comes
+        before is the estimator's own state). The controller's per-period path: one array,
+        replaced (never written to) by the next step."""
         ...
 
     def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
@@ -426,6 +435,9 @@ class AugmentedObserver:
     Both only keep their arguments; the next :meth:`update` forms the product. This equals the
     two-step form to rounding. An optional ``readout`` ``R`` ``(r, nd)`` (the controller's
     target map and ``B_d`` rows) is computed in the same product: ``readout_value = R d_k``.
+    The product's result ``s_k = [z_k; R d_k]`` is the filter's whole state (what
+    :meth:`step` returns); the next product takes it as it is, ``M_J`` having zero columns
+    for ``R d_k``, so a period slices nothing it does not use.
     """
 
     def __init__(
@@ -448,50 +460,76 @@ class AugmentedObserver:
         self._ilc_phi = rows @ ilc @ phi_aug
         self._ilc_e = rows @ ilc[:, :n]  # (I - L C) E
         self._gain_rows = rows @ self.gain
+        self._readout_columns = np.zeros((len(rows), len(self.readout)))  # s_k's R d_k
         self._general = np.hstack([np.eye(n), -self.phi])  # J of propagate
         self._j: np.ndarray | None = None
         self._m = np.zeros((n + nd, 0))
+        self.estimate_start = n
         self.reset()
 
     def fused(self, j: np.ndarray) -> np.ndarray:
-        """``M_J`` ``(n+nd+r, (n+nd) + len(v) + n)`` for ``J`` ``(n, len(v))`` (class docstring),
-        with the ``r`` rows of the readout ``R d`` appended."""
-        return np.ascontiguousarray(np.hstack([self._ilc_phi, self._ilc_e @ j, self._gain_rows]))
+        """``M_J`` ``(n+nd+r, (n+nd+r) + len(v) + n)`` for ``J`` ``(n, len(v))`` (class
+        docstring), with the ``r`` rows of the readout ``R d`` appended and zero columns
+        for the ``R d`` part of the state it multiplies."""
+        return np.ascontiguousarray(
+            np.hstack([self._ilc_phi, self._readout_columns, self._ilc_e @ j, self._gain_rows])
+        )
 
     def reset(self) -> None:
         """Forget everything (start of a run)."""
-        self.z: np.ndarray | None = None
-        self.d_hat = np.zeros(self.nd)
-        self.readout_value = self.readout @ self.d_hat
+        self._state: np.ndarray | None = None
         self._pending: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
+
+    @property
+    def z(self) -> np.ndarray | None:
+        """``[x_hat; d]`` ``(nx+nd,)`` after the last update (None before the first)."""
+        return None if self._state is None else self._state[: self.n + self.nd]
 
     @property
     def x_hat(self) -> np.ndarray | None:
         """The filtered state ``(nx,)`` after the last update (None before the first)."""
-        return None if self.z is None else self.z[: self.n]
+        return None if self._state is None else self._state[: self.n]
+
+    @property
+    def d_hat(self) -> np.ndarray:
+        """The estimate ``d`` ``(nd,)`` after the last update (zero before the first)."""
+        if self._state is None:
+            return np.zeros(self.nd)
+        return self._state[self.n : self.n + self.nd]
+
+    @property
+    def readout_value(self) -> np.ndarray:
+        """``R d`` ``(r,)`` after the last update."""
+        if self._state is None:
+            return self.readout @ np.zeros(self.nd)
+        return self._state[self.n + self.nd :]
 
     def update(self, x: np.ndarray) -> np.ndarray:
         """Measurement update with ``x_k`` (float64 ``(nx,)``); returns ``d_k`` ``(nd,)``.
 
-        The hot path of every period: no conversion or shape check (the controller passes
-        the runner's float64 state), and the returned estimate is the filter's own array,
-        replaced (never written to) by the next update: read it, do not modify it. Without a
-        time update since the last one (the first measurement of a run) the filter starts
-        at ``x_hat = x`` with the estimate it has (``d = 0`` after :meth:`reset`).
+        No conversion or shape check (the controller passes the runner's float64 state), and
+        the returned estimate is a view of the filter's own array, replaced (never written
+        to) by the next update: read it, do not modify it. Without a time update since the
+        last one (the first measurement of a run) the filter starts at ``x_hat = x`` with
+        the estimate it has (``d = 0`` after :meth:`reset`).
         """
+        self.step(x)
+        return self.d_hat
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`update`'s work, returning ``s_k = [x_hat_k; d_k; R d_k]`` (the hot path of
+        every period: one concatenation and one product)."""
         pending = self._pending
-        if self.z is None or pending is None:
-            self.z = np.concatenate([x, self.d_hat])
-            self.readout_value = self.readout @ self.d_hat
-            return self.d_hat
+        if self._state is None or pending is None:
+            d = self.d_hat
+            self._state = np.concatenate([x, d, self.readout @ d])
+            return self._state
         self._pending = None
         j, parts = pending
         if j is not self._j:
             self._j, self._m = j, self.fused(j)
-        out = self._m @ np.concatenate((self.z, *parts, x))
-        nz = self.n + self.nd
-        self.z, self.d_hat, self.readout_value = out[:nz], out[self.n : nz], out[nz:]
-        return self.d_hat
+        self._state = state = self._m @ np.concatenate((self._state, *parts, x))
+        return state
 
     def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
         """Time update over the period from ``x_k`` and the nominal prediction ``F(x_k, u)``
@@ -515,12 +553,14 @@ class LowPassEstimator:
         self.readout = np.zeros((0, self.nd)) if readout is None else np.asarray(readout, float)
         self.pinv = np.linalg.pinv(self.gamma_d)
         self.pole = float(pole)
+        self.estimate_start = 0
         self.reset()
 
     def reset(self) -> None:
         """Forget everything (start of a run)."""
         self.d_hat = np.zeros(self.nd)
         self.readout_value = self.readout @ self.d_hat
+        self._state = np.concatenate([self.d_hat, self.readout_value])
         self._predicted: np.ndarray | None = None
 
     def update(self, x: np.ndarray) -> np.ndarray:
@@ -530,7 +570,13 @@ class LowPassEstimator:
             raw = self.pinv @ (x - self._predicted)
             self.d_hat = self.d_hat + (1.0 - self.pole) * (raw - self.d_hat)
             self.readout_value = self.readout @ self.d_hat
+            self._state = np.concatenate([self.d_hat, self.readout_value])
         return self.d_hat
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`update`, returning ``[d_k; R d_k]``."""
+        self.update(x)
+        return self._state
 
     def propagate(self, x: np.ndarray, x_nominal_next: np.ndarray) -> None:
         """Keep ``F(x_k, u)`` (float64 ``(nx,)``, not written to afterwards) for the next

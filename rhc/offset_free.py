@@ -57,6 +57,7 @@ class ShiftedSolver:
         self.name = base.name
         self.x_s = np.zeros(base.ocp.model.nx)
         self.u_s = np.zeros(base.ocp.model.nu)
+        self._shift_warm_start = getattr(base, "uses_warm_start", True)
 
     def set_target(self, x_s: np.ndarray, u_s: np.ndarray) -> None:
         """The target ``x_s`` ``(nx,)``, ``u_s`` ``(nu,)`` (float64) of the next solves; kept
@@ -64,9 +65,9 @@ class ShiftedSolver:
         self.x_s = x_s
         self.u_s = u_s
 
-    def _shift(self, plan: Plan, sign: float) -> Plan:
+    def _shift(self, plan: Plan, sign: float, shift_x: bool) -> Plan:
         # a zero x_s (the double integrator's target) leaves the states as they are
-        x = plan.x + sign * self.x_s if self.x_s.any() else plan.x
+        x = plan.x + sign * self.x_s if shift_x else plan.x
         u = plan.u + sign * self.u_s
         x.setflags(write=False)
         u.setflags(write=False)
@@ -86,11 +87,14 @@ class ShiftedSolver:
 
     def solve(self, x0: np.ndarray, warm_start: Plan | None = None) -> Plan:
         """Solve from ``x0`` ``(nx,)`` (original coordinates)."""
-        if not (self.x_s.any() or self.u_s.any()):
+        shift_x = bool(self.x_s.any())
+        if not (shift_x or self.u_s.any()):
             return self.base.solve(x0, warm_start=warm_start)
-        warm = None if warm_start is None else self._shift(warm_start, -1.0)
-        x0 = np.asarray(x0, dtype=float) - self.x_s if self.x_s.any() else x0
-        return self._shift(self.base.solve(x0, warm_start=warm), 1.0)
+        warm = None
+        if warm_start is not None and self._shift_warm_start:
+            warm = self._shift(warm_start, -1.0, shift_x)
+        x0 = np.asarray(x0, dtype=float) - self.x_s if shift_x else x0
+        return self._shift(self.base.solve(x0, warm_start=warm), 1.0, shift_x)
 
 
 class AugmentedPredictor:
@@ -137,7 +141,8 @@ class PlanPeriodMap:
     ``F(x, u) = Phi x + H vec(U[:p])`` with ``H`` of the plan's node grid and offset
     (:meth:`~rhc.estimation.LinearPeriodMap.node_gain`), cached for the last grid: the solvers
     return their plans on one fixed grid, so each period costs one comparison of the grid's
-    prefix (its raw bytes) and one matrix-vector product instead of sampling the schedule.
+    prefix (its raw bytes), or none when the plan's read-only ``t`` is the very array of the
+    last hit, and one matrix-vector product instead of sampling the schedule.
     When every sample is on a node (``lq_exact``'s grid with the default ``prediction_steps``)
     ``H``'s blocks are the sampled form's, bit for bit; between nodes the interpolation
     weights are applied to ``H`` instead of to the samples (equal to rounding).
@@ -148,6 +153,7 @@ class PlanPeriodMap:
         self.phi = exact.phi
         self._offset = float("nan")
         self._prefix = b""  # the raw bytes of the grid's prefix: equal bytes, equal weights
+        self._grid: np.ndarray | None = None  # the last read-only grid seen (same object: hit)
         self._m = 0
         self._whole = False
         self._h = np.zeros((exact.phi.shape[0], 0))
@@ -173,6 +179,8 @@ class PlanPeriodMap:
             return None
         plan = schedule.plan
         t = plan.t
+        if t is self._grid and schedule.offset == self._offset:  # lq_exact's one grid
+            return self._h, plan.u[: self._p].reshape(-1)
         m = self._m
         hit = (
             schedule.offset == self._offset
@@ -183,6 +191,7 @@ class PlanPeriodMap:
             self._h, m, self._whole = self.exact.node_gain(t, schedule.offset)
             self._prefix, self._m, self._offset = t[:m].tobytes(), m, schedule.offset
             self._p = self._h.shape[1] // self.exact.nu
+        self._grid = None if t.flags.writeable else t
         return self._h, plan.u[: self._p].reshape(-1)
 
 
@@ -229,9 +238,12 @@ class OffsetFreeController:
             self.estimator, estimation.AugmentedObserver
         ):
             self._plan_map, self._observer = predictor, self.estimator
-        self._nx = solver.ocp.model.nx
-        self._identity = np.eye(self._nx)
-        self._nxu = self._nx + solver.ocp.model.nu
+        nx, nu, nd = solver.ocp.model.nx, solver.ocp.model.nu, self.estimator.nd
+        first = self.estimator.estimate_start  # where step()'s d, x_s, u_s, g_hat rows are
+        self._d = slice(first, first + nd)
+        self._x_s = slice(first + nd, first + nd + nx)
+        self._u_s = slice(first + nd + nx, first + nd + nx + nu)
+        self._g_hat_start = first + nd + nx + nu
 
     def reset(self) -> None:
         """Forget all plans and the estimate (start of a run)."""
@@ -245,16 +257,15 @@ class OffsetFreeController:
         """Estimate, retarget, decide with the inner mode, propagate the estimate."""
         start = time.perf_counter()
         x = np.asarray(x, dtype=float)
-        d = self.estimator.update(x)
-        out = self.estimator.readout_value
-        u_s = out[self._nx : self._nxu]
+        out = self.estimator.step(x)  # [...; d; x_s; u_s; g_hat rows]
+        u_s = out[self._u_s]
         augmented = self._augmented
         if augmented is not None:
             du_s = u_s - self.solver.u_s
-            augmented.d = d
+            augmented.d = out[self._d]
             augmented.du_s = du_s
             augmented.last_nominal = None
-        self.solver.set_target(out[: self._nx], u_s)
+        self.solver.set_target(out[self._x_s], u_s)
         busy = time.perf_counter() - start
         decision = self.inner.decide(k, t, x)
         start = time.perf_counter()
@@ -280,7 +291,7 @@ class OffsetFreeController:
         info = decision.info
         if type(info) is not dict:  # the thesis modes hand a fresh dict per decision
             info = dict(info)
-        info.update(zip(self._keys, out[self._nxu :].tolist(), strict=True))
+        info.update(zip(self._keys, out.tolist()[self._g_hat_start :], strict=True))
         info["estimation_time"] = busy + (time.perf_counter() - start)
         if schedule is decision.schedule and info is decision.info:
             return decision

@@ -99,6 +99,33 @@ def test_shifted_solver_is_the_base_solver_in_shifted_coordinates():
     np.testing.assert_allclose(moved.u, base.u + u_s, atol=1e-12)
 
 
+def test_shifted_solver_shifts_a_warm_start_only_for_a_solver_that_uses_one():
+    """The warm start reaches the base in target coordinates; a base declaring
+    ``uses_warm_start = False`` (lq_exact) gets None and the same plan."""
+    setup = build_setup(load_scenario("ode_offset_free_constant_v1"))
+    seen = []
+
+    class Recording:
+        ocp, name = setup.solver.ocp, "recording"
+
+        def solve(self, x0, warm_start=None):
+            seen.append(warm_start)
+            return setup.solver.solve(x0)
+
+    x0, x_s, u_s = np.array([2.0, 0.0, -1.0, 0.5]), np.array([0.5, 0.0, -0.25, 0.0]), np.ones(2)
+    warm = setup.solver.solve(x0)
+    plans = []
+    for uses in (True, False):
+        Recording.uses_warm_start = uses
+        shifted = ShiftedSolver(Recording())
+        shifted.set_target(x_s, u_s)
+        plans.append(shifted.solve(x0, warm_start=warm))
+    assert seen[1] is None and setup.solver.uses_warm_start is False
+    np.testing.assert_array_equal(seen[0].x, warm.x - x_s)
+    np.testing.assert_array_equal(seen[0].u, warm.u - u_s)
+    np.testing.assert_array_equal(plans[0].u, plans[1].u)
+
+
 # ------------------------------------------------------------------ convergence rate
 def _observer_errors(design: est.EstimatorDesign, d_true: np.ndarray, periods: int) -> np.ndarray:
     """|d_k - d| of the design's estimator on the exact discrete plant x+ = Phi x + Gamma_d d
@@ -224,6 +251,31 @@ def test_fused_observer_is_the_two_step_filter():
         else:  # the forced response J v of the plan-node path, here J = 2 I, v = (F - Phi x) / 2
             obs.propagate_input(2.0 * np.eye(4), (x_nom - phi @ x) / 2.0)
         prior = np.concatenate([x_nom + phi @ (z[:4] - x) + gd @ z[4:], z[4:]])
+        # the controller's path: step()'s vector is [x_hat; d; R d] at the documented places
+        s = obs._state
+        assert obs.estimate_start == 4 and s.shape == (4 + 2 + 3,)
+        np.testing.assert_array_equal(s[4:6], d)
+        np.testing.assert_array_equal(s[6:], obs.readout_value)
+
+
+def test_step_vectors_of_both_estimators_hold_d_then_its_readout():
+    """step(x)[estimate_start : estimate_start + nd] is update(x)'s d and the rest R d, for the
+    observer and the low-pass filter, driven through the same measurements."""
+    readout = np.array([[1.0, -2.0], [0.5, 0.25]])
+    rng = np.random.default_rng(8)
+    for kind in ("kalman", "lowpass"):
+        settings = est.EstimatorSettings(kind=kind)
+        design = est.design(A_DI, B_DI, np.eye(4), np.eye(2), H, settings)
+        by_step, by_update = design.make(readout), design.make(readout)
+        first = by_step.estimate_start
+        for _ in range(12):
+            x, x_nom = rng.normal(size=4), rng.normal(size=4)
+            s = by_step.step(x)
+            d = by_update.update(x)
+            np.testing.assert_array_equal(s[first : first + 2], d)
+            np.testing.assert_allclose(s[first + 2 :], readout @ d, rtol=0, atol=1e-14)
+            by_step.propagate(x, x_nom)
+            by_update.propagate(x, x_nom)
 
 
 def test_plan_period_map_is_the_sampled_prediction():
@@ -252,3 +304,16 @@ def test_plan_period_map_is_the_sampled_prediction():
                 np.testing.assert_allclose(
                     fast(x0, schedule), exact(x0, schedule), rtol=0, atol=1e-14
                 )
+    # one read-only grid object handed again (lq_exact's plans): the identity hit, which
+    # still honours a changed offset and the next plan's inputs
+    grid = np.linspace(0.0, 5.0, 384)
+    grid.setflags(write=False)
+    for offset in (0.0, 0.0, 0.137, 0.137, 0.0):
+        plan = plan_on(grid)
+        schedule = PlanInput(
+            Plan._trusted(
+                grid, plan.x, plan.u * (1.0 + offset), None, 0.0, plan.status, "", 0.0, "t"
+            ),
+            offset,
+        )
+        np.testing.assert_allclose(fast(x0, schedule), exact(x0, schedule), rtol=0, atol=1e-14)

@@ -624,19 +624,31 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
     # ideal+observer with lq_exact: the "solve" is the Riccati oracle's matrix product, so the
     # estimator's fixed cost is a large share there (docs/results_offset_free.md, with the
     # measurement behind before_median_s: the per-call estimator the fused path replaced).
+    # Beside it, the same mode without the observer: what the whole offset-free path (the
+    # estimator and the solve in target coordinates) adds to the period's on-line time.
     scenario = load_scenario("thesis_ch4_offset_free_v1")
     setup = build_setup(scenario)
+    keys = ("sweep_time", "prediction_time", "correction_time", "estimation_time")
+
+    def online(log: Any) -> np.ndarray:
+        parts = [log.solve_time, *(log.info[k] for k in keys if k in log.info)]
+        return np.nansum(parts, axis=0)
+
     for mode in ("corrected+observer", "ideal+observer"):
         obs = run_mode(setup, mode, scenario.seed)
-        keys = ("sweep_time", "prediction_time", "correction_time", "estimation_time")
-        busy = np.nansum([obs.solve_time, *(obs.info[k] for k in keys)], axis=0)
+        without = run_mode(setup, mode.removesuffix("+observer"), scenario.seed)
+        plain = float(np.median(online(without)))
+        busy = float(np.median(online(obs)))
         est = summarize_samples(obs.info["estimation_time"])
         res.add(
             sec,
             f"ch4 {mode} loop: estimation_time per period",
             est,
-            ratio_to_period_online=est.median / float(np.median(busy)),
+            ratio_to_period_online=est.median / busy,
             before_median_s=ESTIMATOR_BEFORE_S[mode],
+            online_s=busy,
+            without_observer_online_s=plain,
+            added_to_mode_ratio=(busy - plain) / plain,
         )
 
 

@@ -20,7 +20,11 @@ from rhc.plan import Plan, failed_plan
 
 @runtime_checkable
 class OCPSolver(Protocol):
-    """Solves one fixed OCP from varying initial states."""
+    """Solves one fixed OCP from varying initial states.
+
+    A solver may also set ``uses_warm_start = False`` (a class attribute) when its solve
+    ignores ``warm_start``: wrappers then skip preparing one (absent means True).
+    """
 
     ocp: OCP
     name: str

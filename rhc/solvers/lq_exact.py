@@ -97,6 +97,7 @@ class FiniteHorizonLQ:
     """
 
     name = "lq_exact"
+    uses_warm_start = False  # closed form (see OCPSolver)
 
     def __init__(self, ocp: OCP, settings: LQExactSettings | None = None) -> None:
         settings = LQExactSettings() if settings is None else settings
@@ -146,6 +147,7 @@ class FiniteHorizonLQ:
         self._riccati = sol.sol
 
         self.t_grid = np.linspace(0.0, horizon, n_grid)
+        self.t_grid.setflags(write=False)  # every plan's t: one array, never copied
         s_grid = np.stack([self.riccati_at(ti) for ti in self.t_grid])
         self._s_grid = s_grid
         self._k_grid = -np.einsum("ij,kjl->kil", r_inv_bt, s_grid)  # (K, nu, nx)
@@ -195,16 +197,18 @@ class FiniteHorizonLQ:
         u = np.einsum("kij,kj->ki", self._k_grid, x)
         lam = 2.0 * np.einsum("kij,kj->ki", self._s_grid, x)
         cost = float(x0 @ self._s_grid[0] @ x0)
+        for fresh in (x, u, lam):
+            fresh.setflags(write=False)
         elapsed = time.perf_counter() - start
-        return Plan(
-            t=self.t_grid,
-            x=x,
-            u=u,
-            lam=lam,
-            cost=cost,
-            status=SolveStatus.OPTIMAL,
-            message="Riccati closed form",
-            solve_time=elapsed,
-            solver=self.name,
-            u_interp="linear",
+        return Plan._trusted(
+            self.t_grid,
+            x,
+            u,
+            lam,
+            cost,
+            SolveStatus.OPTIMAL,
+            "Riccati closed form",
+            elapsed,
+            self.name,
+            "linear",
         )
