@@ -435,14 +435,24 @@ modes = ["unmodified"]
 """
     tasks = _spec(extra).tasks()  # 2 horizons (setups) x 2 amps x 10 seeds = 40 runs
     assert len({sw.setup_key(t) for t in tasks}) == 2
-    for workers, size in ((1, 5), (2, 3), (8, 1), (0, 5)):
+    # guided sizes, ceil(left / (2 x workers)) at most 8, written out by hand: each setup
+    # group of 20 is cut where it ends (2 workers: 10 -> 8 first, then 32 left -> 8, 4 of
+    # the group's 20 left; the second group starts at 20 left -> 5, 15 -> 4, ...)
+    expected = {
+        1: [8, 8, 4, 8, 6, 3, 2, 1],
+        2: [8, 8, 4, 5, 4, 3, 2, 2, 1, 1, 1, 1],
+        8: [3, 3, 3, 2, 2, 2, 2, 2, 1, 2, 2] + [1] * 16,
+        0: [8, 8, 4, 8, 6, 3, 2, 1],
+    }
+    for workers, sizes in expected.items():
         cut = sw.batches(tasks, workers)
-        # ceil(40 / (workers * 8)) runs per batch, at most BATCH_RUNS, per setup group
-        assert max(len(b) for b in cut) == size
+        assert [len(b) for b in cut] == sizes
         assert all(len({sw.setup_key(t) for t in b}) == 1 for b in cut)  # one setup each
-        assert sorted(t.run_id for b in cut for t in b) == sorted(t.run_id for t in tasks)
+        assert [t.run_id for b in cut for t in b] == [t.run_id for t in tasks]  # same order
     assert sw.batches([], 2) == []
     assert max(len(b) for b in sw.batches(tasks * 20, 1)) == sw.BATCH_RUNS
+    dask_cut = sw.batches(tasks * 20, 2, sw.DASK_BATCH_RUNS)  # a dask cluster's bound
+    assert max(len(b) for b in dask_cut) == sw.DASK_BATCH_RUNS and len(dask_cut[-1]) == 1
 
 
 def test_a_scenario_is_parsed_once_per_point_and_keeps_each_runs_source():
@@ -501,6 +511,9 @@ def test_a_started_local_pool_serves_several_sweeps_with_identical_results(tmp_p
     other = _spec(SWEEP.replace("[0.2, 0.6]", "[0.4]"))
     with sw.LocalPool(2) as pool:
         assert len(pool.pids) == 2 and os.getpid() not in pool.pids
+        # started with the built-in plants (and MuJoCo) imported, before any sweep
+        loaded = "'harness.plants.mujoco_rover' in __import__('sys').modules"
+        assert [pool.submit(eval, loaded).result() for _ in range(4)] == [True] * 4
         first = sw.run_sweep(spec, tmp_path / "a", scheduler=pool)
         second = sw.run_sweep(other, tmp_path / "b", scheduler=pool)
         assert {r["worker_pid"] for r in first.records.values()} <= set(pool.pids)

@@ -153,7 +153,7 @@ class BenchConfig:
     sweep_runs: int = 200
     rover_sweep_runs: int = 60
     sweep_duration: float = 2.0
-    sweep_repeats: int = 1
+    sweep_repeats: int = 3
     dask: bool = True
     seed: int = 0
     sections: tuple[str, ...] = SECTIONS
@@ -197,6 +197,7 @@ class BenchConfig:
             "sweep_runs": 40,
             "rover_sweep_runs": 12,
             "sweep_duration": 1.0,
+            "sweep_repeats": 1,
             "dask": False,
         }
         values.update(overrides)
@@ -828,11 +829,16 @@ SWEEP_EXECUTORS = (
     "local pool, 2 workers (started)",
     "dask LocalCluster, 2 workers (started)",
 )
-"""The executors of each sweep problem, measured in this order (rows ``"<problem>: <executor>"``).
+"""The executors of each sweep problem, measured in this order, each on every problem in turn
+(rows ``"<problem>: <executor>"``).
 
 ``local`` spawns its workers inside the timed sweep (as ``rhc-harness sweep --workers N``
 does); a started :class:`harness.sweeps.run.LocalPool` and a Dask cluster are long-lived, so
-their start-up (spawn and imports) is timed apart as ``startup_s``."""
+their start-up (spawn and imports) is timed apart as ``startup_s`` (the median over the
+rounds). Each is started for its own rows of a round and closed after them, so its workers
+build their setups inside the timed sweeps as the other executors do, and each row starts
+once the processes of the one before have exited (an idle cluster's heartbeats, or a
+finished sweep's workers winding down, would take the cores from the row being timed)."""
 SWEEP_WORKERS = (0, 1, 2, 2, 2)
 """Worker processes of each of :data:`SWEEP_EXECUTORS`."""
 _STARTED = SWEEP_EXECUTORS[3:]
@@ -895,19 +901,28 @@ def _worker_pids(executor: Any) -> list[int]:
     return executor.pids
 
 
-def _started_executors(cfg: BenchConfig) -> dict[str, tuple[Any, float]]:
-    """The long-lived executors (label -> (executor, start-up s)); a Dask cluster that is not
-    installed or does not start is a row error, not a crash."""
+def _start_local_pool() -> tuple[Any, float]:
+    """A started :class:`~harness.sweeps.run.LocalPool` of 2 and its start-up in s."""
     from harness.sweeps.run import LocalPool
 
     start = time.perf_counter()
-    out: dict[str, tuple[Any, float]] = {
-        SWEEP_EXECUTORS[3]: (LocalPool(2), time.perf_counter() - start)
-    }
-    if cfg.dask and missing_baselines().get("distributed") is None:
-        from distributed import Client, LocalCluster
+    return LocalPool(2), time.perf_counter() - start
 
-        start = time.perf_counter()
+
+DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+"""The bench cluster's worker settings, as ``docs/performance.md`` recommends for sweeps: the
+statistical profiler samples the running task's stack every 10 ms, which cost the workers
+5-10 % of a sweep's time here (its figures are for the dashboard only)."""
+
+
+def _start_dask() -> tuple[Any, float]:
+    """A started 2-worker Dask ``(client, cluster)`` (:data:`DASK_WORKER_CONFIG`) and its
+    start-up in s (raises when the cluster does not start)."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    start = time.perf_counter()
+    with dask.config.set(DASK_WORKER_CONFIG):  # the nannies hand it to their workers
         cluster = LocalCluster(
             n_workers=2,
             threads_per_worker=1,
@@ -915,19 +930,32 @@ def _started_executors(cfg: BenchConfig) -> dict[str, tuple[Any, float]]:
             dashboard_address=":0",
             silence_logs=logging.ERROR,
         )
-        client = Client(cluster)
-        client.run(importlib.import_module, "harness.sweeps.run")  # what a started pool has
-        out[SWEEP_EXECUTORS[4]] = ((client, cluster), time.perf_counter() - start)
-    return out
+    client = Client(cluster)
+    from harness.sweeps.run import import_plants
+
+    client.run(import_plants)  # what a started LocalPool has (it imports harness.sweeps.run)
+    return (client, cluster), time.perf_counter() - start
 
 
-def _close_executors(started: dict[str, tuple[Any, float]]) -> None:
-    for executor, _ in started.values():
-        if isinstance(executor, tuple):
-            executor[0].close()
-            executor[1].close()
-        else:
-            executor.close()
+def _close_executor(executor: Any) -> None:
+    if isinstance(executor, tuple):
+        executor[0].close()
+        executor[1].close()
+    else:
+        executor.close()
+
+
+def _wait_for_exiting_children(keep: Sequence[int], timeout_s: float = 10.0) -> None:
+    """Wait (at most ``timeout_s``) until the child processes other than ``keep`` (a started
+    pool's workers) have exited: a sweep's own workers and a closed cluster's processes wind
+    down after it returns, and would take CPU from the next row's timing."""
+    import multiprocessing as mp
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(child.pid in keep for child in mp.active_children()):
+            return
+        time.sleep(0.02)
 
 
 def bench_sweep(cfg: BenchConfig, res: Results) -> None:
@@ -950,36 +978,50 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
     cpus: dict[tuple[str, str], list[tuple[float, ...]]] = {}
     first: dict[tuple[str, str], Any] = {}
     errors: dict[str, str] = {}
+    started: dict[str, tuple[Any, float]] = {}  # label -> (running executor, its start-up s)
+    startups: dict[str, list[float]] = {}
+    starters = {SWEEP_EXECUTORS[3]: _start_local_pool, SWEEP_EXECUTORS[4]: _start_dask}
+    if not cfg.dask:
+        del starters[SWEEP_EXECUTORS[4]]
+    elif (missing := missing_baselines().get("distributed")) is not None:
+        errors[SWEEP_EXECUTORS[4]] = missing
     try:
-        try:
-            started = _started_executors(cfg)
-        except Exception as exc:  # a cluster that does not start is a result, not a crash
-            errors[SWEEP_EXECUTORS[4]] = f"{type(exc).__name__}: {exc}"
-            started = {}
-        if cfg.dask:
-            missing = missing_baselines().get("distributed")
-            if missing is not None:
-                errors[SWEEP_EXECUTORS[4]] = missing
-        try:
-            for _ in range(cfg.sweep_repeats):
-                for problem, spec in specs.items():
-                    for label in SWEEP_EXECUTORS:
+        for _ in range(cfg.sweep_repeats):
+            for label in SWEEP_EXECUTORS:
+                # a started executor is started for its own rows of the round, so that every
+                # row builds its setups inside its sweeps and no idle cluster runs beside it
+                if label in _STARTED:
+                    if label not in starters or label in errors:
+                        continue
+                    _wait_for_exiting_children(())
+                    try:
+                        started[label] = starters[label]()
+                    except Exception as exc:  # an executor that does not start is a result
+                        errors[label] = f"{type(exc).__name__}: {exc}"
+                        continue
+                    startups.setdefault(label, []).append(started[label][1])
+                try:
+                    for problem, spec in specs.items():
                         if label in started:
                             executor = started[label][0]
                             client = executor[0] if isinstance(executor, tuple) else executor
                             kwargs: dict[str, Any] = {"scheduler": client}
-                        elif label in _STARTED:
-                            continue
+                            pids = _worker_pids(executor)
                         else:
                             kwargs = {"workers": SWEEP_WORKERS[SWEEP_EXECUTORS.index(label)]}
-                        pids = _worker_pids(started[label][0]) if label in started else ()
+                            pids = []
+                        _wait_for_exiting_children(pids)
                         out, *cpu = _timed_sweep(spec, pids, **kwargs)
                         walls.setdefault((problem, label), []).append(out.wall_time)
                         cpus.setdefault((problem, label), []).append(tuple(cpu))
                         first.setdefault((problem, label), out)
-        finally:
-            _close_executors(started)
+                finally:
+                    if label in started:
+                        _close_executor(started[label][0])
+                        del started[label]
     finally:
+        for executor, _ in started.values():
+            _close_executor(executor)
         logger.setLevel(level)
     for problem, spec in specs.items():
         n_runs = len(spec.tasks())
@@ -1015,8 +1057,8 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
                 extra["cpu_overhead_ms_per_run"] = (
                     (float(workers_cpu) + float(cpu) - base_cpu) / n_runs * 1e3
                 )
-            if label in started:
-                extra["startup_s"] = started[label][1]
+            if label in startups:
+                extra["startup_s"] = float(np.median(startups[label]))
             res.add("sweep", name, stats, **extra)
 
 

@@ -14,9 +14,10 @@ fails, is recorded with ``status`` ``"error"`` / ``"failed"`` and its cause; the
 At the end ``<out>/summary.csv`` has one row per run.
 
 Workers get batches of runs (:func:`batches`: runs of one setup together, at most
-:data:`BATCH_RUNS`); a batch restores the plugin state once, parses each distinct scenario once
-and sets up each (model, OCP, solver) once per worker (:func:`cached_setup`), and the parent
-only collects the records. :class:`LocalPool` keeps started local workers for several sweeps.
+:data:`BATCH_RUNS`, smaller towards the end); a batch restores the plugin state once, parses
+each distinct scenario once and sets up each (model, OCP, solver) once per worker
+(:func:`cached_setup`), and the parent only collects the records. :class:`LocalPool` keeps
+started local workers for several sweeps.
 
 Output safety: the folder is checked before any run starts (not a file, not under a file, not
 a non-empty folder of something else, writable); temporaries of a killed process are removed;
@@ -353,10 +354,18 @@ def _sees_session(out_dir: Path, session: str) -> bool:
 
 BATCH_RUNS = 8
 """Most runs per task handed to a worker: each task pays one round trip and one plugin
-restore, so batches amortise them, and stay short enough to balance the workers."""
-BATCHES_PER_WORKER = 8
-"""A sweep is cut into at least this many batches per worker (when it has enough runs), so
-the last batches do not leave a worker idle for long."""
+restore, so batches amortise them."""
+DASK_BATCH_RUNS = 32
+"""The same bound on a dask cluster, whose round trip per task (scheduler, transfer, the
+worker's bookkeeping) costs about 10 ms of CPU against 1 ms for a local pool: on 2 workers a
+200-run ODE sweep in batches of at most 8 ran 0.85x as fast as the local pool, in at most 32
+about 0.93x. A worker that does not see the sweep folder hands its records over per batch, so
+an interrupted sweep loses at most a batch per worker there."""
+BATCH_SHARE = 2
+"""Guided batch sizes: a batch takes at most ``1 / (BATCH_SHARE * workers)`` of the runs not
+yet handed out, so the sweep's last batches are single runs and the workers finish together
+(uniform batches of four left one of two workers idle for a whole batch of a 60-run rover
+sweep, 10 % of its wall time)."""
 
 
 def setup_key(task: RunTask) -> str:
@@ -364,22 +373,29 @@ def setup_key(task: RunTask) -> str:
     return digest({name: task.scenario.get(name) for name in _SETUP_SECTIONS})
 
 
-def batches(tasks: Sequence[RunTask], workers: int) -> list[list[RunTask]]:
-    """``tasks`` cut into batches for ``workers`` workers.
+def batches(
+    tasks: Sequence[RunTask], workers: int, max_runs: int = BATCH_RUNS
+) -> list[list[RunTask]]:
+    """``tasks`` cut into batches for ``workers`` workers, in the order they are handed out.
 
     Tasks that share a setup (:func:`setup_key`) are kept together (stable order within), so a
-    worker builds few setups; a batch has at most :data:`BATCH_RUNS` runs, and there are at
-    least :data:`BATCHES_PER_WORKER` per worker when the sweep is long enough.
+    worker builds few setups; a batch has at most ``max_runs`` runs and never more than
+    ``ceil(left / (BATCH_SHARE * workers))`` of the ``left`` runs not yet in a batch
+    (guided self-scheduling: large batches first, single runs at the end).
     """
-    if not tasks:
-        return []
-    size = max(1, min(BATCH_RUNS, math.ceil(len(tasks) / (max(workers, 1) * BATCHES_PER_WORKER))))
     groups: dict[str, list[RunTask]] = {}
     for task in tasks:
         groups.setdefault(setup_key(task), []).append(task)
+    share = BATCH_SHARE * max(workers, 1)
+    left = len(tasks)
     out: list[list[RunTask]] = []
     for group in groups.values():
-        out.extend(group[i : i + size] for i in range(0, len(group), size))
+        start = 0
+        while start < len(group):
+            size = max(1, min(max_runs, math.ceil(left / share), len(group) - start))
+            out.append(group[start : start + size])
+            start += size
+            left -= size
     return out
 
 
@@ -496,15 +512,31 @@ def _worker_init(parent_pid: int, started: Any = None) -> None:
     the worker exits by itself once its parent is gone (killed with ``kill -9``, say), so no
     worker outlives the sweep (the pool's queues then lose their last writer, and
     multiprocessing's resource tracker exits too). Unpickling this function has imported the
-    sweep's modules; ``started`` (a barrier of :class:`LocalPool`) is passed once they are."""
+    sweep's modules. A :class:`LocalPool`'s worker (``started``: its barrier) also imports
+    every built-in plant's module before it passes the barrier (:func:`import_plants`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     watcher = threading.Thread(
         target=_exit_when_orphaned, args=(parent_pid,), name="rhc-parent-watch", daemon=True
     )
     watcher.start()
     if started is not None:
+        import_plants()
         with contextlib.suppress(threading.BrokenBarrierError):
             started.wait(timeout=POOL_START_TIMEOUT_S)
+
+
+def import_plants() -> None:
+    """Import every built-in plant's module, with its physics engine (those not installed
+    are skipped): a started pool's first sweep would otherwise pay MuJoCo's and
+    ``dm_control``'s imports in each worker (0.2 s of CPU, a seventh of a 60-run rover sweep
+    on two workers) that the parent has long paid."""
+    import importlib
+
+    from harness.plants import PLANTS
+
+    for module in PLANTS.values():
+        with contextlib.suppress(ImportError):
+            importlib.import_module(module)
 
 
 def _exit_when_orphaned(parent_pid: int) -> None:
@@ -580,8 +612,9 @@ class LocalPool:
     """Local worker processes kept for several sweeps: pass it as ``scheduler``.
 
     ``with LocalPool(2) as pool: run_sweep(a, out_a, scheduler=pool); run_sweep(b, ...)``.
-    The workers are started (spawned, every one of them with the sweep's modules imported)
-    when the pool is made, so no sweep pays that start-up (about 1 s of CPU per worker); they
+    The workers are started (spawned, every one of them with the sweep's modules and the
+    built-in plants' physics engines imported) when the pool is made, so no sweep pays that
+    start-up (about 1.2 s of CPU per worker); they
     keep their setups (:func:`cached_setup`) between sweeps. They have the same guarantees as
     a sweep's own workers: single-threaded math libraries, Ctrl-C left to this process, and
     they exit when it dies. An interrupted sweep cancels its own pending batches only.
@@ -671,11 +704,11 @@ def _iter_dask(
                 key=f"rhc-batch-{session}-{batch[0].run_id}-{len(batch)}",
                 pure=False,
             )
-            for batch in batches(tasks, n_workers)
+            for batch in batches(tasks, n_workers, DASK_BATCH_RUNS)
         ]
-        try:
-            for fut in as_completed(futures):
-                yield from fut.result()
+        try:  # the results come with the completions, gathered together (no round trip each)
+            for _fut, done in as_completed(futures, with_results=True):
+                yield from done
         finally:
             client.cancel([f for f in futures if not f.done()])
     finally:
