@@ -697,7 +697,10 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
     """Real-time factor per plant and mode, without and (MuJoCo) with the video of the replay.
 
     ``ideal`` costs one solve per period; ``corrected`` adds the prediction, the sweep and the
-    on-line correction (all computed in the loop's thread, so they count here).
+    on-line correction (all computed in the loop's thread, so they count here). Each loop runs
+    ``repeats`` times, the modes interleaved (the same logs each time); the rows give the
+    median wall time and its spread (a MuJoCo loop lasts a tenth of a second, so a single run
+    is at the mercy of the machine's other work).
     """
     from harness.experiment import build_setup, run_mode
 
@@ -707,20 +710,26 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
             scenario = rover_scenario(kind, cfg.loop_duration)
             setup = build_setup(scenario)
             logs = {mode: run_mode(setup, mode, 0) for mode in LOOP_MODES}
+            walls = {mode: [log.wall_time] for mode, log in logs.items()}
+            for _ in range(cfg.repeats - 1):
+                for mode in LOOP_MODES:
+                    walls[mode].append(run_mode(setup, mode, 0).wall_time)
         except Exception as exc:  # a missing engine is reported, the rest goes on
             res.add(sec, f"{kind} closed loop", None, error=f"{type(exc).__name__}: {exc}")
             continue
         for mode, log in logs.items():
             steps = len(log.t) - 1
             sim = float(log.t[-1] - log.t[0])
+            wall = summarize_samples(walls[mode])
             res.add(
                 sec,
                 f"{kind} closed loop ({mode}, dt = {log.dt:g} s, h = {log.period:g} s)",
-                None,
-                rtf=sim / log.wall_time,
-                wall_s=log.wall_time,
+                wall,
+                rtf=sim / wall.median,
+                rtf_p10=sim / wall.p90,
+                rtf_p90=sim / wall.p10,
                 simulated_s=sim,
-                us_per_physics_step=log.wall_time / max(steps, 1) * 1e6,
+                us_per_physics_step=wall.median / max(steps, 1) * 1e6,
                 solve_median_s=float(np.nanmedian(log.solve_time)),
                 failure=None if log.failure is None else log.failure.cause,
             )
