@@ -390,9 +390,13 @@ class DisturbanceEstimator(Protocol):
 
     nd: int
     gamma_d: np.ndarray
-    readout_value: np.ndarray
-    """``R d_k`` ``(r,)`` of the readout matrix ``R`` ``(r, nd)`` the estimator was made with,
-    after the last :meth:`update` (``(0,)`` without one)."""
+
+    @property
+    def readout_value(self) -> np.ndarray:
+        """``R d_k`` ``(r,)`` of the readout matrix ``R`` ``(r, nd)`` the estimator was made
+        with, after the last :meth:`update` (``(0,)`` without one)."""
+        ...
+
     estimate_start: int
     """Where ``d_k`` begins in :meth:`step`'s vector (``R d_k`` follows it)."""
 
