@@ -132,6 +132,9 @@ class BenchConfig:
         n_ipopt: States solved by the IPOPT baselines.
         n_python_control: States solved by each python-control baseline (seconds per solve).
         loop_duration: Simulated length in s of each closed-loop real-time-factor run.
+        loop_repeats: Runs of each closed loop, the modes interleaved (rows: median and
+            spread; a 10 s MuJoCo loop lasts under 0.1 s, and single runs of it ranged from
+            113x to 166x real time within one bench run).
         video_duration: Simulated length in s rendered into the video benchmark.
         sweep_runs: Runs of the ODE sweep throughput measurement.
         rover_sweep_runs: Runs of the MuJoCo rover sweep throughput measurement.
@@ -149,6 +152,7 @@ class BenchConfig:
     n_ipopt: int = 40
     n_python_control: int = 3
     loop_duration: float = 10.0
+    loop_repeats: int = 11
     video_duration: float = 2.0
     sweep_runs: int = 200
     rover_sweep_runs: int = 60
@@ -166,6 +170,7 @@ class BenchConfig:
             "repeats",
             "n_ipopt",
             "n_python_control",
+            "loop_repeats",
             "sweep_repeats",
         ):
             v = getattr(self, name)
@@ -193,6 +198,7 @@ class BenchConfig:
             "n_ipopt": 6,
             "n_python_control": 1,
             "loop_duration": 2.0,
+            "loop_repeats": 3,
             "video_duration": 0.5,
             "sweep_runs": 40,
             "rover_sweep_runs": 12,
@@ -698,7 +704,7 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
 
     ``ideal`` costs one solve per period; ``corrected`` adds the prediction, the sweep and the
     on-line correction (all computed in the loop's thread, so they count here). Each loop runs
-    ``repeats`` times, the modes interleaved (the same logs each time); the rows give the
+    ``loop_repeats`` times, the modes interleaved (the same logs each time); the rows give the
     median wall time and its spread (a MuJoCo loop lasts a tenth of a second, so a single run
     is at the mercy of the machine's other work).
     """
@@ -711,7 +717,7 @@ def bench_closed_loop(cfg: BenchConfig, res: Results, with_video: bool) -> None:
             setup = build_setup(scenario)
             logs = {mode: run_mode(setup, mode, 0) for mode in LOOP_MODES}
             walls = {mode: [log.wall_time] for mode, log in logs.items()}
-            for _ in range(cfg.repeats - 1):
+            for _ in range(cfg.loop_repeats - 1):
                 for mode in LOOP_MODES:
                     walls[mode].append(run_mode(setup, mode, 0).wall_time)
         except Exception as exc:  # a missing engine is reported, the rest goes on
