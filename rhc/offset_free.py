@@ -39,6 +39,8 @@ from rhc.ocp import OCP
 from rhc.plan import Plan
 from rhc.solvers.base import OCPSolver
 
+_FLOAT64 = np.dtype(np.float64)
+
 SUFFIX = "+observer"
 """Appended to a thesis mode's name for its offset-free variant."""
 
@@ -243,7 +245,8 @@ class OffsetFreeController:
         self._d = slice(first, first + nd)
         self._x_s = slice(first + nd, first + nd + nx)
         self._u_s = slice(first + nd + nx, first + nd + nx + nu)
-        self._g_hat_start = first + nd + nx + nu
+        g_hat_start = first + nd + nx + nu
+        self._g_hat_places = tuple((key, g_hat_start + i) for i, key in enumerate(self._keys))
 
     def reset(self) -> None:
         """Forget all plans and the estimate (start of a run)."""
@@ -256,7 +259,9 @@ class OffsetFreeController:
     def decide(self, k: int, t: float, x: np.ndarray) -> ControlDecision:
         """Estimate, retarget, decide with the inner mode, propagate the estimate."""
         start = time.perf_counter()
-        x = np.asarray(x, dtype=float)
+        # a float64 array (the runner's state) is used as it is: no conversion call
+        if type(x) is not np.ndarray or x.dtype is not _FLOAT64:
+            x = np.asarray(x, dtype=float)
         out = self.estimator.step(x)  # [...; d; x_s; u_s; g_hat rows]
         u_s = out[self._u_s]
         augmented = self._augmented
@@ -291,7 +296,8 @@ class OffsetFreeController:
         info = decision.info
         if type(info) is not dict:  # the thesis modes hand a fresh dict per decision
             info = dict(info)
-        info.update(zip(self._keys, out.tolist()[self._g_hat_start :], strict=True))
+        for key, index in self._g_hat_places:
+            info[key] = out.item(index)
         info["estimation_time"] = busy + (time.perf_counter() - start)
         if schedule is decision.schedule and info is decision.info:
             return decision

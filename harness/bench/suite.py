@@ -641,12 +641,19 @@ def bench_correction(cfg: BenchConfig, res: Results, rng: np.random.Generator) -
         parts = [log.solve_time, *(log.info[k] for k in keys if k in log.info)]
         return np.nansum(parts, axis=0)
 
-    for mode in ("corrected+observer", "ideal+observer"):
-        obs = run_mode(setup, mode, scenario.seed)
-        without = run_mode(setup, mode.removesuffix("+observer"), scenario.seed)
-        plain = float(np.median(online(without)))
-        busy = float(np.median(online(obs)))
-        est = summarize_samples(obs.info["estimation_time"])
+    # each mode and its plain twin run loop_repeats times, interleaved (40 periods a run):
+    # the medians are over all their periods
+    modes = ("corrected+observer", "ideal+observer")
+    runs: dict[str, list[Any]] = {}
+    for _ in range(cfg.loop_repeats):
+        for mode in modes:
+            for name in (mode, mode.removesuffix("+observer")):
+                runs.setdefault(name, []).append(run_mode(setup, name, scenario.seed))
+    for mode in modes:
+        obs_runs, plain_runs = runs[mode], runs[mode.removesuffix("+observer")]
+        plain = float(np.median(np.concatenate([online(log) for log in plain_runs])))
+        busy = float(np.median(np.concatenate([online(log) for log in obs_runs])))
+        est = summarize_samples(np.concatenate([log.info["estimation_time"] for log in obs_runs]))
         res.add(
             sec,
             f"ch4 {mode} loop: estimation_time per period",
