@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 
 import numpy as np
 import pytest
@@ -493,9 +494,12 @@ def test_mpc_step_rows_without_their_packages_are_marked_not_measured(monkeypatc
 def test_the_sweep_section_compares_every_executor_with_in_process() -> None:
     from harness.bench import suite
 
-    cfg = BenchConfig(sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, dask=False)
+    cfg = BenchConfig(
+        sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, sweep_repeats=2, dask=False
+    )
     res = Results()
     suite.bench_sweep(cfg, res)
+    assert multiprocessing.active_children() == []  # every pool of every round closed
     rows = {row["name"]: row for row in res.rows["sweep"]}
     want = [
         f"{problem}: {label}"
@@ -514,7 +518,39 @@ def test_the_sweep_section_compares_every_executor_with_in_process() -> None:
     assert pool["pool_overhead_ms_per_run"] == pytest.approx(
         (2 * pool["median_s"] - base) / 3 * 1e3, rel=1e-9
     )
+    assert all(row["n"] == 2 for row in rows.values())  # two rounds each
     evaluate_targets(res)
     names = [t["name"] for t in res.targets]
     assert "ode sweep: 2 workers vs in process (started pool)" in names
     assert "rover sweep: runs differing from in process (all executors)" in names
+
+
+def test_the_sweep_section_starts_the_dask_cluster_for_its_own_rows() -> None:
+    """The cluster runs with the bench's worker settings, gives the in-process records, and
+    is gone when the section returns (as every pool of the rows before it)."""
+    from harness.bench import suite
+
+    seen = []
+    start = suite._start_dask
+
+    def recording_start():
+        executor, startup = start()
+        client = executor[0]
+        seen.append(client.run(lambda: __import__("dask").config.get(PROFILE_KEY)))
+        assert len(multiprocessing.active_children()) == 2  # its two workers, nothing else
+        return executor, startup
+
+    cfg = BenchConfig(sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, sweep_repeats=1)
+    res = Results()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(suite, "_start_dask", recording_start)
+        suite.bench_sweep(cfg, res)
+    assert multiprocessing.active_children() == []
+    assert len(seen) == 1 and list(seen[0].values()) == [False, False]
+    rows = {row["name"]: row for row in res.rows["sweep"]}
+    for problem in suite.SWEEP_PROBLEMS:
+        row = rows[f"{problem}: {suite.SWEEP_EXECUTORS[4]}"]
+        assert row["differing_runs"] == 0 and row["failed"] == 0 and row["startup_s"] > 0
+
+
+PROFILE_KEY = "distributed.worker.profile.enabled"
