@@ -48,6 +48,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from harness.figure_writing import save_figures
 from harness.metrics import as_json_ready
 from harness.typed_toml import plain, to_toml
 
@@ -278,13 +279,16 @@ def _write_contents(
     _write_text(
         folder / at("scenario.json"), json.dumps(_json_safe(scenario), indent=2, allow_nan=False)
     )
-    for mode, log in logs.items():
-        log.save_npz(folder / at(f"trajectories_{mode}.npz"))
-        log.to_step_table().to_csv(folder / at(f"steps_{mode}.csv"))
-    metrics_out = {str(mode): as_json_ready(values) for mode, values in metrics.items()}
-    _write_text(folder / at("metrics.json"), json.dumps(metrics_out, indent=2, allow_nan=False))
-    for name, fig in figures.items():
-        fig.savefig(folder / at(f"{name}.png"), dpi=_PNG_DPI, format="png")
+
+    def write_logs_and_metrics() -> None:
+        for mode, log in logs.items():
+            log.save_npz(folder / at(f"trajectories_{mode}.npz"))
+            log.to_step_table().to_csv(folder / at(f"steps_{mode}.csv"))
+        metrics_out = {str(mode): as_json_ready(values) for mode, values in metrics.items()}
+        text = json.dumps(metrics_out, indent=2, allow_nan=False)
+        _write_text(folder / at("metrics.json"), text)
+
+    save_figures(figures, folder, _PNG_DPI, at, meanwhile=write_logs_and_metrics)
     for name, text in (extra_files or {}).items():
         _write_text(folder / at(name), text)
     at("manifest.json")

@@ -5,12 +5,14 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import tomllib
 
 import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
+from harness import figure_writing
 from harness.artifacts import (
     FORMAT,
     OutputError,
@@ -247,3 +249,86 @@ def test_names_are_validated(tmp_path, logs) -> None:
     with pytest.raises(ValueError, match="metrics given for mode"):
         write_run_folder(tmp_path / "r", SCENARIO, {"a": logs["a"]}, {"zz": {}}, {})
     assert not (tmp_path / "r").exists()
+
+
+# ------------------------------------------------------------------ figures drawn on two cores
+class _ChildFailingFigure:
+    """A figure that draws in the parent and fails in a forked child (``exc``)."""
+
+    def __init__(self, exc: BaseException) -> None:
+        self.exc, self.parent = exc, os.getpid()
+        self.fig = _figure()
+
+    def savefig(self, *args, **kwargs):
+        if os.getpid() != self.parent:
+            raise self.exc
+        return self.fig.savefig(*args, **kwargs)
+
+
+def _many_figures(n: int = 6) -> dict:
+    out = {}
+    for i in range(n):
+        fig = Figure(figsize=(3, 2))
+        ax = fig.subplots()
+        ax.plot(np.linspace(0, 1, 50), np.sin(np.linspace(0, 1, 50) * (i + 1)))
+        ax.set_title(f"figure {i}")
+        out[f"f{i}"] = fig
+    return out
+
+
+def test_figures_drawn_by_a_child_are_the_bytes_drawn_here(tmp_path, logs, monkeypatch) -> None:
+    assert figure_writing.can_fork()  # Linux, 2 CPUs, no other thread: the forked path runs
+    forks = []
+    real_fork = os.fork
+
+    def counting_fork():
+        forks.append(1)
+        return real_fork()
+
+    monkeypatch.setattr(os, "fork", counting_fork)
+    figures = _many_figures()
+    two = write_run_folder(tmp_path / "two", SCENARIO, logs, _metrics(logs), figures)
+    assert forks == [1]
+    monkeypatch.setattr(figure_writing, "can_fork", lambda: False)
+    one = write_run_folder(tmp_path / "one", SCENARIO, logs, _metrics(logs), figures)
+    assert forks == [1]  # the serial path forks nothing
+    names = sorted(p.name for p in two.iterdir())
+    assert names == sorted(p.name for p in one.iterdir())
+    for name in names:
+        if name.endswith(".png"):
+            assert (two / name).read_bytes() == (one / name).read_bytes(), name
+    assert json.loads((two / "manifest.json").read_text()) == json.loads(
+        (one / "manifest.json").read_text()
+    )
+
+
+@pytest.mark.parametrize(
+    ("exc", "raised", "text"),
+    [
+        (OSError(28, "No space left on device"), OutputError, "(f3.png): [Errno 28] No space"),
+        (ValueError("bad limits"), RuntimeError, "ValueError: bad limits (drawing f3.png)"),
+    ],
+)
+def test_a_figure_failing_in_the_child_is_one_error_naming_it(
+    tmp_path, logs, exc, raised, text, monkeypatch
+) -> None:
+    children = []
+    real_fork = os.fork
+
+    def recording_fork():
+        pid = real_fork()
+        if pid:
+            children.append(pid)
+        return pid
+
+    monkeypatch.setattr(os, "fork", recording_fork)
+    figures = _many_figures()
+    figures["f3"] = _ChildFailingFigure(exc)  # every second figure is the child's: f1, f3, f5
+    out = tmp_path / "r"
+    with pytest.raises(raised) as err:
+        write_run_folder(out, SCENARIO, logs, _metrics(logs), figures)
+    assert text in str(err.value)
+    assert list(tmp_path.iterdir()) == []  # no folder, no temporary sibling
+    assert len(children) == 1
+    with pytest.raises(ChildProcessError):  # the child was waited for: no zombie left
+        os.waitpid(children[0], os.WNOHANG)
