@@ -476,6 +476,40 @@ def test_a_scene_builder_that_does_not_pickle_renders_in_this_process(backend, t
     assert res.render_procs == 1 and res.n_frames == 20
 
 
+def test_render_workers_do_not_run_the_cli_launcher_again(monkeypatch, tmp_path):
+    """Started under the ``rhc-harness`` launcher (a ``__main__`` with a file and
+    ``harness.cli.main``), a spawned worker does not re-run that file: here it does not exist,
+    so a child that tried would die before its target. A user's own ``__main__`` is left as
+    it is, and the launcher's ``__file__`` is back once the workers have started."""
+    import multiprocessing
+    import sys
+    import types
+
+    from harness import cli
+    from harness.video import frames
+
+    launcher = types.ModuleType("__main__")
+    launcher.__file__ = str(tmp_path / "no-such-launcher")
+    launcher.main = cli.main
+    monkeypatch.setitem(sys.modules, "__main__", launcher)
+    ctx = multiprocessing.get_context("spawn")
+    flag = tmp_path / "flag"
+    code = f"open({str(flag)!r}, 'w').write(str('harness.cli' in __import__('sys').modules))"
+    with frames._without_the_cli_as_main():
+        assert not hasattr(launcher, "__file__")
+        child = ctx.Process(target=exec, args=(code,))
+        child.start()
+    assert launcher.__file__ == str(tmp_path / "no-such-launcher")
+    child.join(60)
+    assert child.exitcode == 0 and flag.read_text() == "False"
+
+    user_script = types.ModuleType("__main__")
+    user_script.__file__ = str(tmp_path / "my_script.py")
+    monkeypatch.setitem(sys.modules, "__main__", user_script)
+    with frames._without_the_cli_as_main():
+        assert user_script.__file__ == str(tmp_path / "my_script.py")
+
+
 def test_default_render_procs_one_per_cpu_for_long_videos(monkeypatch):
     from harness.video import frames
 

@@ -11,12 +11,14 @@ its simulated time, so which process draws it does not change a pixel (tested).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import pickle
 import queue
+import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.shared_memory import SharedMemory
 from typing import Any, Protocol
 
@@ -161,9 +163,10 @@ def _render_in_workers(
     encode_s = 0.0
     started: list[Any] = []
     try:
-        for w in workers:
-            w.start()
-            started.append(w)
+        with _without_the_cli_as_main():
+            for w in workers:
+                w.start()
+                started.append(w)
         next_task = 0
         for slot in range(n_slots):
             tasks.put((next_task, slot, float(times[next_task])))
@@ -207,6 +210,37 @@ def _render_in_workers(
         shm.close()
         shm.unlink()
     return time.perf_counter() - start - encode_s
+
+
+@contextlib.contextmanager
+def _without_the_cli_as_main() -> Iterator[None]:
+    """While render processes start: keep ``spawn`` from running the ``rhc-harness`` launcher
+    script again as each child's ``__main__``.
+
+    A spawned child first imports its parent's main module from ``__main__.__file__``; started
+    from the command line, a render worker so imported the whole CLI (0.86 s of CPU) on top of
+    the 0.51 s of modules it renders with. The launcher (``from harness.cli import main`` and a
+    ``__name__`` guard) defines nothing a worker's arguments can refer to, so its file is hidden
+    while the workers start. Any other main module (a user's script, whose functions a pickled
+    scene may name) is left alone; ``python -m harness`` is never re-imported by ``spawn``.
+    """
+    main = sys.modules.get("__main__")
+    cli = sys.modules.get("harness.cli")
+    launcher = (
+        main is not None
+        and cli is not None
+        and getattr(main, "__spec__", None) is None
+        and "__file__" in vars(main)
+        and getattr(main, "main", None) is getattr(cli, "main", object())
+    )
+    if not launcher:
+        yield
+        return
+    path = vars(main).pop("__file__")
+    try:
+        yield
+    finally:
+        main.__file__ = path
 
 
 def _check_alive(workers: Sequence[Any]) -> None:
