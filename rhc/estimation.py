@@ -562,19 +562,30 @@ class LowPassEstimator:
 
     def reset(self) -> None:
         """Forget everything (start of a run)."""
-        self.d_hat = np.zeros(self.nd)
-        self.readout_value = self.readout @ self.d_hat
-        self._state = np.concatenate([self.d_hat, self.readout_value])
+        self._set(np.zeros(self.nd))
         self._predicted: np.ndarray | None = None
+
+    def _set(self, d: np.ndarray) -> None:
+        self._state = np.concatenate([d, self.readout @ d])  # [d; R d], the one store
+
+    @property
+    def d_hat(self) -> np.ndarray:
+        """The estimate ``d`` ``(nd,)`` after the last update (zero before the first)."""
+        return self._state[: self.nd]
+
+    @property
+    def readout_value(self) -> np.ndarray:
+        """``R d`` ``(r,)`` after the last update."""
+        return self._state[self.nd :]
 
     def update(self, x: np.ndarray) -> np.ndarray:
         """Filter the mismatch of the period that ends at ``x_k`` (float64 ``(nx,)``); returns
-        ``d_k`` ``(nd,)`` (the filter's own array, as :meth:`AugmentedObserver.update`)."""
+        ``d_k`` ``(nd,)`` (a view of the filter's own array, as
+        :meth:`AugmentedObserver.update`)."""
         if self._predicted is not None:
             raw = self.pinv @ (x - self._predicted)
-            self.d_hat = self.d_hat + (1.0 - self.pole) * (raw - self.d_hat)
-            self.readout_value = self.readout @ self.d_hat
-            self._state = np.concatenate([self.d_hat, self.readout_value])
+            d = self.d_hat
+            self._set(d + (1.0 - self.pole) * (raw - d))
         return self.d_hat
 
     def step(self, x: np.ndarray) -> np.ndarray:

@@ -181,19 +181,18 @@ class PlanPeriodMap:
             return None
         plan = schedule.plan
         t = plan.t
-        if t is self._grid and schedule.offset == self._offset:  # lq_exact's one grid
-            return self._h, plan.u[: self._p].reshape(-1)
-        m = self._m
-        hit = (
-            schedule.offset == self._offset
-            and (len(t) == m if self._whole else len(t) >= m)
-            and t[:m].tobytes() == self._prefix
-        )
-        if not hit:
-            self._h, m, self._whole = self.exact.node_gain(t, schedule.offset)
-            self._prefix, self._m, self._offset = t[:m].tobytes(), m, schedule.offset
-            self._p = self._h.shape[1] // self.exact.nu
-        self._grid = None if t.flags.writeable else t
+        if t is not self._grid or schedule.offset != self._offset:  # else lq_exact's one grid
+            m = self._m
+            hit = (
+                schedule.offset == self._offset
+                and (len(t) == m if self._whole else len(t) >= m)
+                and t[:m].tobytes() == self._prefix
+            )
+            if not hit:
+                self._h, m, self._whole = self.exact.node_gain(t, schedule.offset)
+                self._prefix, self._m, self._offset = t[:m].tobytes(), m, schedule.offset
+                self._p = self._h.shape[1] // self.exact.nu
+            self._grid = None if t.flags.writeable else t
         return self._h, plan.u[: self._p].reshape(-1)
 
 

@@ -357,10 +357,11 @@ BATCH_RUNS = 8
 restore, so batches amortise them."""
 DASK_BATCH_RUNS = 32
 """The same bound on a dask cluster, whose round trip per task (scheduler, transfer, the
-worker's bookkeeping) costs about 10 ms of CPU against 1 ms for a local pool: on 2 workers a
-200-run ODE sweep in batches of at most 8 ran 0.85x as fast as the local pool, in at most 32
-about 0.93x. A worker that does not see the sweep folder hands its records over per batch, so
-an interrupted sweep loses at most a batch per worker there."""
+worker's bookkeeping) costs about 10 ms of CPU against 1 ms for a local pool: a 200-run ODE
+sweep on 2 workers in 8 tasks instead of 31 cost the scheduler's process 0.13-0.17 s of CPU
+instead of 0.23-0.25 s (``docs/performance.md``). A worker that does not see the sweep folder
+hands its records over per batch, so an interrupted sweep loses at most a batch per worker
+there."""
 BATCH_SHARE = 2
 """Guided batch sizes: a batch takes at most ``1 / (BATCH_SHARE * workers)`` of the runs not
 yet handed out, so the sweep's last batches are single runs and the workers finish together
