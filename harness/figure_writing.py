@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import os
 import sys
-import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+from harness.forking import fork_is_safe
 
 FORK_MIN_FIGURES = 4
 """Fewer figures than this are drawn here (a fork costs a few milliseconds)."""
@@ -32,16 +33,14 @@ _OS, _INTERRUPT, _OTHER = "os", "interrupt", "other"
 
 
 def can_fork() -> bool:
-    """Whether a child may draw figures: Linux, more than one CPU for this process, and no
-    other thread (a fork copies only the calling thread, and a lock another thread holds
-    would stay held in the child)."""
-    if sys.platform != "linux" or not hasattr(os, "fork"):
+    """Whether a child may draw figures: a fork is safe here (:func:`fork_is_safe`: Linux,
+    no other thread) and this process has more than one CPU."""
+    if not fork_is_safe():
         return False
     try:
-        cpus = len(os.sched_getaffinity(0))
+        return len(os.sched_getaffinity(0)) > 1
     except OSError:
         return False
-    return cpus > 1 and threading.active_count() == 1
 
 
 def save_figures(

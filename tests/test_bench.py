@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import multiprocessing
+import threading
 
 import numpy as np
 import pytest
@@ -498,13 +499,14 @@ def test_the_sweep_section_compares_every_executor_with_in_process() -> None:
         sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, sweep_repeats=2, dask=False
     )
     res = Results()
+    alone = threading.active_count() == 1  # no earlier test's thread (Dask's) lives here
     suite.bench_sweep(cfg, res)
     assert multiprocessing.active_children() == []  # every pool of every round closed
     rows = {row["name"]: row for row in res.rows["sweep"]}
     want = [
         f"{problem}: {label}"
         for problem in suite.SWEEP_PROBLEMS
-        for label in suite.SWEEP_EXECUTORS[:4]
+        for label in suite.SWEEP_EXECUTORS[:5]
     ]
     assert list(rows) == want
     for name, row in rows.items():
@@ -519,38 +521,71 @@ def test_the_sweep_section_compares_every_executor_with_in_process() -> None:
         (2 * pool["median_s"] - base) / 3 * 1e3, rel=1e-9
     )
     assert all(row["n"] == 2 for row in rows.values())  # two rounds each
+    for problem in suite.SWEEP_PROBLEMS:  # with no other thread here the local ones fork
+        assert rows[f"{problem}: local, 2 workers"]["start_method"] == (
+            "fork" if alone else "spawn"
+        )
+        assert rows[f"{problem}: local, 2 workers (spawned)"]["start_method"] == "spawn"
+        assert "start_method" not in rows[f"{problem}: in process (workers = 0)"]
     evaluate_targets(res)
     names = [t["name"] for t in res.targets]
     assert "ode sweep: 2 workers vs in process (started pool)" in names
     assert "rover sweep: runs differing from in process (all executors)" in names
 
 
-def test_the_sweep_section_starts_the_dask_cluster_for_its_own_rows() -> None:
-    """The cluster runs with the bench's worker settings, gives the in-process records, and
-    is gone when the section returns (as every pool of the rows before it)."""
-    from harness.bench import suite
-
-    seen = []
-    start = suite._start_dask
-
-    def recording_start():
-        executor, startup = start()
-        client = executor[0]
-        seen.append(client.run(lambda: __import__("dask").config.get(PROFILE_KEY)))
-        assert len(multiprocessing.active_children()) == 2  # its two workers, nothing else
-        return executor, startup
-
-    cfg = BenchConfig(sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, sweep_repeats=1)
-    res = Results()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(suite, "_start_dask", recording_start)
-        suite.bench_sweep(cfg, res)
-    assert multiprocessing.active_children() == []
-    assert len(seen) == 1 and list(seen[0].values()) == [False, False]
-    rows = {row["name"]: row for row in res.rows["sweep"]}
-    for problem in suite.SWEEP_PROBLEMS:
-        row = rows[f"{problem}: {suite.SWEEP_EXECUTORS[4]}"]
-        assert row["differing_runs"] == 0 and row["failed"] == 0 and row["startup_s"] > 0
-
-
 PROFILE_KEY = "distributed.worker.profile.enabled"
+
+SWEEP_SECTION_WITH_DASK = f"""
+import json, multiprocessing, threading
+from harness.bench import suite
+from harness.bench.results import Results
+
+cfg = suite.BenchConfig(sweep_runs=3, rover_sweep_runs=2, sweep_duration=0.5, sweep_repeats=2)
+res = Results()
+suite.bench_sweep(cfg, res)
+out = {{"rows": res.rows["sweep"], "threads_after": threading.active_count(),
+        "children_after": len(multiprocessing.active_children())}}
+start = suite._start_dask
+
+def recording_start():
+    client, cluster, startup = start()
+    setting = client.run(lambda: __import__("dask").config.get("{PROFILE_KEY}"))
+    out["profile"] = list(setting.values())
+    out["children_during"] = len(multiprocessing.active_children())
+    return client, cluster, startup
+
+suite._start_dask = recording_start
+specs = {{p: suite._sweep_spec(cfg, p) for p in suite.SWEEP_PROBLEMS}}
+startup, outs = suite._dask_round(specs)
+out["round"] = {{p: [o.complete, len(o.records), cpu[1]] for p, (o, cpu) in outs.items()}}
+out["round_startup"] = startup
+out["children_after_round"] = len(multiprocessing.active_children())
+print(json.dumps(out))
+"""
+
+
+def test_the_sweep_section_keeps_dask_out_of_the_local_rows_process() -> None:
+    """In a fresh process: with Dask measured in the rounds between them, every local row's
+    workers are still forked (the cluster's client and its threads are in a child process,
+    :func:`harness.bench.suite._dask_round`), the Dask rows are complete and identical, and a
+    round starts its cluster with the bench's worker settings and closes it."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", SWEEP_SECTION_WITH_DASK],
+        capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.splitlines()[-1])
+    assert (out["threads_after"], out["children_after"]) == (1, 0)
+    rows = {row["name"]: row for row in out["rows"]}
+    for problem in bench.SWEEP_PROBLEMS:
+        assert rows[f"{problem}: local, 2 workers"]["start_method"] == "fork"
+        row = rows[f"{problem}: {bench.SWEEP_EXECUTORS[5]}"]
+        assert row["n"] == 2 and row["differing_runs"] == 0 and row["failed"] == 0
+        assert row["startup_s"] > 0 and row["cpu_s_busiest_worker"] > 0
+    assert out["profile"] == [False, False] and out["children_during"] == 2
+    assert [out["round"][p][:2] for p in ("ode", "rover")] == [[True, 3], [True, 2]]
+    assert min(out["round"]["ode"][2], out["round"]["rover"][2]) > 0  # the workers' CPU
+    assert out["round_startup"] > 0 and out["children_after_round"] == 0

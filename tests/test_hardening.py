@@ -477,11 +477,12 @@ def test_killing_the_sweep_parent_leaves_no_orphans(tmp_path):
         runs = tmp_path / "sw" / "runs"
         while time.monotonic() < deadline:  # workers started and results coming back
             children = _children(parent.pid)
-            if len(children) >= 3 and runs.is_dir() and any(runs.glob("*.json")):
+            if len(children) >= 2 and runs.is_dir() and any(runs.glob("*.json")):
                 break
             time.sleep(0.2)
         children = _children(parent.pid)
-        assert len(children) >= 3, children  # two workers and the resource tracker
+        # the two workers (forked; spawned ones would come with multiprocessing's resource tracker)
+        assert len(children) >= 2, children
         finished = len(list(runs.glob("*.json")))
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(timeout=10)

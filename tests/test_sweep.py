@@ -424,6 +424,79 @@ def test_local_workers_get_single_threaded_math_libraries(monkeypatch):
     assert os.environ["MKL_NUM_THREADS"] == "3"
 
 
+def test_the_start_method_forks_only_where_that_is_safe(tmp_path: Path, monkeypatch):
+    import harness.forking
+
+    monkeypatch.setattr(harness.forking, "fork_is_safe", lambda: True)
+    assert sw.resolve_start_method("auto") == "fork"
+    assert sw.resolve_start_method("spawn") == "spawn"
+    monkeypatch.setattr(harness.forking, "fork_is_safe", lambda: False)
+    assert sw.resolve_start_method("auto") == "spawn"
+    with pytest.raises(ValueError, match=r"start_method must be one of \('auto', 'spawn'\)"):
+        sw.run_sweep(_spec(), tmp_path / "sw", workers=2, start_method="forkserver")
+    assert not (tmp_path / "sw").exists()  # refused before the folder was made
+
+
+FORKED_WORKERS = """
+import json, sys, threading
+import threadpoolctl
+from harness.forking import fork_is_safe
+from harness.sweeps import run as sw, spec as sweep_spec
+
+out = {"safe_alone": fork_is_safe()}
+stop = threading.Event()
+other = threading.Thread(target=stop.wait)
+other.start()
+out["safe_with_a_thread"] = fork_is_safe()
+with sw.LocalPool(1) as pool:
+    out["with_a_thread"] = pool.start_method
+stop.set()
+other.join()
+with threadpoolctl.threadpool_limits(limits=2):  # what the child inherits unless limited
+    with sw.LocalPool(1) as pool:
+        out["alone"] = pool.start_method
+        info = pool.submit(threadpoolctl.threadpool_info).result()
+        out["parent_blas_threads"] = [lib["num_threads"] for lib in threadpoolctl.threadpool_info()]
+out["worker_blas_threads"] = [lib["num_threads"] for lib in info]
+methods = []
+real_pool = sw._worker_pool
+sw._worker_pool = lambda n, method, barrier=False: methods.append(method) or real_pool(n, method)
+spec = sweep_spec.load_sweep(sys.argv[1])
+runs = {m: sw.run_sweep(spec, sys.argv[2] + "/" + m, workers=2, start_method=m).records
+        for m in ("auto", "spawn")}
+out["sweep_methods"] = methods
+out["records"] = runs
+print(json.dumps(out))
+"""
+
+
+def test_forked_workers_run_single_threaded_and_give_the_same_records(tmp_path: Path):
+    """In a process with no other thread the workers are forked (a thread alive: spawned),
+    their BLAS pools are set to one thread although the parent's had two, and a sweep's
+    records are those of spawned workers and of the sweep run in process."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(BASE + SWEEP)
+    env = {k: v for k, v in os.environ.items() if k not in sw.WORKER_THREAD_ENV}
+    done = subprocess.run(
+        [sys.executable, "-c", FORKED_WORKERS, str(path), str(tmp_path)],
+        capture_output=True, text=True, env=env, timeout=600, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout.splitlines()[-1])
+    assert (out["safe_alone"], out["safe_with_a_thread"]) == (True, False)
+    assert (out["alone"], out["with_a_thread"]) == ("fork", "spawn")
+    assert out["parent_blas_threads"] and set(out["parent_blas_threads"]) == {2}
+    assert set(out["worker_blas_threads"]) == {1}
+    assert out["sweep_methods"] == ["fork", "spawn"]
+    inline = sw.run_sweep(_spec(), tmp_path / "inline", workers=0)
+    for method in ("auto", "spawn"):
+        assert records.differing_runs(inline.records, out["records"][method]) == [], method
+        assert len(out["records"][method]) == 12  # 2 amplitudes x 3 seeds x 2 modes
+
+
 def test_batches_keep_a_setup_together_and_bound_their_size():
     extra = """
 [sweep]

@@ -280,7 +280,7 @@ def _sweep_targets(res: Results) -> None:
         cold = rows.get(f"{problem}: local, 2 workers")
         pool = rows.get(f"{problem}: local pool, 2 workers (started)")
         dask = rows.get(f"{problem}: dask LocalCluster, 2 workers (started)")
-        for label, row in (("spawned in the sweep", cold), ("started pool", pool)):
+        for label, row in (("started in the sweep", cold), ("started pool", pool)):
             if row is not None:
                 res.target(
                     f"{problem} sweep: 2 workers vs in process ({label})",

@@ -848,22 +848,29 @@ SWEEP_EXECUTORS = (
     "in process (workers = 0)",
     "local, 1 worker",
     "local, 2 workers",
+    "local, 2 workers (spawned)",
     "local pool, 2 workers (started)",
     "dask LocalCluster, 2 workers (started)",
 )
 """The executors of each sweep problem, measured in this order, each on every problem in turn
 (rows ``"<problem>: <executor>"``).
 
-``local`` spawns its workers inside the timed sweep (as ``rhc-harness sweep --workers N``
-does); a started :class:`harness.sweeps.run.LocalPool` and a Dask cluster are long-lived, so
-their start-up (spawn and imports) is timed apart as ``startup_s`` (the median over the
+``local`` starts its workers inside the timed sweep as ``rhc-harness sweep --workers N`` does
+(forked where that is safe, :data:`harness.sweeps.run.START_METHODS`; the row's
+``start_method`` says how they were started in each round), ``(spawned)`` is the same with
+``start_method="spawn"`` (the baseline: every worker an interpreter with its imports); a
+started :class:`harness.sweeps.run.LocalPool` and a Dask cluster are long-lived, so
+their start-up (processes and imports) is timed apart as ``startup_s`` (the median over the
 rounds). Each is started for its own rows of a round and closed after them, so its workers
 build their setups inside the timed sweeps as the other executors do, and each row starts
 once the processes of the one before have exited (an idle cluster's heartbeats, or a
-finished sweep's workers winding down, would take the cores from the row being timed)."""
-SWEEP_WORKERS = (0, 1, 2, 2, 2)
+finished sweep's workers winding down, would take the cores from the row being timed). The
+Dask rows run in a child process (:func:`_dask_round`), whose client's threads would
+otherwise stay in this one."""
+SWEEP_WORKERS = (0, 1, 2, 2, 2, 2)
 """Worker processes of each of :data:`SWEEP_EXECUTORS`."""
-_STARTED = SWEEP_EXECUTORS[3:]
+SWEEP_START_METHODS = ("auto", "auto", "auto", "spawn", "auto", "auto")
+"""``start_method`` of each of :data:`SWEEP_EXECUTORS` (the in-process and Dask rows ignore it)."""
 SWEEP_PROBLEMS = ("ode", "rover")
 """``ode``: the ch. 3 scenario; ``rover``: the bench's MuJoCo rover problem (mode ``ideal``)."""
 
@@ -916,13 +923,6 @@ def _timed_sweep(
     return out, cpu, max(used, default=math.nan), sum(used) if used else math.nan
 
 
-def _worker_pids(executor: Any) -> list[int]:
-    """Worker process ids of a started LocalPool or (client, cluster) pair."""
-    if isinstance(executor, tuple):
-        return sorted(int(pid) for pid in executor[0].run(os.getpid).values())
-    return executor.pids
-
-
 def _start_local_pool() -> tuple[Any, float]:
     """A started :class:`~harness.sweeps.run.LocalPool` of 2 and its start-up in s."""
     from harness.sweeps.run import LocalPool
@@ -937,8 +937,8 @@ statistical profiler samples the running task's stack every 10 ms, which cost th
 5-10 % of a sweep's time here (its figures are for the dashboard only)."""
 
 
-def _start_dask() -> tuple[Any, float]:
-    """A started 2-worker Dask ``(client, cluster)`` (:data:`DASK_WORKER_CONFIG`) and its
+def _start_dask() -> tuple[Any, Any, float]:
+    """A started 2-worker Dask client and cluster (:data:`DASK_WORKER_CONFIG`) and its
     start-up in s (raises when the cluster does not start)."""
     import dask
     from distributed import Client, LocalCluster
@@ -956,15 +956,44 @@ def _start_dask() -> tuple[Any, float]:
     from harness.sweeps.run import import_plants
 
     client.run(import_plants)  # what a started LocalPool has (it imports harness.sweeps.run)
-    return (client, cluster), time.perf_counter() - start
+    return client, cluster, time.perf_counter() - start
 
 
-def _close_executor(executor: Any) -> None:
-    if isinstance(executor, tuple):
-        executor[0].close()
-        executor[1].close()
-    else:
-        executor.close()
+def _dask_round(specs: dict[str, Any]) -> tuple[float, dict[str, tuple[Any, tuple[float, ...]]]]:
+    """The Dask rows of one round, in this process: a cluster started (:func:`_start_dask`),
+    every problem's sweep timed on it (:func:`_timed_sweep`), the cluster closed.
+
+    Returns the start-up (s) and ``problem -> (sweep result, CPU seconds)``. The bench runs it
+    in a child process (:func:`_in_child`): a cluster's client leaves threads behind for the
+    life of its process (Dask's offload thread), and with another thread alive the local
+    rows' workers could not be forked as ``rhc-harness sweep`` forks them.
+    """
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    client, cluster, startup = _start_dask()
+    try:
+        outs = {}
+        for problem, spec in specs.items():
+            pids = sorted(int(pid) for pid in client.run(os.getpid).values())
+            _wait_for_exiting_children(pids)
+            out, *cpu = _timed_sweep(spec, pids, scheduler=client)
+            outs[problem] = (out, tuple(cpu))
+        return startup, outs
+    finally:
+        client.close()
+        cluster.close()
+
+
+def _in_child(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a child process (forked where that is safe, else spawned), its result
+    returned or its exception raised here."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from harness.sweeps.run import resolve_start_method
+
+    ctx = mp.get_context(resolve_start_method("auto"))
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as child:
+        return child.submit(fn, *args).result()
 
 
 def _wait_for_exiting_children(keep: Sequence[int], timeout_s: float = 10.0) -> None:
@@ -991,6 +1020,7 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
     records; 0 when the results are identical).
     """
     from harness.sweeps.records import differing_runs
+    from harness.sweeps.run import resolve_start_method
 
     logger = logging.getLogger("distributed")
     level = logger.level
@@ -999,51 +1029,67 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
     walls: dict[tuple[str, str], list[float]] = {}
     cpus: dict[tuple[str, str], list[tuple[float, ...]]] = {}
     first: dict[tuple[str, str], Any] = {}
-    errors: dict[str, str] = {}
-    started: dict[str, tuple[Any, float]] = {}  # label -> (running executor, its start-up s)
+    errors: dict[str, str] = {}  # executor label -> why it has no row ("": not asked for)
     startups: dict[str, list[float]] = {}
-    starters = {SWEEP_EXECUTORS[3]: _start_local_pool, SWEEP_EXECUTORS[4]: _start_dask}
+    methods: dict[tuple[str, str], list[str]] = {}  # how the local workers were started
+    local_pool, dask_label = SWEEP_EXECUTORS[4], SWEEP_EXECUTORS[5]
     if not cfg.dask:
-        del starters[SWEEP_EXECUTORS[4]]
+        errors[dask_label] = ""  # not measured, no row
     elif (missing := missing_baselines().get("distributed")) is not None:
-        errors[SWEEP_EXECUTORS[4]] = missing
+        errors[dask_label] = missing
+
+    def record(problem: str, label: str, out: Any, cpu: Sequence[float]) -> None:
+        walls.setdefault((problem, label), []).append(out.wall_time)
+        cpus.setdefault((problem, label), []).append(tuple(cpu))
+        first.setdefault((problem, label), out)
+
     try:
         for _ in range(cfg.sweep_repeats):
             for label in SWEEP_EXECUTORS:
-                # a started executor is started for its own rows of the round, so that every
-                # row builds its setups inside its sweeps and no idle cluster runs beside it
-                if label in _STARTED:
-                    if label not in starters or label in errors:
-                        continue
-                    _wait_for_exiting_children(())
-                    try:
-                        started[label] = starters[label]()
+                if label in errors:
+                    continue
+                _wait_for_exiting_children(())
+                if label == dask_label:
+                    try:  # in a child process, which the cluster's threads stay in
+                        startup, outs = _in_child(_dask_round, specs)
                     except Exception as exc:  # an executor that does not start is a result
                         errors[label] = f"{type(exc).__name__}: {exc}"
                         continue
-                    startups.setdefault(label, []).append(started[label][1])
+                    startups.setdefault(label, []).append(startup)
+                    for problem, (out, cpu) in outs.items():
+                        record(problem, label, out, cpu)
+                    continue
+                index = SWEEP_EXECUTORS.index(label)
+                pool = None
+                if label == local_pool:  # started for its own rows of the round
+                    try:
+                        pool, startup = _start_local_pool()
+                    except Exception as exc:
+                        errors[label] = f"{type(exc).__name__}: {exc}"
+                        continue
+                    startups.setdefault(label, []).append(startup)
                 try:
                     for problem, spec in specs.items():
-                        if label in started:
-                            executor = started[label][0]
-                            client = executor[0] if isinstance(executor, tuple) else executor
-                            kwargs: dict[str, Any] = {"scheduler": client}
-                            pids = _worker_pids(executor)
+                        if pool is not None:
+                            kwargs: dict[str, Any] = {"scheduler": pool}
+                            pids = pool.pids
+                            method = pool.start_method
                         else:
-                            kwargs = {"workers": SWEEP_WORKERS[SWEEP_EXECUTORS.index(label)]}
+                            kwargs = {
+                                "workers": SWEEP_WORKERS[index],
+                                "start_method": SWEEP_START_METHODS[index],
+                            }
                             pids = []
+                            method = resolve_start_method(SWEEP_START_METHODS[index])
                         _wait_for_exiting_children(pids)
+                        if SWEEP_WORKERS[index]:
+                            methods.setdefault((problem, label), []).append(method)
                         out, *cpu = _timed_sweep(spec, pids, **kwargs)
-                        walls.setdefault((problem, label), []).append(out.wall_time)
-                        cpus.setdefault((problem, label), []).append(tuple(cpu))
-                        first.setdefault((problem, label), out)
+                        record(problem, label, out, cpu)
                 finally:
-                    if label in started:
-                        _close_executor(started[label][0])
-                        del started[label]
+                    if pool is not None:
+                        pool.close()
     finally:
-        for executor, _ in started.values():
-            _close_executor(executor)
         logger.setLevel(level)
     for problem, spec in specs.items():
         n_runs = len(spec.tasks())
@@ -1052,7 +1098,7 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
         for i, label in enumerate(SWEEP_EXECUTORS):
             name = f"{problem}: {label}"
             if (problem, label) not in walls:
-                if label in errors:
+                if errors.get(label):
                     res.add("sweep", name, None, error=errors[label])
                 continue
             stats = summarize_samples(walls[(problem, label)])
@@ -1081,6 +1127,8 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
                 )
             if label in startups:
                 extra["startup_s"] = float(np.median(startups[label]))
+            if (problem, label) in methods:
+                extra["start_method"] = ", ".join(sorted(set(methods[(problem, label)])))
             res.add("sweep", name, stats, **extra)
 
 

@@ -508,14 +508,19 @@ PARENT_POLL_S = 0.5
 """How often (s) a local worker checks that the process that started it is still alive."""
 
 
-def _worker_init(parent_pid: int, started: Any = None) -> None:
+def _worker_init(parent_pid: int, started: Any = None, one_thread: bool = False) -> None:
     """Pool worker initializer: Ctrl-C is the parent's to handle (it cancels and exits), and
     the worker exits by itself once its parent is gone (killed with ``kill -9``, say), so no
     worker outlives the sweep (the pool's queues then lose their last writer, and
-    multiprocessing's resource tracker exits too). Unpickling this function has imported the
-    sweep's modules. A :class:`LocalPool`'s worker (``started``: its barrier) also imports
-    every built-in plant's module before it passes the barrier (:func:`import_plants`)."""
+    multiprocessing's resource tracker exits too). A spawned worker's unpickling of this
+    function has imported the sweep's modules; a forked one has the parent's, and with
+    ``one_thread`` its math libraries' thread pools are set to one thread here
+    (:func:`_one_thread_each`). A
+    :class:`LocalPool`'s worker (``started``: its barrier) also imports every built-in
+    plant's module before it passes the barrier (:func:`import_plants`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if one_thread:
+        _one_thread_each()
     watcher = threading.Thread(
         target=_exit_when_orphaned, args=(parent_pid,), name="rhc-parent-watch", daemon=True
     )
@@ -583,6 +588,15 @@ def single_threaded_children() -> Iterator[None]:
                 os.environ[name] = value
 
 
+def _one_thread_each() -> None:
+    """In a forked worker: the math libraries already loaded (OpenBLAS, OpenMP) run one
+    thread each, as :func:`single_threaded_children` makes a spawned worker's (a fork
+    inherits the libraries as loaded, so the variables have no effect there)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+
+
 def _worker_plugins(spec: SweepSpec) -> PluginState | None:
     """What this process allowed and registered (:func:`harness.plugins.snapshot`), for the
     workers, or None when there is nothing; refused when it cannot travel to them."""
@@ -597,15 +611,42 @@ POOL_START_TIMEOUT_S = 120.0
 """How long (s) a :class:`LocalPool` waits for all its workers to start."""
 
 
-def _spawn_pool(workers: int, started: Any = None) -> cf.ProcessPoolExecutor:
+START_METHODS = ("auto", "spawn")
+"""How local workers start: ``"auto"`` forks them where that is safe
+(:func:`harness.forking.fork_is_safe`: Linux, no other thread alive in this process) and
+spawns them elsewhere; ``"spawn"`` always spawns them (a fresh interpreter each, nothing of
+this process's state: for a plugin that holds a GPU or other device context, say).
+
+A forked worker starts in about 30 ms with every module this process has imported, where a
+spawned one pays an interpreter and the imports, about 0.7-1 s of CPU: on the 2-core machine a
+200-run ODE sweep with 2 workers took 1.26-1.43 s forked against 1.78-1.99 s spawned
+(2.15-2.55 s in process; ``docs/performance.md``). The records are the same either way."""
+
+
+def resolve_start_method(start_method: str) -> str:
+    """The multiprocessing start method for ``start_method`` (:data:`START_METHODS`)."""
+    if start_method not in START_METHODS:
+        raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
+    from harness.forking import fork_is_safe
+
+    return "fork" if start_method == "auto" and fork_is_safe() else "spawn"
+
+
+def _worker_pool(workers: int, method: str, barrier: bool = False) -> cf.ProcessPoolExecutor:
+    """``workers`` local worker processes (:func:`_worker_init`) started by ``method``
+    (``"fork"`` or ``"spawn"``, from :func:`resolve_start_method`); with ``barrier`` each
+    imports the plants and waits for the others before it takes work (a :class:`LocalPool`)."""
     import multiprocessing as mp
 
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context(method)
+    started = ctx.Barrier(workers) if barrier else None
+    # a forked worker's libraries are limited to one thread unless the user set a count
+    one_thread = method == "fork" and not any(name in os.environ for name in WORKER_THREAD_ENV)
     return cf.ProcessPoolExecutor(
         max_workers=workers,
         mp_context=ctx,
         initializer=_worker_init,
-        initargs=(os.getpid(), started),
+        initargs=(os.getpid(), started, one_thread),
     )
 
 
@@ -613,22 +654,22 @@ class LocalPool:
     """Local worker processes kept for several sweeps: pass it as ``scheduler``.
 
     ``with LocalPool(2) as pool: run_sweep(a, out_a, scheduler=pool); run_sweep(b, ...)``.
-    The workers are started (spawned, every one of them with the sweep's modules and the
-    built-in plants' physics engines imported) when the pool is made, so no sweep pays that
-    start-up (about 1.2 s of CPU per worker); they
-    keep their setups (:func:`cached_setup`) between sweeps. They have the same guarantees as
-    a sweep's own workers: single-threaded math libraries, Ctrl-C left to this process, and
-    they exit when it dies. An interrupted sweep cancels its own pending batches only.
+    The workers are started (forked or spawned as ``start_method`` says, :data:`START_METHODS`;
+    every one of them with the sweep's modules and the built-in plants' physics engines
+    imported) when the pool is made, so no sweep pays that start-up (about 1.2 s of CPU per
+    spawned worker); they keep their setups (:func:`cached_setup`) between sweeps. They have
+    the same guarantees as a sweep's own workers: single-threaded math libraries, Ctrl-C left
+    to this process, and they exit when it dies. An interrupted sweep cancels its own pending
+    batches only.
     """
 
-    def __init__(self, workers: int) -> None:
-        import multiprocessing as mp
-
+    def __init__(self, workers: int, start_method: str = "auto") -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"LocalPool needs an int >= 1 of workers, got {workers!r}")
         self.workers = workers
-        started = mp.get_context("spawn").Barrier(workers)
-        self._executor = _spawn_pool(workers, started)
+        self.start_method = resolve_start_method(start_method)
+        """How the workers were started: ``"fork"`` or ``"spawn"``."""
+        self._executor = _worker_pool(workers, self.start_method, barrier=True)
         with single_threaded_children():
             pings = [self._executor.submit(os.getpid) for _ in range(workers)]
         cf.wait(pings, timeout=POOL_START_TIMEOUT_S)
@@ -659,23 +700,31 @@ def _iter_local(
     workers: int | LocalPool,
     out_dir: str,
     state: PluginState | None,
+    start_method: str = "auto",
 ) -> Iterator[Done]:
-    """Batches (:func:`batches`) on ``workers`` spawned processes (or on a started
-    :class:`LocalPool`), which write the records."""
+    """Batches (:func:`batches`) on ``workers`` processes started for them (forked or
+    spawned as ``start_method`` says), or on a started :class:`LocalPool`, which write the
+    records."""
     own = not isinstance(workers, LocalPool)
-    pool: Any = _spawn_pool(workers) if isinstance(workers, int) else workers
+    method = resolve_start_method(start_method) if own else workers.start_method
+    pool: Any = _worker_pool(workers, method) if isinstance(workers, int) else workers
     n = workers if isinstance(workers, int) else workers.workers
     futures: list[cf.Future[Any]] = []
+    complete = False
     try:
-        with single_threaded_children():  # spawn-context workers start during submit
+        with single_threaded_children():  # the workers start during the first submit
             futures = [
                 pool.submit(execute_batch, batch, out_dir, state) for batch in batches(tasks, n)
             ]
         for fut in cf.as_completed(futures):
             yield from fut.result()
+        complete = True
     finally:
         if own:
-            pool.shutdown(wait=False, cancel_futures=True)
+            # forked workers exit in about 8 ms (no interpreter to finalise, against 0.23 s for
+            # spawned ones): waited for after a complete sweep, the pool leaves no thread here,
+            # so this process's next sweep may fork its workers too
+            pool.shutdown(wait=complete and method == "fork", cancel_futures=True)
         else:
             for fut in futures:
                 fut.cancel()
@@ -724,19 +773,23 @@ def run_sweep(
     scheduler: Any = None,
     resume: bool = False,
     progress: Progress | None = None,
+    start_method: str = "auto",
 ) -> SweepResult:
     """Run a sweep, writing each run's record to ``out_dir/runs/<id>.json`` as it finishes.
 
     Args:
         spec: A SweepSpec, or the path of a sweep file.
         out_dir: Sweep folder (created). An existing sweep folder is refused unless ``resume``.
-        workers: Local worker processes (spawned, so safe with MuJoCo and threads); ignored
-            with a scheduler. ``workers = 0`` runs in this process (for debugging).
+        workers: Local worker processes, started for this sweep; ignored with a scheduler.
+            ``workers = 0`` runs in this process (for debugging).
         scheduler: None for local processes; a started :class:`LocalPool`; a dask
             ``distributed.Client``, or the address of a dask scheduler (``"tcp://host:8786"``)
             whose workers can import this project.
         resume: Continue a sweep in ``out_dir``: finished runs are skipped, never repeated.
         progress: Called as ``progress(record, finished, total)`` after each record is written.
+        start_method: How the local workers start (:data:`START_METHODS`): ``"auto"`` forks
+            them where no other thread is alive on Linux, else spawns them; ``"spawn"``
+            always spawns them.
 
     Returns:
         A SweepResult; ``pending > 0`` (with ``interruption``) if a worker died or the cluster
@@ -754,6 +807,7 @@ def run_sweep(
         spec = load_sweep(spec)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise ValueError(f"workers must be an int >= 0, got {workers!r}")
+    resolve_start_method(start_method)  # refused before the folder is touched
     started = time.perf_counter()
     out = Path(out_dir)
     session = secrets.token_hex(8)
@@ -777,7 +831,9 @@ def run_sweep(
     elif workers == 0:
         stream = iter_batch(todo, str(out))
     else:
-        stream = _iter_local(todo, min(workers, len(todo)), str(out), _worker_plugins(spec))
+        stream = _iter_local(
+            todo, min(workers, len(todo)), str(out), _worker_plugins(spec), start_method
+        )
     try:
         for record, written in stream:
             if not written:  # a dask worker without the sweep folder
