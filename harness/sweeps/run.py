@@ -744,18 +744,17 @@ def _iter_dask(
     client = Client(scheduler) if own else scheduler
     try:
         n_workers = max(1, len(client.scheduler_info().get("workers", {})))
-        futures = [
-            client.submit(
-                execute_batch,
-                batch,
-                out_dir,
-                state,
-                session,
-                key=f"rhc-batch-{session}-{batch[0].run_id}-{len(batch)}",
-                pure=False,
-            )
-            for batch in batches(tasks, n_workers, DASK_BATCH_RUNS)
-        ]
+        todo = batches(tasks, n_workers, DASK_BATCH_RUNS)
+        # one graph for all batches: the scheduler materialises and orders a graph per call
+        futures = client.map(
+            execute_batch,
+            todo,
+            [out_dir] * len(todo),
+            [state] * len(todo),
+            [session] * len(todo),
+            key=[f"rhc-batch-{session}-{batch[0].run_id}-{len(batch)}" for batch in todo],
+            pure=False,
+        )
         try:  # the results come with the completions, gathered together (no round trip each)
             for _fut, done in as_completed(futures, with_results=True):
                 yield from done
