@@ -438,8 +438,9 @@ def test_the_start_method_forks_only_where_that_is_safe(tmp_path: Path, monkeypa
 
 
 FORKED_WORKERS = """
-import json, sys, threading
+import gc, json, sys, threading
 import threadpoolctl
+import harness.forking
 from harness.forking import fork_is_safe
 from harness.sweeps import run as sw, spec as sweep_spec
 
@@ -457,14 +458,20 @@ with threadpoolctl.threadpool_limits(limits=2):  # what the child inherits unles
         out["alone"] = pool.start_method
         info = pool.submit(threadpoolctl.threadpool_info).result()
         out["parent_blas_threads"] = [lib["num_threads"] for lib in threadpoolctl.threadpool_info()]
+        out["worker_frozen"] = pool.submit(gc.get_freeze_count).result()
+        out["parent_frozen"] = gc.get_freeze_count()
 out["worker_blas_threads"] = [lib["num_threads"] for lib in info]
 methods = []
 real_pool = sw._worker_pool
 sw._worker_pool = lambda n, method, barrier=False: methods.append(method) or real_pool(n, method)
+freezes = []
+real_frozen = harness.forking.frozen_heap
+harness.forking.frozen_heap = lambda: freezes.append(1) or real_frozen()
 spec = sweep_spec.load_sweep(sys.argv[1])
 runs = {m: sw.run_sweep(spec, sys.argv[2] + "/" + m, workers=2, start_method=m).records
         for m in ("auto", "spawn")}
 out["sweep_methods"] = methods
+out["sweep_freezes"] = len(freezes)
 out["records"] = runs
 print(json.dumps(out))
 """
@@ -472,8 +479,9 @@ print(json.dumps(out))
 
 def test_forked_workers_run_single_threaded_and_give_the_same_records(tmp_path: Path):
     """In a process with no other thread the workers are forked (a thread alive: spawned),
-    their BLAS pools are set to one thread although the parent's had two, and a sweep's
-    records are those of spawned workers and of the sweep run in process."""
+    with the parent's heap frozen for them, their BLAS pools are set to one thread although
+    the parent's had two, and a sweep's records are those of spawned workers and of the sweep
+    run in process."""
     import subprocess
     import sys
 
@@ -491,6 +499,8 @@ def test_forked_workers_run_single_threaded_and_give_the_same_records(tmp_path: 
     assert out["parent_blas_threads"] and set(out["parent_blas_threads"]) == {2}
     assert set(out["worker_blas_threads"]) == {1}
     assert out["sweep_methods"] == ["fork", "spawn"]
+    # the parent's heap frozen for the forked workers only, and given back here after
+    assert out["sweep_freezes"] == 1 and out["parent_frozen"] == 0 and out["worker_frozen"] > 1000
     inline = sw.run_sweep(_spec(), tmp_path / "inline", workers=0)
     for method in ("auto", "spawn"):
         assert records.differing_runs(inline.records, out["records"][method]) == [], method

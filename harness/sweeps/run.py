@@ -632,6 +632,14 @@ def resolve_start_method(start_method: str) -> str:
     return "fork" if start_method == "auto" and fork_is_safe() else "spawn"
 
 
+def _forking(method: str) -> contextlib.AbstractContextManager[None]:
+    """Where workers started by ``method`` are forked: the parent's heap frozen for them
+    (:func:`harness.forking.frozen_heap`); nothing for spawned ones."""
+    from harness.forking import frozen_heap
+
+    return frozen_heap() if method == "fork" else contextlib.nullcontext()
+
+
 def _worker_pool(workers: int, method: str, barrier: bool = False) -> cf.ProcessPoolExecutor:
     """``workers`` local worker processes (:func:`_worker_init`) started by ``method``
     (``"fork"`` or ``"spawn"``, from :func:`resolve_start_method`); with ``barrier`` each
@@ -670,7 +678,7 @@ class LocalPool:
         self.start_method = resolve_start_method(start_method)
         """How the workers were started: ``"fork"`` or ``"spawn"``."""
         self._executor = _worker_pool(workers, self.start_method, barrier=True)
-        with single_threaded_children():
+        with single_threaded_children(), _forking(self.start_method):
             pings = [self._executor.submit(os.getpid) for _ in range(workers)]
         cf.wait(pings, timeout=POOL_START_TIMEOUT_S)
 
@@ -712,7 +720,8 @@ def _iter_local(
     futures: list[cf.Future[Any]] = []
     complete = False
     try:
-        with single_threaded_children():  # the workers start during the first submit
+        # the workers start during the first submit
+        with single_threaded_children(), _forking(method if own else "spawn"):
             futures = [
                 pool.submit(execute_batch, batch, out_dir, state) for batch in batches(tasks, n)
             ]
