@@ -112,9 +112,13 @@ def costates_by_adjoint(
     lam_end = terminal_costate(ocp, x[-1], nu)
     if reference is not None:
         lam_end = lam_end - 2.0 * ocp.P @ reference.at(t0 + t[-1])[0]
-    # Piecewise-constant inputs make f_x discontinuous at the grid points for input-dependent
-    # Jacobians; integrating interval by interval keeps the tolerance honest there.
-    if u_interp == "zoh" and not model.is_linear:
+    # Piecewise-constant inputs put a kink at every grid point: in the state interpolant (its
+    # slope f(x, u) jumps with u), so in the adjoint's forcing, and, for input-dependent
+    # Jacobians, in f_x. One adaptive integration across the kinks can accept a step over one
+    # with an error it does not see, depending on rounding: 7e-5 on a box-saturated double
+    # integrator with one BLAS kernel, 3e-8 with another. Integrating interval by interval
+    # keeps every step smooth and the tolerance honest.
+    if u_interp == "zoh":
         lam = np.empty((t.size, nx))
         lam[-1] = lam_end
         for i in range(t.size - 1, 0, -1):
@@ -122,7 +126,8 @@ def costates_by_adjoint(
 
             def rhs_i(s: float, lam: np.ndarray, u_i: np.ndarray = u_i) -> np.ndarray:
                 xs = x_of(s)
-                return -(q2 @ error(s, xs) + model.linearize(xs, u_i)[0].T @ lam)
+                a = a_const if a_const is not None else model.linearize(xs, u_i)[0]
+                return -(q2 @ error(s, xs) + a.T @ lam)
 
             sol = solve_ivp(
                 rhs_i,

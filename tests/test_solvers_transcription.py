@@ -41,9 +41,12 @@ def test_multiplier_costates_equal_the_backward_adjoint(method):
     plan = make_solver("transcription", ocp, {"method": method}).solve(X0)
     assert plan.success and plan.u_interp == "zoh"
     lam = costates_by_adjoint(ocp, plan.t, plan.x, plan.u, plan.u_interp)
-    # Sign and scaling: lam(t_k) = -(IPOPT multiplier). 1e-5 covers the RK4 / Radau
-    # state error at h = 0.1 (measured 1e-8 and 1e-7) and the adjoint tolerance.
-    np.testing.assert_allclose(plan.lam, lam, atol=1e-5)
+    # Sign and scaling: lam(t_k) = -(IPOPT multiplier). The double integrator's A is
+    # nilpotent, so RK4 and Radau integrate it exactly and the discrete multipliers are the
+    # continuous costates: measured 1e-14 (shooting) and 2e-12 (collocation). Integrated
+    # across the held input's kinks in one adaptive solve, the adjoint had been off by up to
+    # 7e-5 (3e-8 to 7e-5 depending on the BLAS kernel).
+    np.testing.assert_allclose(plan.lam, lam, atol=1e-9)
     ref = make_solver("lq_exact", _di()).solve(X0)
     # Without the box the initial costate is the oracle's 2 S(0) x0 to O(h) (0.015 at
     # h = 0.1 measured); with the box it differs by far more.
