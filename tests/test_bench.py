@@ -577,6 +577,7 @@ def test_the_sweep_section_keeps_dask_out_of_the_local_rows_process() -> None:
         capture_output=True, text=True, timeout=600, check=False,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
+    assert "INFO" not in done.stderr + done.stdout  # the cluster's log lines stay out of it
     out = json.loads(done.stdout.splitlines()[-1])
     assert (out["threads_after"], out["children_after"]) == (1, 0)
     rows = {row["name"]: row for row in out["rows"]}

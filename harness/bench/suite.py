@@ -968,7 +968,7 @@ def _dask_round(specs: dict[str, Any]) -> tuple[float, dict[str, tuple[Any, tupl
     life of its process (Dask's offload thread), and with another thread alive the local
     rows' workers could not be forked as ``rhc-harness sweep`` forks them.
     """
-    logging.getLogger("distributed").setLevel(logging.ERROR)
+    logging.disable(logging.INFO)  # the cluster's closing lines would drown the report
     client, cluster, startup = _start_dask()
     try:
         outs = {}
