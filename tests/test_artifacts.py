@@ -276,8 +276,19 @@ def _many_figures(n: int = 6) -> dict:
     return out
 
 
-def test_figures_drawn_by_a_child_are_the_bytes_drawn_here(tmp_path, logs, monkeypatch) -> None:
-    assert figure_writing.can_fork()  # Linux, 2 CPUs, no other thread: the forked path runs
+@pytest.fixture
+def forking_allowed(monkeypatch):
+    """The figure fork allowed although an earlier test of this pytest process may have left
+    an idle thread (Dask's offload thread lives as long as the process): these tests check the
+    drawing in a child; when a fork is safe is tested in a fresh process
+    (``tests/test_sweep.py``, ``harness.forking.fork_is_safe``)."""
+    monkeypatch.setattr(figure_writing, "fork_is_safe", lambda: True)
+
+
+def test_figures_drawn_by_a_child_are_the_bytes_drawn_here(
+    tmp_path, logs, monkeypatch, forking_allowed
+) -> None:
+    assert figure_writing.can_fork()  # Linux, 2 CPUs: the forked path runs
     forks = []
     real_fork = os.fork
 
@@ -310,7 +321,7 @@ def test_figures_drawn_by_a_child_are_the_bytes_drawn_here(tmp_path, logs, monke
     ],
 )
 def test_a_figure_failing_in_the_child_is_one_error_naming_it(
-    tmp_path, logs, exc, raised, text, monkeypatch
+    tmp_path, logs, exc, raised, text, monkeypatch, forking_allowed
 ) -> None:
     children = []
     real_fork = os.fork

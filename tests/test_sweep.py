@@ -425,12 +425,10 @@ def test_local_workers_get_single_threaded_math_libraries(monkeypatch):
 
 
 def test_the_start_method_forks_only_where_that_is_safe(tmp_path: Path, monkeypatch):
-    import harness.forking
-
-    monkeypatch.setattr(harness.forking, "fork_is_safe", lambda: True)
+    monkeypatch.setattr(sw, "fork_is_safe", lambda: True)
     assert sw.resolve_start_method("auto") == "fork"
     assert sw.resolve_start_method("spawn") == "spawn"
-    monkeypatch.setattr(harness.forking, "fork_is_safe", lambda: False)
+    monkeypatch.setattr(sw, "fork_is_safe", lambda: False)
     assert sw.resolve_start_method("auto") == "spawn"
     with pytest.raises(ValueError, match=r"start_method must be one of \('auto', 'spawn'\)"):
         sw.run_sweep(_spec(), tmp_path / "sw", workers=2, start_method="forkserver")
@@ -440,7 +438,6 @@ def test_the_start_method_forks_only_where_that_is_safe(tmp_path: Path, monkeypa
 FORKED_WORKERS = """
 import gc, json, sys, threading
 import threadpoolctl
-import harness.forking
 from harness.forking import fork_is_safe
 from harness.sweeps import run as sw, spec as sweep_spec
 
@@ -465,8 +462,8 @@ methods = []
 real_pool = sw._worker_pool
 sw._worker_pool = lambda n, method, barrier=False: methods.append(method) or real_pool(n, method)
 freezes = []
-real_frozen = harness.forking.frozen_heap
-harness.forking.frozen_heap = lambda: freezes.append(1) or real_frozen()
+real_frozen = sw.frozen_heap
+sw.frozen_heap = lambda: freezes.append(1) or real_frozen()
 spec = sweep_spec.load_sweep(sys.argv[1])
 runs = {m: sw.run_sweep(spec, sys.argv[2] + "/" + m, workers=2, start_method=m).records
         for m in ("auto", "spawn")}

@@ -55,6 +55,7 @@ from harness.experiment import (
     run_mode,
     tracking_run_metrics,
 )
+from harness.forking import fork_is_safe, frozen_heap
 from harness.metrics import summarize
 from harness.plugins import PluginState
 from harness.scenario import parse_scenario
@@ -515,9 +516,9 @@ def _worker_init(parent_pid: int, started: Any = None, one_thread: bool = False)
     multiprocessing's resource tracker exits too). A spawned worker's unpickling of this
     function has imported the sweep's modules; a forked one has the parent's, and with
     ``one_thread`` its math libraries' thread pools are set to one thread here
-    (:func:`_one_thread_each`). A
-    :class:`LocalPool`'s worker (``started``: its barrier) also imports every built-in
-    plant's module before it passes the barrier (:func:`import_plants`)."""
+    (:func:`_one_thread_each`). A :class:`LocalPool`'s worker (``started``: its barrier) also
+    imports every built-in plant's module before it passes the barrier (:func:`import_plants`).
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if one_thread:
         _one_thread_each()
@@ -627,16 +628,12 @@ def resolve_start_method(start_method: str) -> str:
     """The multiprocessing start method for ``start_method`` (:data:`START_METHODS`)."""
     if start_method not in START_METHODS:
         raise ValueError(f"start_method must be one of {START_METHODS}, got {start_method!r}")
-    from harness.forking import fork_is_safe
-
     return "fork" if start_method == "auto" and fork_is_safe() else "spawn"
 
 
 def _forking(method: str) -> contextlib.AbstractContextManager[None]:
     """Where workers started by ``method`` are forked: the parent's heap frozen for them
     (:func:`harness.forking.frozen_heap`); nothing for spawned ones."""
-    from harness.forking import frozen_heap
-
     return frozen_heap() if method == "fork" else contextlib.nullcontext()
 
 
@@ -720,8 +717,9 @@ def _iter_local(
     futures: list[cf.Future[Any]] = []
     complete = False
     try:
-        # the workers start during the first submit
-        with single_threaded_children(), _forking(method if own else "spawn"):
+        # a pool of its own starts its workers during the first submit; a started one forks none
+        starting = _forking(method) if own else contextlib.nullcontext()
+        with single_threaded_children(), starting:
             futures = [
                 pool.submit(execute_batch, batch, out_dir, state) for batch in batches(tasks, n)
             ]
