@@ -1022,20 +1022,16 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
     from harness.sweeps.records import differing_runs
     from harness.sweeps.run import resolve_start_method
 
-    logger = logging.getLogger("distributed")
-    level = logger.level
-    logger.setLevel(logging.ERROR)  # the scheduler's INFO lines would drown the report
     specs = {problem: _sweep_spec(cfg, problem) for problem in SWEEP_PROBLEMS}
     walls: dict[tuple[str, str], list[float]] = {}
     cpus: dict[tuple[str, str], list[tuple[float, ...]]] = {}
     first: dict[tuple[str, str], Any] = {}
-    errors: dict[str, str] = {}  # executor label -> why it has no row ("": not asked for)
+    errors: dict[str, str] = {}  # executor label -> why it has no row
     startups: dict[str, list[float]] = {}
     methods: dict[tuple[str, str], list[str]] = {}  # how the local workers were started
     local_pool, dask_label = SWEEP_EXECUTORS[4], SWEEP_EXECUTORS[5]
-    if not cfg.dask:
-        errors[dask_label] = ""  # not measured, no row
-    elif (missing := missing_baselines().get("distributed")) is not None:
+    labels = [label for label in SWEEP_EXECUTORS if cfg.dask or label != dask_label]
+    if cfg.dask and (missing := missing_baselines().get("distributed")) is not None:
         errors[dask_label] = missing
 
     def record(problem: str, label: str, out: Any, cpu: Sequence[float]) -> None:
@@ -1043,54 +1039,51 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
         cpus.setdefault((problem, label), []).append(tuple(cpu))
         first.setdefault((problem, label), out)
 
-    try:
-        for _ in range(cfg.sweep_repeats):
-            for label in SWEEP_EXECUTORS:
-                if label in errors:
+    for _ in range(cfg.sweep_repeats):
+        for label in labels:
+            if label in errors:
+                continue
+            _wait_for_exiting_children(())
+            if label == dask_label:
+                try:  # in a child process, which the cluster's threads stay in
+                    startup, outs = _in_child(_dask_round, specs)
+                except Exception as exc:  # an executor that does not start is a result
+                    errors[label] = f"{type(exc).__name__}: {exc}"
                     continue
-                _wait_for_exiting_children(())
-                if label == dask_label:
-                    try:  # in a child process, which the cluster's threads stay in
-                        startup, outs = _in_child(_dask_round, specs)
-                    except Exception as exc:  # an executor that does not start is a result
-                        errors[label] = f"{type(exc).__name__}: {exc}"
-                        continue
-                    startups.setdefault(label, []).append(startup)
-                    for problem, (out, cpu) in outs.items():
-                        record(problem, label, out, cpu)
-                    continue
-                index = SWEEP_EXECUTORS.index(label)
-                pool = None
-                if label == local_pool:  # started for its own rows of the round
-                    try:
-                        pool, startup = _start_local_pool()
-                    except Exception as exc:
-                        errors[label] = f"{type(exc).__name__}: {exc}"
-                        continue
-                    startups.setdefault(label, []).append(startup)
+                startups.setdefault(label, []).append(startup)
+                for problem, (out, cpu) in outs.items():
+                    record(problem, label, out, cpu)
+                continue
+            index = SWEEP_EXECUTORS.index(label)
+            pool = None
+            if label == local_pool:  # started for its own rows of the round
                 try:
-                    for problem, spec in specs.items():
-                        if pool is not None:
-                            kwargs: dict[str, Any] = {"scheduler": pool}
-                            pids = pool.pids
-                            method = pool.start_method
-                        else:
-                            kwargs = {
-                                "workers": SWEEP_WORKERS[index],
-                                "start_method": SWEEP_START_METHODS[index],
-                            }
-                            pids = []
-                            method = resolve_start_method(SWEEP_START_METHODS[index])
-                        _wait_for_exiting_children(pids)
-                        if SWEEP_WORKERS[index]:
-                            methods.setdefault((problem, label), []).append(method)
-                        out, *cpu = _timed_sweep(spec, pids, **kwargs)
-                        record(problem, label, out, cpu)
-                finally:
+                    pool, startup = _start_local_pool()
+                except Exception as exc:
+                    errors[label] = f"{type(exc).__name__}: {exc}"
+                    continue
+                startups.setdefault(label, []).append(startup)
+            try:
+                for problem, spec in specs.items():
                     if pool is not None:
-                        pool.close()
-    finally:
-        logger.setLevel(level)
+                        kwargs: dict[str, Any] = {"scheduler": pool}
+                        pids = pool.pids
+                        method = pool.start_method
+                    else:
+                        kwargs = {
+                            "workers": SWEEP_WORKERS[index],
+                            "start_method": SWEEP_START_METHODS[index],
+                        }
+                        pids = []
+                        method = resolve_start_method(SWEEP_START_METHODS[index])
+                    _wait_for_exiting_children(pids)
+                    if SWEEP_WORKERS[index]:
+                        methods.setdefault((problem, label), []).append(method)
+                    out, *cpu = _timed_sweep(spec, pids, **kwargs)
+                    record(problem, label, out, cpu)
+            finally:
+                if pool is not None:
+                    pool.close()
     for problem, spec in specs.items():
         n_runs = len(spec.tasks())
         base_key = (problem, SWEEP_EXECUTORS[0])
@@ -1098,7 +1091,7 @@ def bench_sweep(cfg: BenchConfig, res: Results) -> None:
         for i, label in enumerate(SWEEP_EXECUTORS):
             name = f"{problem}: {label}"
             if (problem, label) not in walls:
-                if errors.get(label):
+                if label in errors:
                     res.add("sweep", name, None, error=errors[label])
                 continue
             stats = summarize_samples(walls[(problem, label)])

@@ -619,9 +619,9 @@ spawns them elsewhere; ``"spawn"`` always spawns them (a fresh interpreter each,
 this process's state: for a plugin that holds a GPU or other device context, say).
 
 A forked worker starts in about 30 ms with every module this process has imported, where a
-spawned one pays an interpreter and the imports, about 0.7-1 s of CPU: on the 2-core machine a
-200-run ODE sweep with 2 workers took 1.26-1.43 s forked against 1.78-1.99 s spawned
-(2.15-2.55 s in process; ``docs/performance.md``). The records are the same either way."""
+spawned one pays an interpreter and the imports, about 0.7-1 s of CPU: on the 2-core machine
+the bench's 200-run ODE sweep with 2 workers took 1.78-2.05 s forked against 2.51-2.86 s
+spawned (3.0-3.6 s in process; ``docs/performance.md``). The records are the same either way."""
 
 
 def resolve_start_method(start_method: str) -> str:
